@@ -1,0 +1,123 @@
+"""The ``sadp-mf`` command line: the only place that seeds globals and prints.
+
+A user mistake (bad config, missing file, existing output) prints one line ``sadp-mf: error: ...`` and exits 2.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+from sadp_mf.errors import UserError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="Safe adaptive dynamic programming (SADP) on a MuJoCo AUV: collect, train, compare, verify.",
+)
+
+SetOpt = Annotated[list[str] | None, typer.Option("--set", help="override a config key: --set problem.gamma=0.9")]
+
+
+def _load(config: Path, seed: int | None, sets: list[str] | None):
+    from sadp_mf.config import load_config
+
+    overrides = list(sets or [])
+    if seed is not None:
+        if seed < 0:
+            raise UserError(f"--seed {seed}: must be >= 0")
+        overrides.append(f"seed={seed}")
+    return load_config(config, overrides)
+
+
+@app.command()
+def collect(
+    config: Annotated[Path, typer.Argument(help="experiment YAML")],
+    out: Annotated[Path, typer.Option("--out", help="HDF5 file to write")],
+    transitions: Annotated[int | None, typer.Option(help="number M of transitions (default: data.transitions)")] = None,
+    seed: Annotated[int | None, typer.Option(help="seed (default: the config's)")] = None,
+    force: Annotated[bool, typer.Option("--force", help="overwrite an existing file")] = False,
+    sets: SetOpt = None,
+) -> None:
+    """Collect the buffer D_M on the MuJoCo plant and save it as HDF5."""
+    from sadp_mf.config import config_digest, config_to_dict, write_resolved
+    from sadp_mf.data.buffer import save_h5
+    from sadp_mf.data.collect import collect as run_collect
+    from sadp_mf.plants.auv import make_plant
+
+    cfg = _load(config, seed, sets)
+    if transitions is not None:
+        cfg = cfg.model_copy(update={"data": cfg.data.model_copy(update={"transitions": transitions})})
+        if transitions < 1:
+            raise UserError(f"--transitions {transitions}: must be >= 1")
+    if out.exists() and not force:
+        raise UserError(f"{out}: file exists; pass --force to overwrite it")
+    plant = make_plant(cfg)
+    t0 = time.perf_counter()
+    data = run_collect(plant, cfg, np.random.default_rng(cfg.seed), progress=sys.stderr.isatty())
+    seconds = time.perf_counter() - t0
+    plant.close()
+    attrs = {
+        "config_digest": config_digest(cfg),
+        "plant_xml_digest": plant.xml_digest,
+        "seed": cfg.seed,
+        "config": json.dumps(config_to_dict(cfg)),
+    }
+    save_h5(out, data, attrs=attrs, force=force)
+    write_resolved(cfg, out.parent, f"{out.stem}.config.yaml")
+    typer.echo(f"wrote {data.shape[0]} transitions to {out} in {seconds:.2f} s")
+
+
+@app.command()
+def info(
+    file: Annotated[Path, typer.Argument(help="HDF5 buffer")],
+    as_json: Annotated[bool, typer.Option("--json", help="print JSON instead of text")] = False,
+) -> None:
+    """Print a summary of a buffer file: count, per-column ranges, attributes."""
+    from sadp_mf.data.buffer import load_h5, summary
+
+    data, attrs = load_h5(file)
+    s = summary(data, attrs)
+    if as_json:
+        typer.echo(json.dumps(s, indent=2))
+        return
+    typer.echo(f"file         {file}")
+    typer.echo(f"transitions  {s['transitions']}")
+    for key, cols in s["ranges"].items():
+        typer.echo(f"{key:<12} " + "  ".join(f"[{lo:+.4f}, {hi:+.4f}]" for lo, hi in cols))
+    for key, value in s["attributes"].items():
+        typer.echo(f"{key:<16} {value}")
+
+
+@app.command()
+def bench(
+    transitions: Annotated[int, typer.Option(help="transitions for the collection benchmark")] = 100_000,
+    repeats: Annotated[int, typer.Option(help="repetitions; the median is reported")] = 3,
+    config: Annotated[Path | None, typer.Option(help="experiment YAML (default: built-in defaults)")] = None,
+) -> None:
+    """Benchmarks: collection throughput (more figures as the library grows). Prints JSON."""
+    from sadp_mf.bench import run_benchmarks
+
+    typer.echo(json.dumps(run_benchmarks(config, transitions=transitions, repeats=repeats), indent=2))
+
+
+def main() -> None:
+    try:
+        app()
+    except UserError as e:
+        print(f"sadp-mf: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        print("sadp-mf: interrupted", file=sys.stderr)
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

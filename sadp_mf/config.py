@@ -1,0 +1,279 @@
+"""Typed, validated experiment configuration: one frozen model mirroring the YAML, loading, overrides, digests.
+
+Every field carries a docstring (pydantic reads them as field descriptions). Unknown keys, wrong types and
+out-of-range values are refused with a :class:`~sadp_mf.errors.UserError` that names the file, the key and what is
+allowed; the CLI prints it on one line and exits with status 2.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from sadp_mf.errors import UserError
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+PositiveInt = Annotated[int, Field(ge=1)]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
+
+
+class PlantOverrides(_Section):
+    """Multiplicative changes to the MJCF plant's constants (model-mismatch studies); 1.0 leaves them as in the XML."""
+
+    damping_scale: PositiveFloat = 1.0
+    """Scales both the linear (13.66) and quadratic (10.37) yaw damping."""
+    rudder_gain_scale: PositiveFloat = 1.0
+    """Scales the rudder moment gain N_delta u_x^2 (7.103)."""
+    added_mass_scale: PositiveFloat = 1.0
+    """Scales the added-mass armature -N_rdot (53.87)."""
+
+
+class PlantConfig(_Section):
+    """The plant: an MJCF file and the overrides applied to it after loading."""
+
+    xml: str | None = None
+    """Path of the MJCF model; null uses the package's assets/auv_yaw.xml."""
+    overrides: PlantOverrides = PlantOverrides()
+    """Changes applied to the loaded model (the learner never sees them)."""
+
+
+class StateConstraint(_Section):
+    """One bound |x_index| <= bound on a state component."""
+
+    name: str
+    """Readable name of the component, e.g. psi."""
+    index: Annotated[int, Field(ge=0)]
+    """Index of the component in the state vector [psi, r]."""
+    bound: PositiveFloat
+    """The bound, in the component's units (rad or rad/s)."""
+    kind: Literal["hard", "soft"] = "hard"
+    """hard: part of h(x) and the PIM constraint; soft: a penalty weight * relu(|x_i|/bound - 1)^2 in U."""
+    weight: Annotated[float, Field(ge=0)] = 0.0
+    """Penalty weight of a soft constraint (ignored for hard ones)."""
+
+
+class ProblemConfig(_Section):
+    """The optimal-control problem: utility eq. (3), discount, bounds, the evaluation start state."""
+
+    Q: list[PositiveFloat] = [0.5, 1.0]
+    """Diagonal of the state weight Q of eq. (3)."""
+    R: list[PositiveFloat] = [1.0]
+    """Diagonal of the input weight R of eq. (3)."""
+    beta: PositiveFloat = 0.014
+    """Disturbance attenuation beta of eq. (3); the disturbance is rewarded by -beta w'w."""
+    gamma: Annotated[float, Field(gt=0, le=1)] = 0.95
+    """Discount factor of eq. (2), in (0, 1]."""
+    input_bound: list[PositiveFloat] = [0.79]
+    """|u_p| <= input_bound[p] (rad), hard through the actor's tanh saturation (eq. 46)."""
+    omega_max: PositiveFloat = 0.05
+    """Bound |w| <= omega_max of the disturbance policy (eq. 60)."""
+    state_constraints: list[StateConstraint] = [
+        StateConstraint(name="psi", index=0, bound=0.348),
+        StateConstraint(name="r", index=1, bound=0.348),
+    ]
+    """The state box; hard constraints are aggregated into the single inequality h(x) <= 0 (eq. 12)."""
+    x0: list[float] = [0.3, -0.3]
+    """Initial state of the evaluation run, [psi, r]."""
+    omega_low: list[float] = [-0.348, -0.348]
+    """Lower corner of the box Omega from which initial states are drawn."""
+    omega_high: list[float] = [0.348, 0.348]
+    """Upper corner of the box Omega."""
+
+    @model_validator(mode="after")
+    def _shapes(self) -> ProblemConfig:
+        n = len(self.Q)
+        for key in ("x0", "omega_low", "omega_high"):
+            if len(getattr(self, key)) != n:
+                raise ValueError(f"{key} must have {n} entries (one per state), got {len(getattr(self, key))}")
+        if len(self.R) != len(self.input_bound):
+            raise ValueError("R and input_bound must have one entry per input")
+        if any(lo >= hi for lo, hi in zip(self.omega_low, self.omega_high, strict=True)):
+            raise ValueError("omega_low must be below omega_high in every component")
+        for c in self.state_constraints:
+            if c.index >= n:
+                raise ValueError(f"state constraint {c.name!r}: index {c.index} must be < {n}")
+        return self
+
+
+class DisturbanceSpec(_Section):
+    """A disturbance process: none, uniform +-amplitude, Gaussian N(0, variance), or the learned policy."""
+
+    kind: Literal["none", "uniform", "gauss", "policy"] = "uniform"
+    """none | uniform | gauss | policy (the learned worst-case disturbance network)."""
+    amplitude: Annotated[float, Field(ge=0)] = 0.05
+    """Half-width of the uniform disturbance."""
+    variance: Annotated[float, Field(ge=0)] = 0.001
+    """Variance of the Gaussian disturbance."""
+
+
+class DataConfig(_Section):
+    """Collection of the buffer D_M (Remark 8)."""
+
+    transitions: PositiveInt = 100_000
+    """Number M of transitions in D_M."""
+    episode_steps: PositiveInt = 20
+    """Control steps per episode; each episode starts from a fresh state drawn uniformly in Omega."""
+    parallel: PositiveInt = 5000
+    """Plant instances stepped together in one batched MuJoCo rollout."""
+    threads: PositiveInt = 2
+    """Threads of the MuJoCo rollout pool."""
+    behaviour: Literal["uniform", "policy_noise"] = "uniform"
+    """uniform: u ~ U(-u_bar, u_bar); policy_noise: a given policy plus Gaussian noise (clipped to the bound)."""
+    noise_std: Annotated[float, Field(ge=0)] = 0.2
+    """Standard deviation of the exploration noise of policy_noise, in rad."""
+    disturbance: DisturbanceSpec = DisturbanceSpec()
+    """Disturbance applied while collecting."""
+    buffer: str | None = None
+    """Path of an existing HDF5 buffer to reuse instead of collecting; must exist."""
+
+
+class Config(_Section):
+    """One experiment."""
+
+    name: str = "experiment"
+    """Name of the experiment, used in run directories and tables."""
+    seed: Annotated[int, Field(ge=0)] = 0
+    """Seed of every random generator of the run."""
+    mode: Literal["model_based", "model_free"] = "model_free"
+    """model_based: targets and gradients through the analytic model eq. (67); model_free: from data only."""
+    plant: PlantConfig = PlantConfig()
+    """The MuJoCo plant."""
+    problem: ProblemConfig = ProblemConfig()
+    """The control problem."""
+    data: DataConfig = DataConfig()
+    """The buffer D_M."""
+    eval_steps: PositiveInt = 300
+    """Control steps of the closed-loop evaluation from x0."""
+
+    @property
+    def state_dim(self) -> int:
+        return len(self.problem.Q)
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.problem.R)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# loading, overrides, digests
+
+
+def _format_loc(loc: tuple[Any, ...]) -> str:
+    return ".".join(str(p) for p in loc) if loc else "(top level)"
+
+
+def _format_error(source: str, err: ValidationError) -> str:
+    first = err.errors()[0]
+    loc = _format_loc(first["loc"])
+    kind = first["type"]
+    if kind == "extra_forbidden":
+        return f"{source}: unknown key {loc!r}"
+    msg = first["msg"]
+    if "input" in first and kind not in ("missing",) and not isinstance(first["input"], dict):
+        msg = f"{msg} (got {first['input']!r})"
+    more = f" (+{len(err.errors()) - 1} more)" if len(err.errors()) > 1 else ""
+    return f"{source}: {loc}: {msg}{more}"
+
+
+def parse_overrides(pairs: list[str] | None) -> list[tuple[list[str], Any]]:
+    """Parse ``key.sub=value`` strings; values are read as YAML scalars or lists (``gamma=0.9``, ``Q=[1,2]``)."""
+    out = []
+    for pair in pairs or []:
+        if "=" not in pair:
+            raise UserError(f"--set {pair!r}: expected key=value, e.g. --set problem.gamma=0.9")
+        key, _, raw = pair.partition("=")
+        key = key.strip()
+        if not key:
+            raise UserError(f"--set {pair!r}: empty key")
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else None
+        except yaml.YAMLError:
+            raise UserError(f"--set {pair!r}: value {raw!r} is not a valid YAML scalar or list") from None
+        out.append((key.split("."), value))
+    return out
+
+
+def _apply(raw: dict, path: list[str], value: Any, known: type[BaseModel], source: str) -> None:
+    node, model = raw, known
+    for i, part in enumerate(path):
+        fields = model.model_fields if model is not None else None
+        if fields is not None and part not in fields:
+            allowed = ", ".join(sorted(fields))
+            raise UserError(f"--set {'.'.join(path)}: unknown key {part!r} (allowed here: {allowed})")
+        if i == len(path) - 1:
+            node[part] = value
+            return
+        sub = node.get(part)
+        if sub is None:
+            sub = node[part] = {}
+        elif isinstance(sub, BaseModel):
+            sub = node[part] = sub.model_dump()
+        elif not isinstance(sub, dict):
+            raise UserError(f"--set {'.'.join(path)}: {part!r} is not a section")
+        node = sub
+        ann = fields[part].annotation if fields is not None else None
+        model = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
+
+
+def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
+    """Load, override and validate an experiment YAML.
+
+    Args:
+        path: the YAML file.
+        overrides: ``key.sub=value`` strings applied before validation (the CLI's ``--set``).
+
+    Raises:
+        UserError: a missing file, malformed YAML (with line and column), an unknown key, a wrong type or an
+            out-of-range value; the message names the file and the key.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: config file not found")
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except yaml.MarkedYAMLError as e:
+        mark = e.problem_mark
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "unknown position"
+        raise UserError(f"{path}: malformed YAML at {where}: {e.problem}") from None
+    except yaml.YAMLError as e:
+        raise UserError(f"{path}: malformed YAML: {e}") from None
+    if not isinstance(raw, dict):
+        raise UserError(f"{path}: the top level must be a mapping of keys, got {type(raw).__name__}")
+    for key, value in parse_overrides(overrides):
+        _apply(raw, key, value, Config, str(path))
+    return config_from_dict(raw, source=str(path))
+
+
+def config_from_dict(raw: dict, source: str = "<config>") -> Config:
+    """Validate a plain dict (e.g. a resolved config read back from a run directory)."""
+    try:
+        cfg = Config.model_validate(raw)
+    except ValidationError as e:
+        raise UserError(_format_error(source, e)) from None
+    if cfg.data.buffer is not None and not Path(cfg.data.buffer).is_file():
+        raise UserError(f"{source}: data.buffer: file {cfg.data.buffer!r} does not exist")
+    return cfg
+
+
+def config_to_dict(cfg: Config) -> dict:
+    return cfg.model_dump(mode="json")
+
+
+def config_digest(cfg: Config) -> str:
+    """SHA-256 of the resolved config's canonical JSON."""
+    return hashlib.sha256(json.dumps(config_to_dict(cfg), sort_keys=True).encode()).hexdigest()
+
+
+def write_resolved(cfg: Config, directory: str | Path, name: str = "config.yaml") -> Path:
+    """Write the resolved config (every default filled in) beside an output."""
+    out = Path(directory) / name
+    out.write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+    return out

@@ -1,0 +1,62 @@
+"""The control problem built from a config: the utility eq. (3), the state box h(x) <= 0, the set Omega.
+
+Sign conventions (see the package docstring): U is minimised by the controller and maximised by the disturbance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from sadp_mf.config import Config
+from sadp_mf.plants.base import StateBox
+
+
+@dataclass(frozen=True)
+class Utility:
+    """U(x, u, w) = x'Qx + u'Ru - beta w'w (eq. 3), plus the penalties of soft state constraints.
+
+    Q, R are diagonal (the paper's case). Works on numpy arrays and torch tensors alike.
+    """
+
+    q: tuple[float, ...]
+    r: tuple[float, ...]
+    beta: float
+    box: StateBox
+
+    def __call__(self, x, u, w):
+        """x: (..., n), u: (..., m), w: (..., k) -> U: (...,)."""
+        if isinstance(x, torch.Tensor):
+            q = torch.as_tensor(self.q, dtype=x.dtype)
+            r = torch.as_tensor(self.r, dtype=x.dtype)
+        else:
+            q, r = np.asarray(self.q), np.asarray(self.r)
+        U = (q * x * x).sum(-1) + (r * u * u).sum(-1) - self.beta * (w * w).sum(-1)  # eq. (3)
+        if self.box.soft_index:
+            U = U + self.box.soft_penalty(x)
+        return U
+
+
+def make_box(cfg: Config) -> StateBox:
+    """The state box of the config's state constraints (hard ones enter h, soft ones the utility)."""
+    hard = [c for c in cfg.problem.state_constraints if c.kind == "hard"]
+    soft = [c for c in cfg.problem.state_constraints if c.kind == "soft"]
+    return StateBox(
+        hard_index=tuple(c.index for c in hard),
+        hard_bound=tuple(c.bound for c in hard),
+        soft_index=tuple(c.index for c in soft),
+        soft_bound=tuple(c.bound for c in soft),
+        soft_weight=tuple(c.weight for c in soft),
+    )
+
+
+def make_utility(cfg: Config) -> Utility:
+    return Utility(q=tuple(cfg.problem.Q), r=tuple(cfg.problem.R), beta=cfg.problem.beta, box=make_box(cfg))
+
+
+def sample_omega(cfg: Config, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n states drawn uniformly in the box Omega. Returns (n, state_dim)."""
+    lo, hi = np.asarray(cfg.problem.omega_low), np.asarray(cfg.problem.omega_high)
+    return rng.uniform(lo, hi, size=(n, len(lo)))
