@@ -135,6 +135,21 @@ class DataConfig(_Section):
     """Path of an existing HDF5 buffer to reuse instead of collecting; must exist."""
 
 
+class MPCConfig(_Section):
+    """The nonlinear MPC baseline (CasADi + IPOPT) with the prediction model eq. (67)."""
+
+    horizon: PositiveInt = 60
+    """Prediction horizon N in control steps."""
+    terminal_cost: Literal["none", "lqr"] = "lqr"
+    """Terminal cost: none, or the discounted LQR value x'Px of the linearised eq. (67)."""
+    max_iter: PositiveInt = 200
+    """IPOPT iteration limit per control step."""
+    warm_start: bool = True
+    """Initialise each solve with the previous solution shifted by one step."""
+    tol: PositiveFloat = 1e-8
+    """IPOPT tolerance."""
+
+
 class Config(_Section):
     """One experiment."""
 
@@ -150,6 +165,8 @@ class Config(_Section):
     """The control problem."""
     data: DataConfig = DataConfig()
     """The buffer D_M."""
+    mpc: MPCConfig = MPCConfig()
+    """The MPC baseline (used by experiments/auv_mpc.yaml and the comparisons)."""
     eval_steps: PositiveInt = 300
     """Control steps of the closed-loop evaluation from x0."""
 
