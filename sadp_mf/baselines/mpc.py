@@ -1,0 +1,449 @@
+"""Nonlinear MPC on eq. (67) and the reference optimum of the plant eq. (66), both with CasADi + IPOPT.
+
+* :class:`MPCController`: receding-horizon control with the paper's discrete model eq. (67) as prediction model,
+  the discounted utility eq. (3) (disturbance zero in the prediction), hard input and state bounds and an optional
+  discounted-LQR terminal cost. The NLP is built once, parameterised by the current state, and warm-started from
+  the shifted previous solution.
+* :func:`reference_optimum`: the true constrained open-loop optimum from x0 on the *plant*, an accurate RK4
+  integration of the ODE eq. (66) whose constants are read from the MuJoCo model (so overrides are honoured).
+
+Sign conventions as in the package: costs are minimised, constraints are ``|x_i| <= b_i``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import mujoco
+import numpy as np
+import scipy.linalg
+
+from sadp_mf.config import Config
+from sadp_mf.plants import auv_model
+from sadp_mf.plants.auv import control_period, load_model
+
+_OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+_SOFT_L1 = 1e3  # exact-penalty weight of the slack of the soft fallback (per unit of state-bound violation)
+_SOFT_L2 = 1e4  # quadratic part of the slack penalty (keeps the fallback strictly convex in the slacks)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# shared pieces
+
+
+def discounted_lqr(
+    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, gamma: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Discounted LQR: min sum_t gamma^t (x'Qx + u'Ru) subject to x_{t+1} = A x + B u.
+
+    Solves the discounted Riccati equation
+    P = Q + gamma A'PA - gamma^2 A'PB (R + gamma B'PB)^-1 B'PA
+    as the ordinary DARE of the sqrt(gamma)-scaled pair (sqrt(gamma) A, sqrt(gamma) B).
+
+    Args:
+        A: (n, n), B: (n, m), Q: (n, n), R: (m, m), gamma in (0, 1].
+
+    Returns:
+        P: (n, n) symmetric positive definite value matrix, V(x) = x'Px;
+        K: (m, n) gain of the optimal policy u = -K x, K = gamma (R + gamma B'PB)^-1 B'PA.
+    """
+    s = np.sqrt(gamma)
+    P = scipy.linalg.solve_discrete_are(s * A, s * B, Q, R)
+    P = 0.5 * (P + P.T)
+    K = gamma * np.linalg.solve(R + gamma * B.T @ P @ B, B.T @ P @ A)
+    return P, K
+
+
+def terminal_lqr(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """P (2, 2) and K (1, 2) of the discounted LQR of eq. (67) linearised at the origin, with Q, R of eq. (3)."""
+    A, B, _ = auv_model.linearisation()
+    return discounted_lqr(A, B, np.diag(cfg.problem.Q), np.diag(cfg.problem.R), cfg.problem.gamma)
+
+
+@dataclass(frozen=True)
+class _Bounds:
+    """Hard state bounds (index, bound) and soft penalties (index, bound, weight) of a config."""
+
+    hard: tuple[tuple[int, float], ...]
+    soft: tuple[tuple[int, float, float], ...]
+
+    @classmethod
+    def of(cls, cfg: Config, margin: float = 0.0) -> _Bounds:
+        hard = tuple((c.index, c.bound - margin) for c in cfg.problem.state_constraints if c.kind == "hard")
+        soft = tuple((c.index, c.bound, c.weight) for c in cfg.problem.state_constraints if c.kind == "soft")
+        if any(b <= 0 for _, b in hard):
+            raise ValueError(f"margin {margin} leaves an empty state box")
+        return cls(hard, soft)
+
+
+def _stage_cost(x: ca.SX, u: ca.SX, q: np.ndarray, r: np.ndarray, bounds: _Bounds) -> ca.SX:
+    """U(x, u, 0) = x'Qx + u'Ru (eq. 3, w = 0) plus the penalties of soft state constraints. x: (n,), u: (m,)."""
+    U = ca.dot(q, x * x) + ca.dot(r, u * u)  # eq. (3)
+    for i, b, weight in bounds.soft:
+        U += weight * ca.fmax(ca.fabs(x[i]) / b - 1.0, 0.0) ** 2
+    return U
+
+
+def _eq67(x: ca.SX, u: ca.SX) -> ca.SX:
+    """eq. (67) with w = 0, symbolic. x: (2,), u: (1,) -> (2,)."""
+    psi, r = x[0], x[1]
+    return ca.vertcat(
+        psi + auv_model.A_PSI_R * r,  # eq. (67), first row
+        auv_model.A_R * r + auv_model.A_RR * r * ca.fabs(r) + auv_model.B_U * u[0],  # eq. (67), second row
+    )
+
+
+def _ipopt_options(max_iter: int, tol: float) -> dict:
+    return {
+        "ipopt.print_level": 0,
+        "ipopt.sb": "yes",
+        "print_time": False,
+        "error_on_fail": False,
+        "ipopt.max_iter": max_iter,
+        "ipopt.tol": tol,
+        "ipopt.acceptable_tol": max(tol, 1e-6),
+        "ipopt.acceptable_iter": 5,
+    }
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# MPC
+
+
+class MPCController:
+    """Nonlinear MPC with the prediction model eq. (67), the discounted utility eq. (3) and hard bounds.
+
+    At each call, with the measured state as parameter p = x_0, it solves (multiple shooting)
+
+        min  sum_{k<N} gamma^k (x_k'Qx_k + u_k'Ru_k) [+ gamma^N x_N' P x_N]
+        s.t. x_{k+1} = f_67(x_k, u_k, 0),  |u_k| <= u_bar,  |x_{k,i}| <= b_i for k = 1..N (hard i)
+
+    and applies u_0. The NLP is built once; successive solves are warm-started from the shifted previous solution
+    (primal and dual). If the hard problem fails (an infeasible state, or IPOPT gives up), a soft-constrained copy
+    with penalised slacks on the state bounds is solved instead, and the step is counted in ``infeasible_steps``;
+    if that fails too, the best available input (the iterate's, or the LQR input) is used. It never raises.
+
+    Args:
+        cfg: the experiment config; uses ``cfg.mpc`` and ``cfg.problem``.
+
+    Attributes:
+        horizon: N.
+        P: (2, 2) terminal weight (zeros if ``terminal_cost == 'none'``); K: (1, 2) the LQR gain.
+        infeasible_steps: calls in which the hard-constrained NLP failed and a fallback was used.
+        calls: number of calls since construction.
+        last_status: IPOPT return status of the last call (prefixed ``soft:`` / ``lqr`` for fallbacks).
+        last_iterations: IPOPT iterations of the last call (summed over the fallback).
+    """
+
+    def __init__(self, cfg: Config):
+        if cfg.state_dim != 2 or cfg.action_dim != 1:
+            raise ValueError("MPCController predicts with eq. (67): state_dim must be 2 and action_dim 1")
+        self.cfg = cfg
+        self.horizon = N = cfg.mpc.horizon
+        self.gamma = cfg.problem.gamma
+        self.u_bar = float(cfg.problem.input_bound[0])
+        self._q = np.asarray(cfg.problem.Q, dtype=float)
+        self._r = np.asarray(cfg.problem.R, dtype=float)
+        self._bounds = _Bounds.of(cfg)
+        P, self.K = terminal_lqr(cfg)
+        self.P = P if cfg.mpc.terminal_cost == "lqr" else np.zeros((2, 2))
+        self.warm_start = cfg.mpc.warm_start
+        self._nx, self._nu = 2 * (N + 1), N
+        self._hard = self._build(soft=False)
+        self._soft: dict | None = None  # built on first need
+        self.infeasible_steps = 0
+        self.calls = 0
+        self.last_status = ""
+        self.last_iterations = 0
+        self.reset()
+
+    # -- construction ------------------------------------------------------------------------------------------
+
+    def _build(self, soft: bool) -> dict:
+        """Build the NLP once. Decision vector z = [x_0 .. x_N (2(N+1)), u_0 .. u_{N-1} (N), slacks (soft only)]."""
+        N, g_ = self.horizon, self.gamma
+        X = ca.SX.sym("X", 2, N + 1)
+        U = ca.SX.sym("U", 1, N)
+        p = ca.SX.sym("p", 2)
+        nh = len(self._bounds.hard)
+        S = ca.SX.sym("S", nh, N) if soft else ca.SX(0, N)
+        J = 0
+        g = [X[:, 0] - p]
+        for k in range(N):
+            J += g_**k * _stage_cost(X[:, k], U[:, k], self._q, self._r, self._bounds)  # discounted eq. (3)
+            g.append(X[:, k + 1] - _eq67(X[:, k], U[:, k]))  # eq. (67), w = 0 in the prediction
+        J += g_**N * ca.bilin(ca.DM(self.P), X[:, N], X[:, N])  # terminal cost gamma^N x_N'Px_N
+        lbg = [0.0] * (2 * (N + 1))
+        ubg = [0.0] * (2 * (N + 1))
+        lbx = np.full(self._nx + self._nu, -np.inf)
+        ubx = np.full(self._nx + self._nu, np.inf)
+        lbx[self._nx :], ubx[self._nx :] = -self.u_bar, self.u_bar  # hard input bounds
+        if soft:
+            for j, (i, b) in enumerate(self._bounds.hard):
+                for k in range(N):
+                    g += [X[i, k + 1] - S[j, k], -X[i, k + 1] - S[j, k]]  # |x_i| <= b + s, s >= 0
+                    lbg += [-np.inf, -np.inf]
+                    ubg += [b, b]
+            J += _SOFT_L1 * ca.sum1(ca.vec(S)) + _SOFT_L2 * ca.sumsqr(S)
+            lbx = np.concatenate([lbx, np.zeros(nh * N)])
+            ubx = np.concatenate([ubx, np.full(nh * N, np.inf)])
+        else:
+            for i, b in self._bounds.hard:  # hard state bounds on x_1 .. x_N
+                lbx[2 * 1 + i : self._nx : 2] = -b
+                ubx[2 * 1 + i : self._nx : 2] = b
+        z = ca.vertcat(ca.vec(X), ca.vec(U), ca.vec(S))
+        nlp = {"x": z, "p": p, "f": J, "g": ca.vertcat(*g)}
+        opts = _ipopt_options(self.cfg.mpc.max_iter, self.cfg.mpc.tol)
+        if self.warm_start and not soft:  # the soft fallback starts without duals
+            opts.update(
+                {
+                    "ipopt.warm_start_init_point": "yes",
+                    "ipopt.warm_start_bound_push": 1e-6,
+                    "ipopt.warm_start_mult_bound_push": 1e-6,
+                    "ipopt.mu_init": 1e-3,
+                }
+            )
+        solver = ca.nlpsol("mpc_soft" if soft else "mpc", "ipopt", nlp, opts)
+        return {"solver": solver, "lbx": lbx, "ubx": ubx, "lbg": np.array(lbg), "ubg": np.array(ubg), "nh": nh}
+
+    # -- guesses -----------------------------------------------------------------------------------------------
+
+    def _lqr_input(self, x: np.ndarray) -> float:
+        return float(np.clip(-(self.K @ x)[0], -self.u_bar, self.u_bar))
+
+    def _step67(self, x: np.ndarray, u: float) -> np.ndarray:
+        return auv_model.eq67(x, np.array([u]), np.zeros(1))
+
+    def _cold_guess(self, x: np.ndarray) -> np.ndarray:
+        """Clipped-LQR rollout of eq. (67) from x. Returns z (2(N+1) + N,)."""
+        X = np.empty((self.horizon + 1, 2))
+        U = np.empty(self.horizon)
+        X[0] = x
+        for k in range(self.horizon):
+            U[k] = self._lqr_input(X[k])
+            X[k + 1] = self._step67(X[k], U[k])
+        return np.concatenate([X.ravel(), U])
+
+    def _shift(self, z: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """The previous solution shifted by one step, x_0 replaced by the measurement, extended by clipped LQR."""
+        N = self.horizon
+        X = z[: self._nx].reshape(N + 1, 2)
+        U = z[self._nx : self._nx + N]
+        u_last = self._lqr_input(X[-1])
+        Xs = np.vstack([X[1:], self._step67(X[-1], u_last)])
+        Xs[0] = x
+        Us = np.append(U[1:], u_last)
+        return np.concatenate([Xs.ravel(), Us])
+
+    def _shift_duals(self, lam_x: np.ndarray, lam_g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        N = self.horizon
+        lx = lam_x.copy()
+        Xl = lx[: self._nx].reshape(N + 1, 2)
+        Xl[:-1] = Xl[1:].copy()
+        Xl[0] = 0.0  # x_0 has no bounds
+        Ul = lx[self._nx : self._nx + N]
+        Ul[:-1] = Ul[1:].copy()
+        lg = lam_g.copy()
+        Gl = lg[: self._nx].reshape(N + 1, 2)
+        Gl[1:-1] = Gl[2:].copy()
+        return lx, lg
+
+    # -- public ------------------------------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Forget the warm start (the next call starts from a clipped-LQR rollout)."""
+        self._z: np.ndarray | None = None
+        self._lam_x: np.ndarray | None = None
+        self._lam_g: np.ndarray | None = None
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """The MPC input for the state x: (2,) or (1, 2). Returns u: (1,), clipped to |u| <= u_bar."""
+        x = np.asarray(x, dtype=float).reshape(2)
+        self.calls += 1
+        if not np.all(np.isfinite(x)):
+            self.infeasible_steps += 1
+            self.last_status, self.last_iterations = "nonfinite_state", 0
+            return np.zeros(1)
+        warm = self.warm_start and self._z is not None
+        z0 = self._shift(self._z, x) if warm else self._cold_guess(x)
+        args = {"x0": z0, "p": x}
+        if warm:
+            args["lam_x0"], args["lam_g0"] = self._shift_duals(self._lam_x, self._lam_g)
+        H = self._hard
+        sol = H["solver"](lbx=H["lbx"], ubx=H["ubx"], lbg=H["lbg"], ubg=H["ubg"], **args)
+        stats = H["solver"].stats()
+        status = stats["return_status"]
+        self.last_iterations = int(stats.get("iter_count", 0))
+        z = np.asarray(sol["x"]).ravel()
+        if status in _OK and np.all(np.isfinite(z)):
+            self.last_status = status
+            self._z, self._lam_x, self._lam_g = z, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
+            return np.array([np.clip(z[self._nx], -self.u_bar, self.u_bar)])
+        return self._fallback(x, z0, status)
+
+    def _fallback(self, x: np.ndarray, z0: np.ndarray, hard_status: str) -> np.ndarray:
+        """Soft-constrained solve after a failed hard one; then the iterate or the LQR input. Never raises."""
+        self.infeasible_steps += 1
+        try:
+            if self._soft is None:
+                self._soft = self._build(soft=True)
+            S = self._soft
+            s0 = np.zeros(S["nh"] * self.horizon)
+            sol = S["solver"](x0=np.concatenate([z0, s0]), p=x, lbx=S["lbx"], ubx=S["ubx"], lbg=S["lbg"], ubg=S["ubg"])
+            stats = S["solver"].stats()
+            self.last_iterations += int(stats.get("iter_count", 0))
+            z = np.asarray(sol["x"]).ravel()[: self._nx + self._nu]
+            if np.all(np.isfinite(z)):
+                self.last_status = f"soft:{stats['return_status']}"
+                # keep the primal for the next warm start, but not the soft problem's duals (other structure)
+                self._z, self._lam_x, self._lam_g = z, np.zeros_like(z), np.zeros(2 * (self.horizon + 1))
+                return np.array([np.clip(z[self._nx], -self.u_bar, self.u_bar)])
+        except Exception:  # the controller must always return an input
+            pass
+        self.last_status = f"lqr:{hard_status}"
+        self.reset()
+        return np.array([self._lqr_input(x)])
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the plant's reference optimum
+
+
+@dataclass(frozen=True)
+class PlantConstants:
+    """Constants of eq. (66) read from the MuJoCo model (after overrides).
+
+    (I_zz - N_rdot) r_dot = -d1 r - d2 r|r| + k_u u + k_w w, with inertia = I_zz + armature.
+    """
+
+    inertia: float
+    d1: float
+    d2: float
+    k_u: float
+    k_w: float
+    dt: float
+
+    @classmethod
+    def from_model(cls, model: mujoco.MjModel) -> PlantConstants:
+        jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "yaw")
+        bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "hull")
+        rud = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, "rudder")
+        dist = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, "disturbance")
+        dof = model.jnt_dofadr[jid]
+        return cls(
+            inertia=float(model.body_inertia[bid][2] + model.dof_armature[dof]),
+            d1=float(model.dof_damping[dof]),
+            d2=float(model.dof_dampingpoly[dof][0]),
+            k_u=float(model.actuator_gear[rud][0]),
+            k_w=float(model.actuator_gear[dist][0]),
+            dt=control_period(model),
+        )
+
+
+def _ode66(c: PlantConstants, x: ca.SX, u: ca.SX, w: float = 0.0) -> ca.SX:
+    """eq. (66): [psi_dot, r_dot]. x: (2,), u: scalar."""
+    r = x[1]
+    return ca.vertcat(r, (-c.d1 * r - c.d2 * r * ca.fabs(r) + c.k_u * u + c.k_w * w) / c.inertia)  # eq. (66)
+
+
+def _rk4_period(c: PlantConstants, x: ca.SX, u: ca.SX, substeps: int) -> ca.SX:
+    """One control period of eq. (66) by RK4 with ``substeps`` steps, controls held, w = 0."""
+    h = c.dt / substeps
+    for _ in range(substeps):
+        k1 = _ode66(c, x, u)
+        k2 = _ode66(c, x + 0.5 * h * k1, u)
+        k3 = _ode66(c, x + 0.5 * h * k2, u)
+        k4 = _ode66(c, x + h * k3, u)
+        x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+def reference_optimum(
+    cfg: Config,
+    x0: np.ndarray | None = None,
+    horizon: int = 200,
+    margin: float = 0.0,
+    *,
+    unconstrained: bool = False,
+    substeps: int = 8,
+    tol: float = 1e-10,
+    max_iter: int = 1000,
+) -> dict:
+    """The constrained open-loop optimum from x0 on the plant (ODE eq. 66 with the MJCF's constants), w = 0.
+
+    Multiple-shooting NLP: min sum_{t<horizon} gamma^t U(x_t, u_t, 0) (eq. 3), x_{t+1} = RK4 of eq. (66) over one
+    control period, |u_t| <= u_bar, and for t = 1..horizon the hard state box tightened by ``margin`` (absolute,
+    in the components' units), |x_{t,i}| <= b_i - margin; ``unconstrained=True`` drops the state box.
+
+    Args:
+        cfg: the experiment (problem and plant sections; plant overrides are honoured).
+        x0: (2,) start state; None uses ``cfg.problem.x0``.
+        horizon: number of control steps T.
+        margin: tightening of the hard state bounds.
+        unconstrained: drop the state box (input bound kept).
+        substeps: RK4 steps per control period.
+        tol, max_iter: IPOPT settings.
+
+    Returns:
+        dict with ``discounted_cost`` (float), ``states`` (T+1, 2), ``inputs`` (T,), ``max_abs_psi`` (float),
+        ``min_psi`` (float), ``solve_seconds`` (float, build + solve), ``status`` (IPOPT return status),
+        ``success`` (bool).
+    """
+    t_start = time.perf_counter()
+    c = PlantConstants.from_model(load_model(cfg.plant.xml, cfg.plant.overrides))
+    x_init = np.asarray(cfg.problem.x0 if x0 is None else x0, dtype=float).reshape(2)
+    q = np.asarray(cfg.problem.Q, dtype=float)
+    r = np.asarray(cfg.problem.R, dtype=float)
+    bounds = _Bounds.of(cfg, margin)
+    u_bar = float(cfg.problem.input_bound[0])
+    gamma = cfg.problem.gamma
+    T = horizon
+
+    xs, us = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
+    F = ca.Function("F", [xs, us], [_rk4_period(c, xs, us[0], substeps)])
+    L = ca.Function("L", [xs, us], [_stage_cost(xs, us, q, r, bounds)])
+    X = ca.SX.sym("X", 2, T + 1)
+    U = ca.SX.sym("U", 1, T)
+    J = 0
+    g = [X[:, 0] - x_init]
+    for t in range(T):
+        J += gamma**t * L(X[:, t], U[:, t])  # discounted eq. (3)
+        g.append(X[:, t + 1] - F(X[:, t], U[:, t]))  # eq. (66), one control period
+    nx = 2 * (T + 1)
+    lbx = np.full(nx + T, -np.inf)
+    ubx = np.full(nx + T, np.inf)
+    lbx[nx:], ubx[nx:] = -u_bar, u_bar
+    if not unconstrained:
+        for i, b in bounds.hard:
+            lbx[2 + i : nx : 2], ubx[2 + i : nx : 2] = -b, b
+    solver = ca.nlpsol(
+        "reference",
+        "ipopt",
+        {"x": ca.vertcat(ca.vec(X), ca.vec(U)), "f": J, "g": ca.vertcat(*g)},
+        _ipopt_options(max_iter, tol),
+    )
+    # initial guess: the clipped discounted-LQR rollout of the plant, projected into the box
+    _, K = terminal_lqr(cfg)
+    Xg, Ug = np.empty((T + 1, 2)), np.empty(T)
+    Xg[0] = x_init
+    for t in range(T):
+        Ug[t] = np.clip(-(K @ Xg[t])[0], -u_bar, u_bar)
+        Xg[t + 1] = np.asarray(F(Xg[t], Ug[t])).ravel()
+    z0 = np.concatenate([np.clip(Xg.ravel(), lbx[:nx], ubx[:nx]), Ug])
+    sol = solver(x0=z0, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
+    status = solver.stats()["return_status"]
+    z = np.asarray(sol["x"]).ravel()
+    states = z[:nx].reshape(T + 1, 2)
+    inputs = z[nx:]
+    return {
+        "discounted_cost": float(sol["f"]),
+        "states": states,
+        "inputs": inputs,
+        "max_abs_psi": float(np.max(np.abs(states[:, 0]))),
+        "min_psi": float(np.min(states[:, 0])),
+        "solve_seconds": time.perf_counter() - t_start,
+        "status": status,
+        "success": status in _OK,
+    }
