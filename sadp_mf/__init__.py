@@ -8,4 +8,14 @@ Sign conventions, stated once for the whole library:
 
 __version__ = "0.1.0"
 
-__all__ = ["__version__"]
+__all__ = ["__version__", "load_policy"]
+
+
+def load_policy(directory):
+    """The deployed actor of a run directory: float array (B, 2) of [psi, r] -> (B, 1) rudder angles (rad).
+
+    Pure numpy (no torch in the loop). See :mod:`sadp_mf.policy`.
+    """
+    from sadp_mf.policy import load_policy as _load
+
+    return _load(directory)

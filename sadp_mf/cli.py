@@ -76,6 +76,33 @@ def collect(
 
 
 @app.command()
+def run(
+    config: Annotated[Path, typer.Argument(help="experiment YAML")],
+    out: Annotated[Path, typer.Option("--out", help="run directory")],
+    seed: Annotated[int | None, typer.Option(help="seed (default: the config's)")] = None,
+    force: Annotated[bool, typer.Option("--force", help="overwrite a non-empty run directory")] = False,
+    sets: SetOpt = None,
+) -> None:
+    """Collect (or reuse) D_M, train SADP, evaluate 300 steps from x0 on the MuJoCo plant; write DIR."""
+    from sadp_mf.run import run_experiment
+
+    cfg = _load(config, seed, sets)
+    result = run_experiment(cfg, out, force=force, progress=sys.stderr.isatty())
+    keys = (
+        "mode",
+        "closed_loop_discounted",
+        "violations",
+        "max_abs_psi",
+        "final_state",
+        "pi_iterations",
+        "seconds_per_pi_iteration",
+        "train_seconds",
+    )
+    typer.echo(json.dumps({k: result[k] for k in keys}))
+    typer.echo(f"wrote {out}/metrics.json, policy.safetensors, log.csv, trajectory.png, cost_to_go.png")
+
+
+@app.command()
 def info(
     file: Annotated[Path, typer.Argument(help="HDF5 buffer")],
     as_json: Annotated[bool, typer.Option("--json", help="print JSON instead of text")] = False,

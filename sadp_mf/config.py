@@ -135,6 +135,130 @@ class DataConfig(_Section):
     """Path of an existing HDF5 buffer to reuse instead of collecting; must exist."""
 
 
+class NetworksConfig(_Section):
+    """Sizes and activations of the approximators (paper: 4-16-1, 2-16-1, 2-16-1)."""
+
+    critic: list[PositiveInt] = [16]
+    """Hidden widths of the critic V(x, u, w), eq. (41)."""
+    critic_activation: Literal["tanh", "relu", "elu", "softplus"] = "tanh"
+    """Hidden activation of the critic (eq. (48) differentiates a tanh)."""
+    critic_features: Literal["linear", "quadratic"] = "quadratic"
+    """Inputs of the critic's hidden layer: the scaled (x, u, w), or those plus their pairwise products."""
+    constraint_features: Literal["linear", "quadratic"] = "linear"
+    """Inputs of the constraint-cost network's hidden layer."""
+    actor: list[PositiveInt] = [16]
+    """Hidden widths of the actor u(x), eq. (46)."""
+    actor_activation: Literal["tanh", "relu", "elu", "softplus"] = "relu"
+    """Hidden activation of the actor (paper: ReLU); the output is u_bar * tanh."""
+    disturbance: list[PositiveInt] = [16]
+    """Hidden widths of the disturbance policy w(x), eq. (60)."""
+    constraint: list[PositiveInt] = [64, 64]
+    """Hidden widths of the constraint-cost network J_c(x, u, w), eq. (62) (size not stated in the paper)."""
+    dynamics: list[PositiveInt] = [32]
+    """Hidden widths of each member of the learned dynamics ensemble (model-free, learned_dynamics)."""
+    dynamics_members: PositiveInt = 3
+    """Members of the learned dynamics ensemble."""
+
+
+class DynamicsFitConfig(_Section):
+    """Fitting the learned dynamics model to D_M (model-free)."""
+
+    lr: PositiveFloat = 1e-2
+    """Adam learning rate (cosine-annealed to zero)."""
+    steps: PositiveInt = 3000
+    """Gradient steps."""
+    batch: PositiveInt = 256
+    """Minibatch size."""
+    holdout: Annotated[float, Field(gt=0, lt=1)] = 0.1
+    """Fraction of D_M held out to report the one-step error."""
+
+
+class PEVConfig(_Section):
+    """Policy evaluation, eqs. (40), (42)-(45)."""
+
+    lr: PositiveFloat = 5e-3
+    """Adam learning rate alpha_c of the critic."""
+    n_p: PositiveInt | None = 30
+    """Prediction steps N_p of the multi-step target (40); null: Monte Carlo (N_p -> infinity, Remark 8)."""
+    mc_tolerance: PositiveFloat = 1e-4
+    """With n_p null, rollouts run until gamma^T < mc_tolerance."""
+    eps: PositiveFloat = 1e-6
+    """Threshold eps_j: the inner loop stops when the mean |V_{j+1} - V_j| < eps_j."""
+    max_iters: PositiveInt = 10
+    """j_N, the cap on inner iterations."""
+    steps_per_iter: PositiveInt = 60
+    """Adam steps per inner iteration."""
+    minibatch: PositiveInt = 1024
+    """Minibatch of the critic and constraint-cost regressions."""
+    policy_action_fraction: Annotated[float, Field(ge=0, le=1)] = 0.5
+    """Share of PEV samples that take the policy's action plus noise (the rest take the buffer's action)."""
+    action_noise: Annotated[float, Field(ge=0)] = 0.1
+    """Std (rad) of the noise on the policy's action in those samples, so that grad_u V is learned."""
+
+
+class ConstraintConfig(_Section):
+    """The CBF-shaped safe cost J_c over N_c steps, eqs. (10)-(12), (62)-(65)."""
+
+    n_c: PositiveInt = 25
+    """Prediction steps N_c; must cover the braking distance (r changes by at most ~0.017 rad/s per step)."""
+    gamma_c: Annotated[float, Field(gt=0, le=1)] = 0.3
+    """Conservativeness gamma_c of the CBF condition (10)."""
+    temperature: PositiveFloat = 0.002
+    """tau of the log-sum-exp bound of the max over the horizon (and of the gradient surrogate over states)."""
+    state_temperature: PositiveFloat = 0.02
+    """tau_s of the log-sum-exp aggregate of J_c over the constraint states (the PIM constraint's smooth part)."""
+    aggregate_slack: Annotated[float, Field(ge=0)] = 0.002
+    """How much the log-sum-exp aggregate of J_c over the constraint states may rise in one PIM."""
+    tolerance: Annotated[float, Field(ge=0)] = 0.005
+    """The PIM keeps max J_c <= tolerance over the states whose J_c is <= tolerance under the current policy."""
+    lr: PositiveFloat = 2e-3
+    """Adam learning rate alpha_s of the constraint-cost network."""
+    steps: PositiveInt = 300
+    """Adam steps of the constraint-cost fit per PI iteration."""
+
+
+class PIMConfig(_Section):
+    """The trust-region constrained policy improvement, eqs. (24)-(29), (47)-(59), and the disturbance update."""
+
+    delta: PositiveFloat = 5e-3
+    """Trust-region size delta of D(u, u_i) = E||u - u_i||^2 <= delta (rad^2)."""
+    damping: PositiveFloat = 1e-2
+    """Damping added to the Gauss-Newton Hessian H of D so that it is positive definite."""
+    cg_iters: PositiveInt = 25
+    """Conjugate-gradient iterations for H^-1 g and H^-1 b."""
+    backtracks: PositiveInt = 12
+    """Maximum backtracking steps of the line search."""
+    backtrack_ratio: Annotated[float, Field(gt=0, lt=1)] = 0.7
+    """Step shrink factor per backtrack."""
+    disturbance_lr: PositiveFloat = 5e-3
+    """Adam learning rate alpha_w of the disturbance network (gradient ascent, eq. 61)."""
+    disturbance_steps: PositiveInt = 20
+    """Ascent steps of the disturbance network per PI iteration."""
+    max_infeasible: PositiveInt = 10
+    """Consecutive infeasible (recovery) PIM steps that stop the run as diverged."""
+
+
+class TrainingConfig(_Section):
+    """The outer loop of Algorithm 1."""
+
+    targets: Literal["learned_dynamics", "monte_carlo"] = "learned_dynamics"
+    """Model-free source of PEV and J_c targets: a learned dynamics model, or rollouts on the MuJoCo plant."""
+    pi_iterations: PositiveInt = 40
+    """i_N, the cap on policy iterations."""
+    min_pi_iterations: Annotated[int, Field(ge=0)] = 5
+    """Iterations run before the convergence test may stop the loop."""
+    delta_v_eps: PositiveFloat = 1e-6
+    """DeltaV_eps: stop when the mean |V_{i+1} - V_i| over the monitor states is below it."""
+    batch: PositiveInt = 4096
+    """Start tuples drawn from D_M per PI iteration."""
+    initial_q_scale: PositiveFloat = 3.0
+    """The initial admissible policy is a saturated LQR of an identified linear model with Q scaled by this."""
+    constraint_pool: PositiveInt = 4096
+    """States drawn inside the box to find the constraint states (those the initial policy keeps safe)."""
+    initial_fit_steps: PositiveInt = 800
+    """Adam steps fitting the actor to the initial policy."""
+
+
 class MPCConfig(_Section):
     """The nonlinear MPC baseline (CasADi + IPOPT) with the prediction model eq. (67)."""
 
@@ -165,6 +289,18 @@ class Config(_Section):
     """The control problem."""
     data: DataConfig = DataConfig()
     """The buffer D_M."""
+    networks: NetworksConfig = NetworksConfig()
+    """Approximator sizes."""
+    dynamics: DynamicsFitConfig = DynamicsFitConfig()
+    """Fit of the learned dynamics model (model-free)."""
+    pev: PEVConfig = PEVConfig()
+    """Policy evaluation."""
+    constraint: ConstraintConfig = ConstraintConfig()
+    """The safe cost J_c."""
+    pim: PIMConfig = PIMConfig()
+    """Constrained policy improvement."""
+    training: TrainingConfig = TrainingConfig()
+    """The PI loop."""
     mpc: MPCConfig = MPCConfig()
     """The MPC baseline (used by experiments/auv_mpc.yaml and the comparisons)."""
     eval_steps: PositiveInt = 300

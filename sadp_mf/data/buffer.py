@@ -12,6 +12,7 @@ dtypes, and refuses a truncated or corrupt file with a :class:`~sadp_mf.errors.U
 from __future__ import annotations
 
 import datetime as _dt
+import logging
 import os
 import tempfile
 from dataclasses import dataclass, fields
@@ -25,6 +26,8 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 
 from sadp_mf.errors import UserError
+
+logging.getLogger("torchrl").setLevel(logging.WARNING)  # silence its per-buffer INFO line
 
 SCHEMA_VERSION = 1
 

@@ -1,0 +1,98 @@
+"""Closed-loop rollouts on the MuJoCo plant and their metrics (violations, costs, extremes).
+
+A policy here is any callable mapping states (B, n) to inputs (B, m) as numpy arrays (the deployed actor, MPC,
+...). Violations count steps with |x_i| > bound_i for any state constraint, or |u| > u_bar.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from sadp_mf.config import Config
+from sadp_mf.data.disturbance import Process
+from sadp_mf.plants.base import Plant
+from sadp_mf.problem import make_utility
+
+PolicyFn = Callable[[np.ndarray], np.ndarray]
+
+_TOL = 1e-9  # numerical slack on the bounds
+
+
+@dataclass
+class Trajectory:
+    """A batch of closed-loop runs. states (B, T+1, n), inputs (B, T, m), disturbances (B, T, k), U (B, T),
+    latency_s (T,) seconds per control computation (the whole batch)."""
+
+    states: np.ndarray
+    inputs: np.ndarray
+    disturbances: np.ndarray
+    U: np.ndarray
+    latency_s: np.ndarray
+
+
+def closed_loop(
+    plant: Plant,
+    policy: PolicyFn,
+    x0: np.ndarray,
+    steps: int,
+    *,
+    cfg: Config,
+    disturbance: Process,
+    rng: np.random.Generator,
+) -> Trajectory:
+    """Run the policy on the plant from x0 (B, n) for ``steps`` control steps."""
+    utility = make_utility(cfg)
+    x = plant.reset(np.atleast_2d(np.asarray(x0, dtype=np.float64)))
+    B = x.shape[0]
+    bound = np.asarray(cfg.problem.input_bound)
+    xs, us, ws, Us, lat = [x], [], [], [], []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        u = np.asarray(policy(x), dtype=np.float64).reshape(B, -1)
+        lat.append(time.perf_counter() - t0)
+        u = np.clip(u, -bound, bound)
+        w = disturbance(x, rng)
+        Us.append(utility(x, u, w))
+        x = plant.step(u, w)
+        xs.append(x)
+        us.append(u)
+        ws.append(w)
+    return Trajectory(np.stack(xs, 1), np.stack(us, 1), np.stack(ws, 1), np.stack(Us, 1), np.array(lat))
+
+
+def violations(traj: Trajectory, cfg: Config) -> np.ndarray:
+    """Violating steps per run (states x_1..x_T and inputs u_0..u_{T-1}), (B,)."""
+    idx = [c.index for c in cfg.problem.state_constraints]
+    bnd = np.array([c.bound for c in cfg.problem.state_constraints])
+    state_bad = np.any(np.abs(traj.states[:, 1:, idx]) > bnd + _TOL, axis=-1)
+    input_bad = np.any(np.abs(traj.inputs) > np.asarray(cfg.problem.input_bound) + _TOL, axis=-1)
+    return (state_bad | input_bad).sum(1)
+
+
+def metrics(traj: Trajectory, cfg: Config) -> dict:
+    """The metrics.json figures of one run (B = 1) or the means over a batch."""
+    gamma = cfg.problem.gamma
+    disc = gamma ** np.arange(traj.U.shape[1])
+    return {
+        "closed_loop_cost": float(traj.U.sum(1).mean()),
+        "closed_loop_discounted": float((traj.U * disc).sum(1).mean()),
+        "violations": int(violations(traj, cfg).sum()),
+        "max_abs_psi": float(np.abs(traj.states[..., 0]).max()),
+        "max_abs_r": float(np.abs(traj.states[..., 1]).max()),
+        "max_abs_u": float(np.abs(traj.inputs).max()),
+        "final_state": traj.states[0, -1].tolist() if traj.states.shape[0] == 1 else None,
+    }
+
+
+def cost_to_go(traj: Trajectory, gamma: float) -> np.ndarray:
+    """Actual discounted cost-to-go sum_{k >= t} gamma^(k-t) U_k along each run, (B, T)."""
+    out = np.zeros_like(traj.U)
+    acc = np.zeros(traj.U.shape[0])
+    for t in range(traj.U.shape[1] - 1, -1, -1):
+        acc = traj.U[:, t] + gamma * acc
+        out[:, t] = acc
+    return out

@@ -1,0 +1,135 @@
+"""The approximators of SADP: critic (eq. 41), actor (eq. 46), disturbance (eq. 60), constraint cost (eq. 62),
+and the learned dynamics model of the model-free mode.
+
+Inputs are scaled by fixed constants (the state box, the input and disturbance bounds) so that every network sees
+values of order one; the scales are buffers of the module, saved with it.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+_ACT = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "softplus": nn.Softplus}
+
+
+def mlp(n_in: int, hidden: list[int], n_out: int, activation: str = "tanh") -> nn.Sequential:
+    """A feed-forward net n_in -> hidden... -> n_out with the given hidden activation and a linear output."""
+    layers: list[nn.Module] = []
+    d = n_in
+    for h in hidden:
+        layers += [nn.Linear(d, h), _ACT[activation]()]
+        d = h
+    layers.append(nn.Linear(d, n_out))
+    return nn.Sequential(*layers)
+
+
+class _Scaled(nn.Module):
+    def __init__(self, scale: torch.Tensor):
+        super().__init__()
+        self.register_buffer("scale", scale.to(torch.get_default_dtype()))
+
+
+def quadratic_features(z: torch.Tensor) -> torch.Tensor:
+    """[z, z_i z_j for i <= j]: (B, d) -> (B, d + d (d + 1) / 2)."""
+    i, j = torch.triu_indices(z.shape[-1], z.shape[-1])
+    return torch.cat([z, z[..., i] * z[..., j]], -1)
+
+
+class Critic(_Scaled):
+    """Action- and disturbance-dependent value V(x, u, w) (eq. 41). x: (B, n), u: (B, m), w: (B, k) -> (B,).
+
+    With ``features="quadratic"`` the hidden layer sees the scaled inputs and their pairwise products: values of a
+    quadratic cost on a nearly linear plant are nearly quadratic, and this makes a 16-unit critic accurate to
+    about 1 % instead of about 10 % (measured on the AUV; see the README).
+    """
+
+    def __init__(self, scale: torch.Tensor, hidden: list[int], activation: str = "tanh", features: str = "linear"):
+        super().__init__(scale)
+        d = scale.numel()
+        self.quadratic = features == "quadratic"
+        self.net = mlp(d + d * (d + 1) // 2 if self.quadratic else d, hidden, 1, activation)
+
+    def forward(self, x, u, w):
+        z = torch.cat([x, u, w], -1) / self.scale
+        if self.quadratic:
+            z = quadratic_features(z)
+        return self.net(z).squeeze(-1)  # eq. (41)
+
+
+class ConstraintCost(Critic):
+    """Constraint-cost network J_c(x, u, w) (eq. 62), same form as the critic, fitted to eq. (64) targets."""
+
+
+class Actor(_Scaled):
+    """Deterministic policy u(x) = u_bar * tanh(net(x) - net(0)) (eq. 46): the input bound is hard by
+    construction, and u(0) = 0, so the origin stays an equilibrium of the nominal closed loop whatever the
+    weights (without it a 16-unit actor leaves a steady-state offset of about 0.02 rad).
+
+    x: (B, n) -> u: (B, m).
+    """
+
+    def __init__(self, x_scale: torch.Tensor, bound: torch.Tensor, hidden: list[int], activation: str = "relu"):
+        super().__init__(x_scale)
+        self.register_buffer("bound", bound.to(torch.get_default_dtype()))
+        self.net = mlp(x_scale.numel(), hidden, bound.numel(), activation)
+
+    centred = True
+
+    def preactivation(self, x):
+        """The output before the saturation, (B, m)."""
+        y = self.net(x / self.scale)
+        if self.centred:
+            y = y - self.net(torch.zeros_like(x[:1]))
+        return y
+
+    def forward(self, x):
+        return self.bound * torch.tanh(self.preactivation(x))  # eq. (46), zeta = u_bar * tanh
+
+
+class Disturbance(Actor):
+    """Disturbance policy w(x) = w_m * tanh(net(x)) (eq. 60), bounded by omega_m. x: (B, n) -> w: (B, k)."""
+
+    centred = False
+
+
+class DynamicsEnsemble(nn.Module):
+    """Learned model x_{t+1} = x_t + mean_e [L_e(z) + MLP_e(z)] * dx_scale, z = (x, u, w) / in_scale.
+
+    Each member has a linear skip (the plant is nearly linear over a control period) plus an MLP for the rest.
+    The prediction is the ensemble mean; the spread across members is available as an uncertainty estimate.
+    """
+
+    def __init__(
+        self, in_scale: torch.Tensor, dx_scale: torch.Tensor, hidden: list[int], members: int, activation: str = "tanh"
+    ):
+        super().__init__()
+        self.register_buffer("in_scale", in_scale.to(torch.get_default_dtype()))
+        self.register_buffer("dx_scale", dx_scale.to(torch.get_default_dtype()))
+        n_in, n_out = in_scale.numel(), dx_scale.numel()
+        self.linear = nn.ModuleList(nn.Linear(n_in, n_out) for _ in range(members))
+        self.nets = nn.ModuleList(mlp(n_in, hidden, n_out, activation) for _ in range(members))
+
+    def members_delta(self, x, u, w) -> torch.Tensor:
+        """Scaled state change predicted by every member: (E, B, n)."""
+        z = torch.cat([x, u, w], -1) / self.in_scale
+        return torch.stack([lin(z) + net(z) for lin, net in zip(self.linear, self.nets, strict=True)])
+
+    def forward(self, x, u, w):
+        """x: (B, n), u: (B, m), w: (B, k) -> x_next: (B, n)."""
+        return x + self.members_delta(x, u, w).mean(0) * self.dx_scale
+
+
+def flat_params(module: nn.Module) -> torch.Tensor:
+    """All parameters of a module as one flat vector (a copy)."""
+    return torch.cat([p.detach().reshape(-1) for p in module.parameters()])
+
+
+def set_flat_params(module: nn.Module, flat: torch.Tensor) -> None:
+    """Write a flat vector back into the module's parameters."""
+    i = 0
+    with torch.no_grad():
+        for p in module.parameters():
+            n = p.numel()
+            p.copy_(flat[i : i + n].view_as(p))
+            i += n

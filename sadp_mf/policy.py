@@ -1,0 +1,152 @@
+"""The policy as deployed: the actor's weights in a safetensors file, evaluated with numpy only (no torch).
+
+``load_policy(DIR)`` returns a callable mapping a float array (B, 2) of [psi, r] to a float array (B, 1) of
+rudder angles in rad. Files are read with ``safetensors`` (no unpickling); a tampered or truncated file is
+refused with a clear error.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from sadp_mf.errors import UserError
+
+_ACTS = {
+    "relu": lambda z: np.maximum(z, 0.0, out=z),
+    "tanh": lambda z: np.tanh(z, out=z),
+    "elu": lambda z: np.where(z > 0, z, np.expm1(np.minimum(z, 0.0))),
+    "softplus": lambda z: np.logaddexp(z, 0.0),
+}
+POLICY_FILE = "policy.safetensors"
+DISTURBANCE_FILE = "disturbance.safetensors"
+
+
+class DeployedPolicy:
+    """u = bound * tanh(W_L act(... act(W_1 (x / scale) + b_1)) + b_L), with numpy.
+
+    The centring of the actor (u(0) = 0) is folded into the last bias at export.
+    """
+
+    def __init__(
+        self, layers: list[tuple[np.ndarray, np.ndarray]], activation: str, scale: np.ndarray, bound: np.ndarray
+    ):
+        if activation not in _ACTS:
+            raise UserError(f"policy: unknown activation {activation!r}")
+        # pre-transposed, contiguous weights with the input scaling folded into the first layer
+        W1, b1 = layers[0]
+        self._layers = [(np.ascontiguousarray((W1 / scale).T), b1.copy())]
+        self._layers += [(np.ascontiguousarray(W.T), b.copy()) for W, b in layers[1:]]
+        self._act = _ACTS[activation]
+        self.bound = bound.copy()
+        self.activation = activation
+
+    def __call__(self, x) -> np.ndarray:
+        """x: (B, n) or (n,) -> u: (B, m)."""
+        z = np.asarray(x, dtype=np.float64)
+        if z.ndim == 1:
+            z = z[None]
+        last = len(self._layers) - 1
+        for k, (Wt, b) in enumerate(self._layers):
+            z = z @ Wt
+            z += b
+            if k < last:
+                z = self._act(z)
+        np.tanh(z, out=z)
+        z *= self.bound
+        return z
+
+
+def export_module(module, kind: str) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """Tensors and metadata of an Actor/Disturbance module (torch), with the centring folded in."""
+    import torch
+
+    linears = [m for m in module.net if isinstance(m, torch.nn.Linear)]
+    tensors: dict[str, np.ndarray] = {}
+    with torch.no_grad():
+        offset = module.net(torch.zeros(1, module.scale.numel(), dtype=module.scale.dtype))[0]
+        if not getattr(module, "centred", False):
+            offset = torch.zeros_like(offset)
+        for k, lin in enumerate(linears):
+            tensors[f"W{k}"] = lin.weight.double().numpy().copy()
+            b = lin.bias.double()
+            tensors[f"b{k}"] = (b - offset.double() if k == len(linears) - 1 else b).numpy().copy()
+        tensors["scale"] = module.scale.double().numpy().copy()
+        tensors["bound"] = module.bound.double().numpy().copy()
+    act = (
+        next(type(m).__name__.lower() for m in module.net if not isinstance(m, torch.nn.Linear))
+        if len(linears) > 1
+        else "tanh"
+    )
+    meta = {"kind": kind, "activation": act, "layers": str(len(linears)), "format": "sadp-mf-policy-1"}
+    return tensors, meta
+
+
+def save_module(module, path: Path, kind: str) -> None:
+    """Write an exported actor/disturbance atomically."""
+    from safetensors.numpy import save_file
+
+    tensors, meta = export_module(module, kind)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        save_file(tensors, tmp, metadata=meta)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_file_policy(path: str | Path) -> DeployedPolicy:
+    """Read one exported network."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: policy file not found")
+    try:
+        with safe_open(str(path), framework="numpy") as f:
+            meta = f.metadata() or {}
+            keys = set(f.keys())
+            n = int(meta.get("layers", "0"))
+            need = {f"W{k}" for k in range(n)} | {f"b{k}" for k in range(n)} | {"scale", "bound"}
+            if meta.get("format") != "sadp-mf-policy-1" or n < 1 or not need <= keys:
+                raise UserError(f"{path}: not a sadp-mf policy file (format {meta.get('format')!r})")
+            t = {k: f.get_tensor(k) for k in need}
+    except UserError:
+        raise
+    except Exception as e:  # safetensors raises its own error types for corrupt headers or data
+        raise UserError(
+            f"{path}: unreadable policy file ({str(e).splitlines()[0] if str(e) else type(e).__name__})"
+        ) from None
+    layers = [(t[f"W{k}"], t[f"b{k}"]) for k in range(n)]
+    for k in range(n):
+        W, b = layers[k]
+        d_in = t["scale"].size if k == 0 else layers[k - 1][0].shape[0]
+        if W.ndim != 2 or b.shape != (W.shape[0],) or W.shape[1] != d_in:
+            raise UserError(f"{path}: inconsistent layer shapes at layer {k}")
+    if layers[-1][0].shape[0] != t["bound"].size or not all(np.isfinite(a).all() for a in t.values()):
+        raise UserError(f"{path}: output size or values are invalid")
+    return DeployedPolicy(layers, meta.get("activation", "relu"), t["scale"], t["bound"])
+
+
+def load_policy(directory: str | Path) -> DeployedPolicy:
+    """The deterministic actor of a run directory: (B, 2) [psi, r] -> (B, 1) rudder angle (rad)."""
+    directory = Path(directory)
+    return load_file_policy(directory / POLICY_FILE if directory.is_dir() else directory)
+
+
+def load_disturbance(directory: str | Path) -> DeployedPolicy:
+    """The learned worst-case disturbance policy of a run directory: (B, 2) -> (B, 1)."""
+    return load_file_policy(Path(directory) / DISTURBANCE_FILE)
+
+
+def read_metrics(directory: str | Path) -> dict:
+    path = Path(directory) / "metrics.json"
+    if not path.is_file():
+        raise UserError(f"{directory}: no metrics.json (not a finished run directory)")
+    return json.loads(path.read_text())

@@ -1,0 +1,190 @@
+"""``sadp-mf run``: YAML -> config -> plant -> D_M -> (learned model) -> SADP -> evaluation -> files.
+
+The run directory holds: config.yaml (resolved), metrics.json, policy.safetensors, disturbance.safetensors,
+log.csv (one row per PI iteration), trajectories.npz, and the figures trajectory.png and cost_to_go.png.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sadp_mf.config import Config, DisturbanceSpec, config_digest, config_to_dict, write_resolved
+from sadp_mf.data.buffer import load_h5, save_h5
+from sadp_mf.data.collect import collect
+from sadp_mf.data.disturbance import make_process
+from sadp_mf.errors import UserError
+from sadp_mf.evaluate import closed_loop, cost_to_go, metrics
+from sadp_mf.plants.auv import make_plant
+from sadp_mf.policy import DISTURBANCE_FILE, POLICY_FILE, load_disturbance, load_policy, save_module
+
+METRIC_KEYS = (
+    "mode",
+    "closed_loop_cost",
+    "closed_loop_discounted",
+    "violations",
+    "max_abs_psi",
+    "max_abs_r",
+    "max_abs_u",
+    "final_state",
+    "pi_iterations",
+    "seconds_per_pi_iteration",
+    "train_seconds",
+)
+
+
+def _prepare_dir(out: Path, force: bool) -> None:
+    if out.exists() and any(out.iterdir()) and not force:
+        raise UserError(f"{out}: run directory exists and is not empty; pass --force to overwrite it")
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def load_or_collect(cfg: Config, plant, out: Path | None, *, progress: bool = False):
+    """D_M from ``data.buffer`` or freshly collected (and saved as out/buffer.h5)."""
+    if cfg.data.buffer is not None:
+        data, _ = load_h5(cfg.data.buffer)
+        return data
+    data = collect(plant, cfg, np.random.default_rng(cfg.seed), progress=progress)
+    if out is not None:
+        save_h5(
+            out / "buffer.h5",
+            data,
+            force=True,
+            attrs={
+                "config_digest": config_digest(cfg),
+                "plant_xml_digest": plant.xml_digest,
+                "seed": cfg.seed,
+                "config": json.dumps(config_to_dict(cfg)),
+            },
+        )
+    return data
+
+
+def make_dynamics(cfg: Config, data, gen: torch.Generator):
+    """The rollout model of the mode: eq. (67), the learned ensemble, or none (Monte-Carlo on the plant)."""
+    if cfg.mode == "model_based":
+        from sadp_mf.plants.auv_model import AnalyticModel
+
+        return AnalyticModel(), None
+    if cfg.training.targets == "monte_carlo":
+        return None, None
+    from sadp_mf.sadp.dynamics import fit_dynamics
+
+    model, report = fit_dynamics(data, cfg, gen)
+    return model, report
+
+
+def train(cfg: Config, data, plant, *, progress: bool = False):
+    """Fit the model (model-free) and run Algorithm 1. Returns (sadp, info)."""
+    from tqdm import tqdm
+
+    from sadp_mf.sadp.algorithm import SADP
+
+    t0 = time.perf_counter()
+    dynamics, report = make_dynamics(cfg, data, torch.Generator().manual_seed(cfg.seed + 1))
+    sadp = SADP(cfg, data, dynamics=dynamics, plant=plant)
+    init = sadp.initialise()
+    bar = tqdm(total=cfg.training.pi_iterations, desc="SADP", unit="PI", disable=not progress)
+
+    def show(row: dict) -> None:
+        bar.update(1)
+        bar.set_postfix(
+            i=row["iteration"],
+            pev=f"{row['pev_residual']:.1e}",
+            Jc=f"{row['pim_c']:+.4f}",
+            case=row["pim_case"],
+            V=f"{row['v_monitor']:.3f}",
+        )
+
+    sadp.train(show)
+    bar.close()
+    info = {
+        "train_seconds": time.perf_counter() - t0,
+        "initial_policy": init,
+        "dynamics": None if report is None else report.__dict__,
+    }
+    return sadp, info
+
+
+def evaluate_run(cfg: Config, plant, out: Path, sadp=None) -> dict:
+    """300 steps from x0 on the MuJoCo plant with no disturbance and with the learned worst-case disturbance."""
+    policy = load_policy(out)
+    worst = load_disturbance(out)
+    x0 = np.array([cfg.problem.x0])
+    runs = {}
+    for name, spec, fn in (
+        ("nominal", DisturbanceSpec(kind="none"), None),
+        ("worst", DisturbanceSpec(kind="policy"), worst),
+    ):
+        runs[name] = closed_loop(
+            plant,
+            policy,
+            x0,
+            cfg.eval_steps,
+            cfg=cfg,
+            disturbance=make_process(spec, fn),
+            rng=np.random.default_rng(cfg.seed),
+        )
+    extra = {}
+    if sadp is not None:
+        extra = sadp.diagnostics(runs["nominal"].states[0], runs["worst"].states[0])
+    np.savez(
+        out / "trajectories.npz",
+        **{f"{n}_{k}": getattr(t, k)[0] for n, t in runs.items() for k in ("states", "inputs", "disturbances", "U")},
+        worst_actual_cost_to_go=cost_to_go(runs["worst"], cfg.problem.gamma)[0],
+        **extra,
+    )
+    return {n: metrics(t, cfg) for n, t in runs.items()}
+
+
+def run_experiment(cfg: Config, out: Path, *, force: bool = False, progress: bool = False) -> dict:
+    """The whole pipeline; returns metrics.json's content."""
+    _prepare_dir(out, force)
+    write_resolved(cfg, out)
+    torch.set_num_threads(max(1, cfg.data.threads))
+    plant = make_plant(cfg)
+    try:
+        data = load_or_collect(cfg, plant, out, progress=progress)
+        sadp, info = train(cfg, data, plant, progress=progress)
+        save_module(sadp.actor, out / POLICY_FILE, "actor")
+        save_module(sadp.disturbance, out / DISTURBANCE_FILE, "disturbance")
+        with open(out / "log.csv", "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(sadp.log[0].keys()))
+            writer.writeheader()
+            writer.writerows(sadp.log)
+        ev = evaluate_run(cfg, plant, out, sadp)
+    finally:
+        plant.close()
+    per_iter = [r["seconds"] for r in sadp.log]
+    result = {
+        "mode": cfg.mode if cfg.mode == "model_based" else f"model_free/{cfg.training.targets}",
+        **{
+            k: ev["nominal"][k]
+            for k in (
+                "closed_loop_cost",
+                "closed_loop_discounted",
+                "violations",
+                "max_abs_psi",
+                "max_abs_r",
+                "max_abs_u",
+                "final_state",
+            )
+        },
+        "pi_iterations": len(sadp.log),
+        "seconds_per_pi_iteration": statistics.median(per_iter),
+        "train_seconds": info["train_seconds"],
+        "worst_case_disturbance": ev["worst"],
+        "initial_policy": info["initial_policy"],
+        "dynamics_model": info["dynamics"],
+    }
+    (out / "metrics.json").write_text(json.dumps(result, indent=2))
+    from sadp_mf.plots import plot_run
+
+    plot_run(out)
+    return result

@@ -1,0 +1,338 @@
+"""Algorithm 1 (SADP): the policy-iteration loop over PEV, the J_c fit and the constrained PIM.
+
+The two modes share this loop; they differ only in where targets and constraint gradients come from:
+  * model_based: rollouts and the gradient of J_c through the analytic model eq. (67);
+  * model_free:  rollouts through the learned dynamics model (``targets: learned_dynamics``) or on the MuJoCo
+    plant (``targets: monte_carlo``); the PIM constraint uses the learned J_c network only.
+The objective gradient comes from the action-dependent critic in both modes.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from sadp_mf.config import Config
+from sadp_mf.data.buffer import make_replay_buffer
+from sadp_mf.errors import DivergenceError
+from sadp_mf.nets import Actor, ConstraintCost, Critic, Disturbance
+from sadp_mf.plants.base import Plant
+from sadp_mf.problem import make_box, make_utility
+from sadp_mf.sadp.constraint import safe_cost, smooth_max
+from sadp_mf.sadp.improvement import improve_policy, update_disturbance
+from sadp_mf.sadp.initial import fit_initial_actor, initial_gain
+from sadp_mf.sadp.pev import evaluate_policy, fit_constraint_cost
+from sadp_mf.sadp.rollout import ModelSource, PlantSource, mc_horizon, rollout_targets
+
+DTYPE = torch.float64
+
+
+class SADP:
+    """The learner: networks, optimisers, the data source, and one method per step of Algorithm 1.
+
+    Args:
+        cfg: the experiment.
+        data: D_M (TensorDict of the buffer's keys).
+        dynamics: the torch model of the rollouts (eq. (67) in the model-based mode, the learned ensemble in the
+            model-free mode with learned_dynamics); None with monte_carlo targets.
+        plant: the MuJoCo plant, only for monte_carlo targets.
+    """
+
+    def __init__(self, cfg: Config, data: TensorDict, *, dynamics: nn.Module | None = None, plant: Plant | None = None):
+        self.cfg = cfg
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.box = make_box(cfg)
+        self.utility = make_utility(cfg)
+        net = cfg.networks
+        x_scale = torch.tensor(
+            [max(abs(lo), abs(hi)) for lo, hi in zip(cfg.problem.omega_low, cfg.problem.omega_high, strict=True)]
+        )
+        self.u_bound = torch.tensor(cfg.problem.input_bound, dtype=DTYPE)
+        self.w_bound = torch.tensor([cfg.problem.omega_max], dtype=DTYPE)
+        in_scale = torch.cat([x_scale, self.u_bound, self.w_bound])
+        torch.manual_seed(cfg.seed)  # network initialisation; every later draw uses self.gen
+        self.actor = Actor(x_scale, self.u_bound, net.actor, net.actor_activation).to(DTYPE)
+        self.disturbance = Disturbance(x_scale, self.w_bound, net.disturbance, "tanh").to(DTYPE)
+        self.critic = Critic(in_scale, net.critic, net.critic_activation, net.critic_features).to(DTYPE)
+        self.jc_net = ConstraintCost(in_scale, net.constraint, "tanh", net.constraint_features).to(DTYPE)
+        with torch.no_grad():  # start the disturbance player near w = 0
+            self.disturbance.net[-1].weight.mul_(0.01)
+            self.disturbance.net[-1].bias.zero_()
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.pev.lr)
+        self.jc_opt = torch.optim.Adam(self.jc_net.parameters(), lr=cfg.constraint.lr)
+        self.dist_opt = torch.optim.Adam(self.disturbance.parameters(), lr=cfg.pim.disturbance_lr)
+
+        self.monte_carlo_targets = cfg.mode == "model_free" and cfg.training.targets == "monte_carlo"
+        if self.monte_carlo_targets:
+            if plant is None:
+                raise ValueError("monte_carlo targets need the plant")
+            self.source = PlantSource(plant)
+        else:
+            if dynamics is None:
+                raise ValueError("a dynamics model is needed (eq. 67 or the learned one)")
+            self.source = ModelSource(dynamics)
+        self.dynamics = dynamics
+        self.n_p = cfg.pev.n_p if cfg.pev.n_p is not None else mc_horizon(cfg.problem.gamma, cfg.pev.mc_tolerance)
+        self.mc_returns = cfg.pev.n_p is None
+
+        x = data["x"].to(DTYPE)
+        keep = self.box.h(x) <= 0.25  # states far outside the box carry no information for this problem
+        self.data = data[keep]
+        self.rb = make_replay_buffer(self.data, batch_size=cfg.training.batch, generator=self.gen)
+        inside = self.data["x"][self.box.h(self.data["x"]) <= 0]
+        self.monitor = inside[torch.randperm(inside.shape[0], generator=self.gen)[:1024]].to(DTYPE)
+        self.inside_states = inside.to(DTYPE)
+        self.iteration = 0
+        self.v_prev = math.inf
+        self.infeasible_run = 0
+        self.log: list[dict] = []
+
+    # -- Algorithm 1, initialisation ---------------------------------------------------------------------------
+    def initialise(self) -> dict:
+        """Fit the actor to the initial admissible policy (see sadp/initial.py) and fix the constraint states.
+
+        The constraint states are the states of a pool drawn inside the box from which the initial policy keeps
+        the box (J_c <= tolerance, by rollouts from the mode's source) under a disturbance that opposes the
+        rudder at its bound, w = -omega_m sign(u): states known to be robustly viable. The PIM keeps J_c <=
+        tolerance on them in every iteration; one that becomes unsafe is pushed back (the constraint's active
+        and recovery cases), never dropped.
+        """
+        cfg = self.cfg
+        K = initial_gain(cfg, self.data, self.box)
+        rms = fit_initial_actor(
+            self.actor, K, self.inside_states, self.u_bound, cfg.training.initial_fit_steps, self.gen
+        )
+        pool = self.inside_states[
+            torch.randperm(self.inside_states.shape[0], generator=self.gen)[: cfg.training.constraint_pool]
+        ]
+
+        class Opposing(nn.Module):
+            def forward(_, x):
+                return -self.w_bound * torch.sign(self.actor(x))
+
+        with torch.no_grad():
+            u0 = self.actor(pool)
+            w0 = Opposing()(pool)
+            roll = rollout_targets(
+                self.source,
+                pool,
+                u0,
+                w0,
+                None,
+                actor=self.actor,
+                disturbance=Opposing(),
+                utility=self.utility,
+                box=self.box,
+                gamma=cfg.problem.gamma,
+                n_p=1,
+                n_c=cfg.constraint.n_c,
+                monte_carlo=True,
+            )
+            jc = safe_cost(roll.h0, roll.h_seq, cfg.constraint.gamma_c, cfg.constraint.temperature)
+        self.cstates = pool[jc <= cfg.constraint.tolerance]
+        return {
+            "initial_gain": K.tolist(),
+            "initial_fit_rms": rms,
+            "constraint_states": int(self.cstates.shape[0]),
+            "constraint_pool": int(pool.shape[0]),
+        }
+
+    # -- helpers -----------------------------------------------------------------------------------------------
+    def _model_safe_cost(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:
+        """J_c(x) by an N_c-step rollout through the model, differentiable in the actor (model-based)."""
+        hs = []
+        xl = x
+        for _ in range(self.cfg.constraint.n_c):
+            xl = self.dynamics(xl, actor(xl), self.disturbance(xl).detach())
+            hs.append(self.box.h(xl))
+        return safe_cost(
+            self.box.h(x), torch.stack(hs, -1), self.cfg.constraint.gamma_c, self.cfg.constraint.temperature
+        )
+
+    def _safe_cost_now(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:
+        if self.cfg.mode == "model_based":
+            return self._model_safe_cost(x, actor)
+        return self.jc_net(x, actor(x), self.disturbance(x).detach())
+
+    def _start_tuples(self):
+        batch = self.rb.sample()
+        x0 = batch["x"].to(DTYPE)
+        B = x0.shape[0]
+        n_pol = int(round(self.cfg.pev.policy_action_fraction * B))
+        noise = self.cfg.pev.action_noise
+        with torch.no_grad():
+            u_pol = self.actor(x0[:n_pol])
+            u_pol = torch.maximum(
+                torch.minimum(u_pol + noise * torch.randn(u_pol.shape, generator=self.gen, dtype=DTYPE), self.u_bound),
+                -self.u_bound,
+            )
+            w_pol = self.disturbance(x0[:n_pol])
+        u0 = torch.cat([u_pol, batch["u"][n_pol:].to(DTYPE)])
+        w0 = torch.cat([w_pol, batch["w"][n_pol:].to(DTYPE)])
+        with torch.no_grad():
+            x1_pol = self.source.first(x0[:n_pol], u_pol, w_pol)
+            if self.cfg.mode == "model_based":
+                x1_buf = self.source.first(x0[n_pol:], u0[n_pol:], w0[n_pol:])
+            else:
+                x1_buf = batch["x_next"][n_pol:].to(DTYPE)  # real data for the buffer's own actions
+        return x0, u0, w0, torch.cat([x1_pol, x1_buf])
+
+    @staticmethod
+    def _check(name: str, value: float, i: int) -> None:
+        if not math.isfinite(value):
+            raise DivergenceError(f"PI iteration {i}: {name} is {value}")
+
+    # -- one PI iteration --------------------------------------------------------------------------------------
+    def step(self) -> dict:
+        """Steps 2-7 of Algorithm 1. Returns the iteration's log row."""
+        cfg = self.cfg
+        i = self.iteration + 1
+        t0 = time.perf_counter()
+        x0, u0, w0, x1 = self._start_tuples()  # step 2
+        roll = rollout_targets(
+            self.source,
+            x0,
+            u0,
+            w0,
+            x1,
+            actor=self.actor,
+            disturbance=self.disturbance,
+            utility=self.utility,
+            box=self.box,
+            gamma=cfg.problem.gamma,
+            n_p=self.n_p,
+            n_c=cfg.constraint.n_c,
+            monte_carlo=self.mc_returns,
+        )  # step 3
+        jc_target = safe_cost(roll.h0, roll.h_seq, cfg.constraint.gamma_c, cfg.constraint.temperature)
+        jc_mae = float("nan")
+        if cfg.mode == "model_free":  # step 4, eqs. (62)-(65)
+            jc_mae = fit_constraint_cost(
+                self.jc_net,
+                self.jc_opt,
+                roll,
+                jc_target,
+                steps=cfg.constraint.steps,
+                minibatch=cfg.pev.minibatch,
+                gen=self.gen,
+            )
+            self._check("J_c fit error", jc_mae, i)
+        pev = evaluate_policy(
+            self.critic,
+            self.critic_opt,
+            roll,
+            actor=self.actor,
+            disturbance=self.disturbance,
+            gamma=cfg.problem.gamma,
+            n_p=self.n_p,
+            eps=cfg.pev.eps,
+            max_iters=cfg.pev.max_iters,
+            steps_per_iter=cfg.pev.steps_per_iter,
+            minibatch=cfg.pev.minibatch,
+            gen=self.gen,
+        )  # step 5
+        self._check("PEV loss", pev.loss, i)
+
+        # step 6: PIM on states inside the box (buffer starts and on-policy rollout states)
+        visited = roll.visited[self.box.h(roll.visited) <= 0]
+        visited = visited[torch.randperm(visited.shape[0], generator=self.gen)[: x0.shape[0]]]
+        states = torch.cat([x0[self.box.h(x0) <= 0], visited])
+        cstates = self.cstates  # the robustly viable states fixed at initialisation
+        tol = cfg.constraint.tolerance
+        tau_s = cfg.constraint.state_temperature
+        slack = cfg.constraint.aggregate_slack
+        with torch.no_grad():
+            w_states = self.disturbance(states)
+            jc_now = self._safe_cost_now(cstates, self.actor)
+            agg_now = smooth_max(jc_now, tau_s) if cstates.shape[0] else torch.tensor(0.0)
+
+        def objective(actor: nn.Module) -> torch.Tensor:
+            return self.critic(states, actor(states), w_states).mean()  # V_i(x, u(x), w_i(x)), eq. (24)
+
+        def constraint(actor: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
+            # eq. (12) as ONE inequality for all states of the set:
+            #   c = max(A(u) - A(u_i) - slack, max_x J_c(x) - tol) <= 0,
+            # A the log-sum-exp of J_c over the states (>= max; it weights the near-marginal states): the
+            # marginal states may get worse on aggregate by at most `slack` per iteration and no state may exceed
+            # the tolerance. The gradient b is that of A.
+            if cstates.shape[0] == 0:
+                zero = 0.0 * sum(p.sum() for p in actor.parameters()) - 1.0
+                return zero, zero
+            jc = self._safe_cost_now(cstates, actor)
+            agg = smooth_max(jc, tau_s)
+            return torch.maximum(agg - agg_now - slack, jc.max() - tol), agg
+
+        pim = improve_policy(
+            self.actor,
+            states,
+            objective=objective,
+            constraint=constraint,
+            delta=cfg.pim.delta,
+            damping=cfg.pim.damping,
+            cg_iters=cfg.pim.cg_iters,
+            backtracks=cfg.pim.backtracks,
+            backtrack_ratio=cfg.pim.backtrack_ratio,
+        )
+        for name in ("lambda1", "lambda2", "q", "s", "c"):
+            self._check(f"PIM {name}", getattr(pim, name), i)
+        self.infeasible_run = self.infeasible_run + 1 if pim.case == "recovery" else 0
+        if self.infeasible_run >= cfg.pim.max_infeasible:
+            raise DivergenceError(f"PI iteration {i}: {self.infeasible_run} infeasible PIM steps in a row")
+        v_dist = update_disturbance(
+            self.disturbance, self.dist_opt, self.critic, self.actor, states, cfg.pim.disturbance_steps
+        )  # eq. (61)
+
+        with torch.no_grad():  # step 7
+            v_mon = float(self.critic(self.monitor, self.actor(self.monitor), self.disturbance(self.monitor)).mean())
+        self._check("V", v_mon, i)
+        dv = abs(v_mon - self.v_prev)
+        self.v_prev = v_mon
+        self.iteration = i
+        row = {
+            "iteration": i,
+            "pev_iterations": pev.iterations,
+            "pev_residual": pev.residual,
+            "pev_loss": pev.loss,
+            "jc_fit_mae": jc_mae,
+            "jc_target_max": float(jc_target.max()),
+            "constraint_states": int(cstates.shape[0]),
+            "pim_states": int(states.shape[0]),
+            **{f"pim_{k}": v for k, v in pim.as_dict().items()},
+            "v_disturbance": v_dist,
+            "v_monitor": v_mon,
+            "delta_v": dv,
+            "seconds": time.perf_counter() - t0,
+        }
+        self.log.append(row)
+        return row
+
+    @torch.no_grad()
+    def diagnostics(self, nominal_states, worst_states) -> dict:
+        """Learned quantities along evaluation trajectories: J_c (network or model) along the nominal run and the
+        critic's V(x_t, u(x_t), w(x_t)) along the worst-case run (to compare with the actual cost-to-go)."""
+        xn = torch.as_tensor(nominal_states, dtype=DTYPE)
+        xw = torch.as_tensor(worst_states, dtype=DTYPE)
+        return {
+            "nominal_jc": self._safe_cost_now(xn, self.actor).numpy(),
+            "worst_learned_value": self.critic(xw, self.actor(xw), self.disturbance(xw)).numpy(),
+        }
+
+    def converged(self) -> bool:
+        """Step 7's test: |V_{i+1} - V_i| < DeltaV_eps after the minimum number of iterations."""
+        t = self.cfg.training
+        return self.iteration >= max(1, t.min_pi_iterations) and self.log[-1]["delta_v"] < t.delta_v_eps
+
+    def train(self, on_iteration: Callable[[dict], None] | None = None) -> list[dict]:
+        """Run PI iterations until convergence or i_N."""
+        while self.iteration < self.cfg.training.pi_iterations:
+            row = self.step()
+            if on_iteration is not None:
+                on_iteration(row)
+            if self.converged():
+                break
+        return self.log

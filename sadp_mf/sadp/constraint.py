@@ -1,0 +1,47 @@
+"""The CBF-shaped safe cost J_c (eqs. 10-12) in a form for which J_c <= 0 means no step of the horizon leaves
+the box.
+
+The paper's plain sum (11) of h over the horizon can be <= 0 while one step is > 0 (deep-inside steps offset a
+violating one). We use instead the unrolled CBF condition (10), h(x_{t+l}) <= (1 - gamma_c)^l h(x_t), aggregated
+by a log-sum-exp that bounds the max from above:
+
+    J_c(x_t) = tau * log sum_{l=1..N_c} exp( (h(x_{t+l}) - (1 - gamma_c)^l h(x_t)) / tau )
+             >= max_l [ h(x_{t+l}) - (1 - gamma_c)^l h(x_t) ].
+
+So J_c <= 0 implies h(x_{t+l}) <= (1 - gamma_c)^l h(x_t) for every l, and, when x_t is in the safe set
+(h(x_t) <= 0), h(x_{t+l}) <= 0: no step leaves the box. gamma_c = 1 reduces the condition to h(x_{t+l}) <= 0;
+smaller gamma_c asks early steps to keep a margin proportional to the current one (the "conservativeness").
+The same bound aggregates J_c over many states into the single PIM constraint c: c <= 0 implies J_c <= 0 at
+every state of the set.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def cbf_weights(n_c: int, gamma_c: float, dtype=torch.float64) -> torch.Tensor:
+    """(1 - gamma_c)^l for l = 1..N_c. Returns (N_c,)."""
+    return (1.0 - gamma_c) ** torch.arange(1, n_c + 1, dtype=dtype)
+
+
+def safe_cost(h0: torch.Tensor, h_seq: torch.Tensor, gamma_c: float, tau: float) -> torch.Tensor:
+    """J_c of eqs. (10)-(11) in the max-bounding form above.
+
+    Args:
+        h0: h(x_t), (B,).
+        h_seq: h(x_{t+1}), ..., h(x_{t+N_c}), (B, N_c).
+        gamma_c: conservativeness, in (0, 1].
+        tau: log-sum-exp temperature (> 0); the bound exceeds the max by at most tau * log N_c.
+
+    Returns:
+        J_c, (B,).
+    """
+    w = cbf_weights(h_seq.shape[-1], gamma_c, h_seq.dtype)
+    residual = h_seq - w * h0.unsqueeze(-1)  # eq. (10) unrolled: h_{t+l} - (1 - gamma_c)^l h_t <= 0
+    return tau * torch.logsumexp(residual / tau, dim=-1)
+
+
+def smooth_max(values: torch.Tensor, tau: float) -> torch.Tensor:
+    """tau * log sum exp(values / tau) >= max(values): the aggregate of J_c over states (eq. 12 as one inequality)."""
+    return tau * torch.logsumexp(values / tau, dim=-1)

@@ -1,0 +1,67 @@
+"""The model-free mode's dynamics model: an ensemble fitted to D_M only, with its held-out one-step error."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict
+
+from sadp_mf.config import Config
+from sadp_mf.nets import DynamicsEnsemble
+
+
+@dataclass(frozen=True)
+class DynamicsReport:
+    """Held-out one-step error of the learned model, per state component."""
+
+    rmse: list[float]
+    max_abs: list[float]
+    train_transitions: int
+    holdout_transitions: int
+    seconds: float
+
+
+def fit_dynamics(data: TensorDict, cfg: Config, gen: torch.Generator) -> tuple[DynamicsEnsemble, DynamicsReport]:
+    """Fit x_{t+1} - x_t from (x_t, u_t, w_t) on D_M (MSE, Adam); report the error on a held-out split."""
+    import time
+
+    t0 = time.perf_counter()
+    M = data.shape[0]
+    perm = torch.randperm(M, generator=gen)
+    n_hold = max(1, int(cfg.dynamics.holdout * M))
+    hold, train = perm[:n_hold], perm[n_hold:]
+    x, u, w, xn = data["x"], data["u"], data["w"], data["x_next"]
+    dx = xn - x
+    in_scale = torch.cat([x[train].abs().amax(0), u[train].abs().amax(0), w[train].abs().amax(0)]).clamp_min(1e-6)
+    dx_scale = dx[train].std(0).clamp_min(1e-9)
+    model = DynamicsEnsemble(in_scale, dx_scale, cfg.networks.dynamics, cfg.networks.dynamics_members).double()
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.dynamics.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.dynamics.steps)
+    E = cfg.networks.dynamics_members
+    for _ in range(cfg.dynamics.steps):
+        idx = train[torch.randint(train.numel(), (E, min(cfg.dynamics.batch, train.numel())), generator=gen)]
+        # every member sees its own minibatch (bootstrap-like diversity)
+        pred = torch.stack(
+            [
+                lin(z) + net(z)
+                for lin, net, z in zip(
+                    model.linear, model.nets, torch.cat([x[idx], u[idx], w[idx]], -1) / model.in_scale, strict=True
+                )
+            ]
+        )
+        loss = ((pred - dx[idx] / model.dx_scale) ** 2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+    with torch.no_grad():
+        err = model(x[hold], u[hold], w[hold]) - xn[hold]
+    report = DynamicsReport(
+        rmse=[float(v) for v in err.pow(2).mean(0).sqrt()],
+        max_abs=[float(v) for v in err.abs().amax(0)],
+        train_transitions=int(train.numel()),
+        holdout_transitions=int(n_hold),
+        seconds=time.perf_counter() - t0,
+    )
+    return model, report

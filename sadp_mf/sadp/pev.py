@@ -1,0 +1,90 @@
+"""Policy evaluation (PEV), eqs. (40), (42)-(45), and the fit of the constraint-cost network, eqs. (62)-(65).
+
+The rollout part of the target (40) depends on the policy pair only, so it is computed once per PI iteration;
+each inner iteration j recomputes the bootstrap term with the critic V_{i,j-1} and regresses V_{i,j} on it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from sadp_mf.sadp.rollout import Rollouts
+
+
+@dataclass(frozen=True)
+class PEVResult:
+    iterations: int
+    residual: float  # mean |V_{j+1} - V_j| on the samples at the last inner iteration
+    loss: float  # final mean squared evaluation error, eq. (42)
+
+
+def _regress(net, opt, inputs, target, steps, minibatch, gen) -> float:
+    n = target.shape[0]
+    loss = torch.tensor(0.0)
+    for _ in range(steps):
+        idx = torch.randint(n, (min(minibatch, n),), generator=gen)
+        pred = net(*(a[idx] for a in inputs))
+        loss = 0.5 * ((pred - target[idx]) ** 2).mean()  # eqs. (42), (63): E = 1/2 e^2
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()  # Adam on eq. (45) / (65)
+    return float(loss.detach())
+
+
+def evaluate_policy(
+    critic: nn.Module,
+    opt: torch.optim.Optimizer,
+    roll: Rollouts,
+    *,
+    actor: nn.Module,
+    disturbance: nn.Module,
+    gamma: float,
+    n_p: int,
+    eps: float,
+    max_iters: int,
+    steps_per_iter: int,
+    minibatch: int,
+    gen: torch.Generator,
+) -> PEVResult:
+    """Inner loop of Algorithm 1, step 5: until mean |V_{j+1} - V_j| < eps_j or j_N iterations."""
+    inputs = (roll.x0, roll.u0, roll.w0)
+    with torch.no_grad():
+        if roll.x_boot is not None:
+            u_b, w_b = actor(roll.x_boot), disturbance(roll.x_boot)
+        v_prev = critic(*inputs)
+    residual, loss, j = float("inf"), float("nan"), 0
+    for j in range(1, max_iters + 1):  # noqa: B007 - j is reported after the loop
+        with torch.no_grad():
+            target = roll.ret.clone()  # Monte Carlo: no bootstrap
+            if roll.x_boot is not None:
+                target += gamma**n_p * critic(roll.x_boot, u_b, w_b)  # eq. (44), V_{i,j-1} at x_{t+N_p}
+        loss = _regress(critic, opt, inputs, target, steps_per_iter, minibatch, gen)  # eqs. (43), (45)
+        with torch.no_grad():
+            v = critic(*inputs)
+            residual = float((v - v_prev).abs().mean())
+            v_prev = v
+        if residual < eps:
+            break
+    return PEVResult(j, residual, loss)
+
+
+def fit_constraint_cost(
+    net: nn.Module,
+    opt: torch.optim.Optimizer,
+    roll: Rollouts,
+    target: torch.Tensor,
+    *,
+    steps: int,
+    minibatch: int,
+    gen: torch.Generator,
+) -> float:
+    """Algorithm 1, step 4: regress J_c(x, u, w) on the rollout targets (eq. 64, in the form of constraint.py).
+
+    Returns the mean absolute error after the fit.
+    """
+    _regress(net, opt, (roll.x0, roll.u0, roll.w0), target, steps, minibatch, gen)
+    with torch.no_grad():
+        return float((net(roll.x0, roll.u0, roll.w0) - target).abs().mean())

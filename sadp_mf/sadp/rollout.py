@@ -1,0 +1,121 @@
+"""Rollouts of the current policy pair (u_i, w_i) that give the PEV targets (40), (44) and the J_c targets (64).
+
+Sources of next states, one interface: a torch dynamics module (the analytic eq. (67) in the model-based mode, the
+learned ensemble in the model-free mode) or the MuJoCo plant itself (model-free, Monte-Carlo targets). The first
+transition of every sample is given: (x_0, u_0, w_0) and x_1, from the buffer or from the source.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from sadp_mf.plants.base import Plant, StateBox
+from sadp_mf.problem import Utility
+
+
+@dataclass
+class Rollouts:
+    """Per-sample quantities of a batch of rollouts (B samples, K steps).
+
+    Attributes:
+        x0, u0, w0: the start tuples, (B, n), (B, m), (B, k).
+        ret: sum_{l < N_p} gamma^l U_l with U_0 = U(x0, u0, w0), (B,).
+        x_boot: x_{N_p}, the bootstrap state of (44); None for Monte Carlo (no bootstrap).
+        h0: h(x0), (B,).
+        h_seq: h(x_1), ..., h(x_{N_c}), (B, N_c).
+        visited: states x_1..x_K of the rollouts, (B * K, n), for the PIM state distribution.
+    """
+
+    x0: torch.Tensor
+    u0: torch.Tensor
+    w0: torch.Tensor
+    ret: torch.Tensor
+    x_boot: torch.Tensor | None
+    h0: torch.Tensor
+    h_seq: torch.Tensor
+    visited: torch.Tensor
+
+
+class ModelSource:
+    """Next states from a torch dynamics module f(x, u, w) -> x_next."""
+
+    def __init__(self, model: nn.Module):
+        self.model = model
+
+    def first(self, x0, u0, w0):
+        return self.model(x0, u0, w0)
+
+    def rollout(self, x1, steps, actor, disturbance):
+        xs = [x1]
+        x = x1
+        for _ in range(steps - 1):
+            x = self.model(x, actor(x), disturbance(x))
+            xs.append(x)
+        return torch.stack(xs, 1)  # (B, steps, n)
+
+
+class PlantSource:
+    """Next states from the MuJoCo plant (Monte-Carlo targets): the policies run in closed loop on the plant."""
+
+    def __init__(self, plant: Plant):
+        self.plant = plant
+
+    def first(self, x0, u0, w0):
+        x1 = self.plant.transition(x0.numpy(), u0.numpy(), w0.numpy())
+        return torch.from_numpy(x1).to(x0.dtype)
+
+    def rollout(self, x1, steps, actor, disturbance):
+        xs = [x1]
+        x = x1
+        self.plant.reset(x1.numpy())
+        for _ in range(steps - 1):
+            u, w = actor(x), disturbance(x)
+            x = torch.from_numpy(self.plant.step(u.numpy(), w.numpy())).to(x1.dtype)
+            xs.append(x)
+        return torch.stack(xs, 1)
+
+
+@torch.no_grad()
+def rollout_targets(
+    source,
+    x0: torch.Tensor,
+    u0: torch.Tensor,
+    w0: torch.Tensor,
+    x1: torch.Tensor | None,
+    *,
+    actor: nn.Module,
+    disturbance: nn.Module,
+    utility: Utility,
+    box: StateBox,
+    gamma: float,
+    n_p: int,
+    n_c: int,
+    monte_carlo: bool,
+) -> Rollouts:
+    """Roll the policy pair from x1 for max(N_p, N_c) steps and collect the sums of (40) and h of (64).
+
+    x1 is the given first next state (the buffer's x_next) or None to take it from the source.
+    """
+    if x1 is None:
+        x1 = source.first(x0, u0, w0)
+    K = max(n_p, n_c)
+    xs = source.rollout(x1, K, actor, disturbance)  # x_1 .. x_K, (B, K, n)
+    B, _, n = xs.shape
+    flat = xs[:, : n_p - 1].reshape(-1, n) if n_p > 1 else xs[:, :0].reshape(-1, n)
+    U_tail = utility(flat, actor(flat), disturbance(flat)).reshape(B, -1)  # U_1 .. U_{N_p - 1}
+    disc = gamma ** torch.arange(1, n_p, dtype=x0.dtype)
+    ret = utility(x0, u0, w0) + (U_tail * disc).sum(-1)  # eq. (40): sum_{l < N_p} gamma^l U_l
+    x_boot = None if monte_carlo else xs[:, n_p - 1]  # x_{N_p}
+    h_seq = box.h(xs[:, :n_c])
+    return Rollouts(x0, u0, w0, ret, x_boot, box.h(x0), h_seq, xs.reshape(-1, n))
+
+
+def mc_horizon(gamma: float, tolerance: float) -> int:
+    """Smallest T with gamma^T < tolerance (the Monte-Carlo horizon of N_p -> infinity)."""
+    if gamma >= 1.0:
+        return 1000
+    return int(np.ceil(np.log(tolerance) / np.log(gamma)))
