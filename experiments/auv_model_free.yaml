@@ -29,3 +29,10 @@ data:
   disturbance: {kind: uniform, amplitude: 0.05}
 
 eval_steps: 300
+
+constraint:
+  # The PIM constraint uses the learned J_c network only; its error (mean ~0.01) calls for a looser tolerance
+  # than the model-based mode's 0.005 (h units: 0.03 is about 0.01 rad), or recovery steps chase network noise.
+  tolerance: 0.03
+pim:
+  max_infeasible: 20

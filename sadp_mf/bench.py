@@ -34,6 +34,88 @@ def bench_collection(cfg: Config, transitions: int, repeats: int) -> dict:
     }
 
 
-def run_benchmarks(config: Path | None, *, transitions: int, repeats: int) -> dict:
+def run_benchmarks(config: Path | None, *, transitions: int, repeats: int, only: str | None = None) -> dict:
+    """All benchmarks (or one of collection, latency, pi_iteration)."""
     cfg = load_config(config) if config is not None else Config()
-    return {"collection": bench_collection(cfg, transitions, repeats)}
+    parts = {
+        "collection": lambda: bench_collection(cfg, transitions, repeats),
+        "latency": lambda: bench_latency(cfg),
+        "pi_iteration_seconds": lambda: bench_pi_iteration(),
+    }
+    return {k: f() for k, f in parts.items() if only is None or k.startswith(only)}
+
+
+def bench_latency(cfg: Config, calls: int = 20000, mpc_steps: int = 100) -> dict:
+    """Per-step cost of computing the control at batch 1: the deployed actor (numpy, load_policy) and the MPC
+    baseline, side by side in one process; medians and p99 in microseconds."""
+    import tempfile
+
+    import torch
+
+    from sadp_mf.baselines.mpc import MPCController
+    from sadp_mf.nets import Actor
+    from sadp_mf.plants.auv_model import eq67
+    from sadp_mf.policy import POLICY_FILE, load_policy, save_module
+
+    torch.manual_seed(0)
+    actor = Actor(
+        torch.tensor([0.348, 0.348]),
+        torch.tensor(cfg.problem.input_bound),
+        cfg.networks.actor,
+        cfg.networks.actor_activation,
+    ).double()
+    with tempfile.TemporaryDirectory() as d:
+        save_module(actor, Path(d) / POLICY_FILE, "actor")
+        policy = load_policy(d)
+    x = np.array([[0.3, -0.3]])
+    for _ in range(1000):
+        policy(x)
+    ns = np.empty(calls)
+    for k in range(calls):
+        t0 = time.perf_counter_ns()
+        policy(x)
+        ns[k] = time.perf_counter_ns() - t0
+    mpc = MPCController(cfg)
+    xm = np.array(cfg.problem.x0, dtype=float)
+    mpc_ns = np.empty(mpc_steps)
+    for k in range(mpc_steps):
+        t0 = time.perf_counter_ns()
+        u = mpc(xm)
+        mpc_ns[k] = time.perf_counter_ns() - t0
+        xm = eq67(xm, np.asarray(u).reshape(1), np.zeros(1))
+    sadp_us, mpc_us = float(np.median(ns)) / 1e3, float(np.median(mpc_ns)) / 1e3
+    return {
+        "sadp_policy_us_median": round(sadp_us, 2),
+        "sadp_policy_us_p99": round(float(np.percentile(ns, 99)) / 1e3, 2),
+        "mpc_us_median": round(mpc_us, 1),
+        "mpc_us_p99": round(float(np.percentile(mpc_ns, 99)) / 1e3, 1),
+        "mpc_horizon": cfg.mpc.horizon,
+        "ratio_mpc_over_sadp": round(mpc_us / sadp_us, 1),
+    }
+
+
+def bench_pi_iteration(iterations: int = 5) -> dict:
+    """Median seconds per PI iteration of the paper experiment, model-based and model-free, on the same D_M."""
+    import torch
+
+    from sadp_mf.data.collect import collect
+    from sadp_mf.plants.auv import make_plant
+    from sadp_mf.run import make_dynamics
+    from sadp_mf.sadp.algorithm import SADP
+
+    root = Path(__file__).resolve().parents[1] / "experiments"
+    out = {}
+    data = None
+    for name in ("auv_model_based", "auv_model_free"):
+        cfg = load_config(root / f"{name}.yaml", [f"training.pi_iterations={iterations}"])
+        if data is None:
+            plant = make_plant(cfg)
+            data = collect(plant, cfg, np.random.default_rng(cfg.seed))
+            plant.close()
+        dyn, _ = make_dynamics(cfg, data, torch.Generator().manual_seed(1))
+        sadp = SADP(cfg, data, dynamics=dyn)
+        sadp.initialise()
+        times = [sadp.step()["seconds"] for _ in range(iterations)]
+        out[cfg.mode] = round(statistics.median(times), 3)
+    out["ratio_model_based_over_model_free"] = round(out["model_based"] / out["model_free"], 2)
+    return out

@@ -14,7 +14,7 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from sadp_mf.errors import UserError
+from sadp_mf.errors import DivergenceError, UserError
 
 app = typer.Typer(
     add_completion=False,
@@ -81,13 +81,16 @@ def run(
     out: Annotated[Path, typer.Option("--out", help="run directory")],
     seed: Annotated[int | None, typer.Option(help="seed (default: the config's)")] = None,
     force: Annotated[bool, typer.Option("--force", help="overwrite a non-empty run directory")] = False,
+    resume: Annotated[bool, typer.Option("--resume", help="continue a stopped run from DIR/checkpoint.pt")] = False,
     sets: SetOpt = None,
 ) -> None:
     """Collect (or reuse) D_M, train SADP, evaluate 300 steps from x0 on the MuJoCo plant; write DIR."""
     from sadp_mf.run import run_experiment
 
+    if force and resume:
+        raise UserError("--force and --resume exclude each other")
     cfg = _load(config, seed, sets)
-    result = run_experiment(cfg, out, force=force, progress=sys.stderr.isatty())
+    result = run_experiment(cfg, out, force=force, resume=resume, progress=sys.stderr.isatty())
     keys = (
         "mode",
         "closed_loop_discounted",
@@ -128,11 +131,29 @@ def bench(
     transitions: Annotated[int, typer.Option(help="transitions for the collection benchmark")] = 100_000,
     repeats: Annotated[int, typer.Option(help="repetitions; the median is reported")] = 3,
     config: Annotated[Path | None, typer.Option(help="experiment YAML (default: built-in defaults)")] = None,
+    only: Annotated[str | None, typer.Option(help="run one benchmark: collection, latency or pi_iteration")] = None,
 ) -> None:
-    """Benchmarks: collection throughput (more figures as the library grows). Prints JSON."""
+    """Benchmarks (printed as JSON): collection throughput, control latency of the deployed policy vs MPC at
+    batch 1, seconds per PI iteration model-based vs model-free."""
     from sadp_mf.bench import run_benchmarks
 
-    typer.echo(json.dumps(run_benchmarks(config, transitions=transitions, repeats=repeats), indent=2))
+    if only is not None and only not in ("collection", "latency", "pi_iteration"):
+        raise UserError(f"--only {only!r}: expected collection, latency or pi_iteration")
+    typer.echo(json.dumps(run_benchmarks(config, transitions=transitions, repeats=repeats, only=only), indent=2))
+
+
+@app.command()
+def verify(
+    directory: Annotated[Path, typer.Argument(metavar="DIR", help="finished run directory")],
+    states: Annotated[int, typer.Option(help="initial states N, drawn from the robust viability kernel")] = 1000,
+    disturbance: Annotated[str, typer.Option(help="none | uniform:A | gauss:VAR | worst")] = "uniform:0.05",
+    steps: Annotated[int, typer.Option(help="closed-loop control steps T")] = 300,
+    seed: Annotated[int, typer.Option(help="seed of the initial states and the disturbance samples")] = 0,
+) -> None:
+    """Monte-Carlo safety check of a run: N closed loops on the MuJoCo plant from the viability kernel; JSON."""
+    from sadp_mf.verify import verify_run
+
+    typer.echo(json.dumps(verify_run(directory, states, disturbance, steps, seed), indent=2))
 
 
 def main() -> None:
@@ -141,6 +162,9 @@ def main() -> None:
     except UserError as e:
         print(f"sadp-mf: error: {e}", file=sys.stderr)
         sys.exit(2)
+    except DivergenceError as e:
+        print(f"sadp-mf: diverged: {e}; the last good checkpoint is kept", file=sys.stderr)
+        sys.exit(3)
     except KeyboardInterrupt:
         print("sadp-mf: interrupted", file=sys.stderr)
         sys.exit(130)

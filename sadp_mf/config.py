@@ -190,6 +190,8 @@ class PEVConfig(_Section):
     """Adam steps per inner iteration."""
     minibatch: PositiveInt = 1024
     """Minibatch of the critic and constraint-cost regressions."""
+    max_residual: PositiveFloat = 1e3
+    """A PEV residual above this (an exploding critic) stops the run as diverged."""
     policy_action_fraction: Annotated[float, Field(ge=0, le=1)] = 0.5
     """Share of PEV samples that take the policy's action plus noise (the rest take the buffer's action)."""
     action_noise: Annotated[float, Field(ge=0)] = 0.1
@@ -205,6 +207,11 @@ class ConstraintConfig(_Section):
     """Conservativeness gamma_c of the CBF condition (10)."""
     temperature: PositiveFloat = 0.002
     """tau of the log-sum-exp bound of the max over the horizon (and of the gradient surrogate over states)."""
+    adversary: Literal["opposing", "learned"] = "learned"
+    """Disturbance of the J_c rollouts: opposing (w = -omega_m sign(u), fights the rudder at its bound) or the
+    learned disturbance policy."""
+    action_noise: Annotated[float, Field(ge=0)] = 0.05
+    """Std (rad) of the noise on the policy's action in the J_c network's training tuples (model-free)."""
     state_temperature: PositiveFloat = 0.02
     """tau_s of the log-sum-exp aggregate of J_c over the constraint states (the PIM constraint's smooth part)."""
     aggregate_slack: Annotated[float, Field(ge=0)] = 0.002
@@ -215,10 +222,20 @@ class ConstraintConfig(_Section):
     """Adam learning rate alpha_s of the constraint-cost network."""
     steps: PositiveInt = 300
     """Adam steps of the constraint-cost fit per PI iteration."""
+    warmup_steps: PositiveInt = 3000
+    """Adam steps of the first constraint-cost fit, on the initial policy, before the first PIM (model-free)."""
 
 
 class PIMConfig(_Section):
     """The trust-region constrained policy improvement, eqs. (24)-(29), (47)-(59), and the disturbance update."""
+
+    method: Literal["trust_region", "gradient"] = "trust_region"
+    """trust_region: SADP's constrained PIM; gradient: plain gradient descent on the critic with no state
+    constraint (the game-based ADHDP baseline of the paper's ref. [55])."""
+    actor_lr: PositiveFloat = 1e-3
+    """Adam learning rate of the actor with method gradient."""
+    actor_steps: PositiveInt = 20
+    """Adam steps of the actor per PI iteration with method gradient."""
 
     delta: PositiveFloat = 5e-3
     """Trust-region size delta of D(u, u_i) = E||u - u_i||^2 <= delta (rad^2)."""

@@ -39,16 +39,36 @@ METRIC_KEYS = (
 )
 
 
-def _prepare_dir(out: Path, force: bool) -> None:
+def _prepare_dir(out: Path, force: bool, resume: bool, cfg: Config) -> None:
+    if resume:
+        saved = out / "config.yaml"
+        if not saved.is_file():
+            raise UserError(f"{out}: nothing to resume (no config.yaml)")
+        import yaml
+
+        from sadp_mf.config import config_from_dict
+
+        if config_digest(config_from_dict(yaml.safe_load(saved.read_text()), str(saved))) != config_digest(cfg):
+            raise UserError(
+                f"{out}: the config differs from the run's own config.yaml; resume with the same "
+                "config and --set values"
+            )
+        return
     if out.exists() and any(out.iterdir()) and not force:
-        raise UserError(f"{out}: run directory exists and is not empty; pass --force to overwrite it")
+        raise UserError(
+            f"{out}: run directory exists and is not empty; pass --resume to continue it or --force to overwrite it"
+        )
     out.mkdir(parents=True, exist_ok=True)
 
 
-def load_or_collect(cfg: Config, plant, out: Path | None, *, progress: bool = False):
-    """D_M from ``data.buffer`` or freshly collected (and saved as out/buffer.h5)."""
+def load_or_collect(cfg: Config, plant, out: Path | None, *, progress: bool = False, resume: bool = False):
+    """D_M from ``data.buffer``, from the run's own out/buffer.h5 when resuming, or freshly collected (and saved
+    as out/buffer.h5)."""
     if cfg.data.buffer is not None:
         data, _ = load_h5(cfg.data.buffer)
+        return data
+    if resume and out is not None and (out / "buffer.h5").is_file():
+        data, _ = load_h5(out / "buffer.h5")
         return data
     data = collect(plant, cfg, np.random.default_rng(cfg.seed), progress=progress)
     if out is not None:
@@ -66,8 +86,9 @@ def load_or_collect(cfg: Config, plant, out: Path | None, *, progress: bool = Fa
     return data
 
 
-def make_dynamics(cfg: Config, data, gen: torch.Generator):
-    """The rollout model of the mode: eq. (67), the learned ensemble, or none (Monte-Carlo on the plant)."""
+def make_dynamics(cfg: Config, data, gen: torch.Generator, *, fit: bool = True):
+    """The rollout model of the mode: eq. (67), the learned ensemble, or none (Monte-Carlo on the plant).
+    With fit=False the ensemble is built untrained (its weights come from a checkpoint)."""
     if cfg.mode == "model_based":
         from sadp_mf.plants.auv_model import AnalyticModel
 
@@ -76,23 +97,47 @@ def make_dynamics(cfg: Config, data, gen: torch.Generator):
         return None, None
     from sadp_mf.sadp.dynamics import fit_dynamics
 
+    if not fit:
+        from sadp_mf.nets import DynamicsEnsemble
+
+        n, m, k = data["x"].shape[1], data["u"].shape[1], data["w"].shape[1]
+        net = cfg.networks
+        return DynamicsEnsemble(torch.ones(n + m + k), torch.ones(n), net.dynamics, net.dynamics_members).double(), None
     model, report = fit_dynamics(data, cfg, gen)
     return model, report
 
 
-def train(cfg: Config, data, plant, *, progress: bool = False):
-    """Fit the model (model-free) and run Algorithm 1. Returns (sadp, info)."""
+def train(cfg: Config, data, plant, *, out: Path | None = None, resume: bool = False, progress: bool = False):
+    """Fit the model (model-free) and run Algorithm 1, checkpointing into ``out`` after every PI iteration.
+
+    With resume, the learner is restored from out/checkpoint.pt and continues where it stopped; the result is the
+    same policy as an uninterrupted run with the same seed. Returns (sadp, info).
+    """
     from tqdm import tqdm
 
     from sadp_mf.sadp.algorithm import SADP
+    from sadp_mf.sadp.checkpoint import load_checkpoint, save_checkpoint
 
     t0 = time.perf_counter()
-    dynamics, report = make_dynamics(cfg, data, torch.Generator().manual_seed(cfg.seed + 1))
+    state = load_checkpoint(out) if resume else None
+    dynamics, report = make_dynamics(cfg, data, torch.Generator().manual_seed(cfg.seed + 1), fit=state is None)
     sadp = SADP(cfg, data, dynamics=dynamics, plant=plant)
-    init = sadp.initialise()
-    bar = tqdm(total=cfg.training.pi_iterations, desc="SADP", unit="PI", disable=not progress)
+    before = 0.0
+    if state is None:
+        sadp.initialise()
+        dyn_info = None if report is None else report.__dict__
+    else:
+        sadp.load_state_dict(state)
+        before, dyn_info = float(state["train_seconds"]), state["dynamics_report"]
+    bar = tqdm(total=cfg.training.pi_iterations, initial=sadp.iteration, desc="SADP", unit="PI", disable=not progress)
 
-    def show(row: dict) -> None:
+    def checkpoint() -> None:
+        if out is not None:
+            elapsed = before + time.perf_counter() - t0
+            save_checkpoint(out, {**sadp.state_dict(), "train_seconds": elapsed, "dynamics_report": dyn_info})
+
+    def on_iteration(row: dict) -> None:
+        checkpoint()
         bar.update(1)
         bar.set_postfix(
             i=row["iteration"],
@@ -102,13 +147,12 @@ def train(cfg: Config, data, plant, *, progress: bool = False):
             V=f"{row['v_monitor']:.3f}",
         )
 
-    sadp.train(show)
+    if state is None:
+        checkpoint()  # iteration 0: resumable right after the initial policy
+    if not (sadp.log and sadp.converged()):
+        sadp.train(on_iteration)
     bar.close()
-    info = {
-        "train_seconds": time.perf_counter() - t0,
-        "initial_policy": init,
-        "dynamics": None if report is None else report.__dict__,
-    }
+    info = {"train_seconds": before + time.perf_counter() - t0, "initial_policy": sadp.init_info, "dynamics": dyn_info}
     return sadp, info
 
 
@@ -143,15 +187,18 @@ def evaluate_run(cfg: Config, plant, out: Path, sadp=None) -> dict:
     return {n: metrics(t, cfg) for n, t in runs.items()}
 
 
-def run_experiment(cfg: Config, out: Path, *, force: bool = False, progress: bool = False) -> dict:
+def run_experiment(
+    cfg: Config, out: Path, *, force: bool = False, resume: bool = False, progress: bool = False
+) -> dict:
     """The whole pipeline; returns metrics.json's content."""
-    _prepare_dir(out, force)
-    write_resolved(cfg, out)
+    _prepare_dir(out, force, resume, cfg)
+    if not resume:
+        write_resolved(cfg, out)
     torch.set_num_threads(max(1, cfg.data.threads))
     plant = make_plant(cfg)
     try:
-        data = load_or_collect(cfg, plant, out, progress=progress)
-        sadp, info = train(cfg, data, plant, progress=progress)
+        data = load_or_collect(cfg, plant, out, progress=progress, resume=resume)
+        sadp, info = train(cfg, data, plant, out=out, resume=resume, progress=progress)
         save_module(sadp.actor, out / POLICY_FILE, "actor")
         save_module(sadp.disturbance, out / DISTURBANCE_FILE, "disturbance")
         with open(out / "log.csv", "w", newline="") as f:

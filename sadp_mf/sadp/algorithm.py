@@ -24,7 +24,7 @@ from sadp_mf.nets import Actor, ConstraintCost, Critic, Disturbance
 from sadp_mf.plants.base import Plant
 from sadp_mf.problem import make_box, make_utility
 from sadp_mf.sadp.constraint import safe_cost, smooth_max
-from sadp_mf.sadp.improvement import improve_policy, update_disturbance
+from sadp_mf.sadp.improvement import gradient_step, improve_policy, update_disturbance
 from sadp_mf.sadp.initial import fit_initial_actor, initial_gain
 from sadp_mf.sadp.pev import evaluate_policy, fit_constraint_cost
 from sadp_mf.sadp.rollout import ModelSource, PlantSource, mc_horizon, rollout_targets
@@ -55,17 +55,19 @@ class SADP:
         self.u_bound = torch.tensor(cfg.problem.input_bound, dtype=DTYPE)
         self.w_bound = torch.tensor([cfg.problem.omega_max], dtype=DTYPE)
         in_scale = torch.cat([x_scale, self.u_bound, self.w_bound])
-        torch.manual_seed(cfg.seed)  # network initialisation; every later draw uses self.gen
-        self.actor = Actor(x_scale, self.u_bound, net.actor, net.actor_activation).to(DTYPE)
-        self.disturbance = Disturbance(x_scale, self.w_bound, net.disturbance, "tanh").to(DTYPE)
-        self.critic = Critic(in_scale, net.critic, net.critic_activation, net.critic_features).to(DTYPE)
-        self.jc_net = ConstraintCost(in_scale, net.constraint, "tanh", net.constraint_features).to(DTYPE)
-        with torch.no_grad():  # start the disturbance player near w = 0
-            self.disturbance.net[-1].weight.mul_(0.01)
-            self.disturbance.net[-1].bias.zero_()
+        with torch.random.fork_rng():  # network initialisation from the seed; every later draw uses self.gen
+            torch.manual_seed(cfg.seed)
+            self.actor = Actor(x_scale, self.u_bound, net.actor, net.actor_activation).to(DTYPE)
+            self.disturbance = Disturbance(x_scale, self.w_bound, net.disturbance, "tanh").to(DTYPE)
+            self.critic = Critic(in_scale, net.critic, net.critic_activation, net.critic_features).to(DTYPE)
+            self.jc_net = ConstraintCost(in_scale, net.constraint, "tanh", net.constraint_features).to(DTYPE)
+            with torch.no_grad():  # start the disturbance player near w = 0
+                self.disturbance.net[-1].weight.mul_(0.01)
+                self.disturbance.net[-1].bias.zero_()
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.pev.lr)
         self.jc_opt = torch.optim.Adam(self.jc_net.parameters(), lr=cfg.constraint.lr)
         self.dist_opt = torch.optim.Adam(self.disturbance.parameters(), lr=cfg.pim.disturbance_lr)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.pim.actor_lr)  # ADHDP only
 
         self.monte_carlo_targets = cfg.mode == "model_free" and cfg.training.targets == "monte_carlo"
         if self.monte_carlo_targets:
@@ -111,44 +113,79 @@ class SADP:
             torch.randperm(self.inside_states.shape[0], generator=self.gen)[: cfg.training.constraint_pool]
         ]
 
-        class Opposing(nn.Module):
-            def forward(_, x):
-                return -self.w_bound * torch.sign(self.actor(x))
-
         with torch.no_grad():
-            u0 = self.actor(pool)
-            w0 = Opposing()(pool)
-            roll = rollout_targets(
-                self.source,
-                pool,
-                u0,
-                w0,
-                None,
-                actor=self.actor,
-                disturbance=Opposing(),
-                utility=self.utility,
-                box=self.box,
-                gamma=cfg.problem.gamma,
-                n_p=1,
-                n_c=cfg.constraint.n_c,
-                monte_carlo=True,
-            )
-            jc = safe_cost(roll.h0, roll.h_seq, cfg.constraint.gamma_c, cfg.constraint.temperature)
-        self.cstates = pool[jc <= cfg.constraint.tolerance]
-        return {
+            _, jc = self._constraint_targets(pool, self.actor(pool))
+        self.cstates = pool[jc <= cfg.constraint.tolerance]  # also reported (not used) by the unconstrained ADHDP
+        if cfg.mode == "model_free" and cfg.pim.method == "trust_region" and self.cstates.shape[0]:
+            self._fit_jc(self.rb.sample()["x"].to(DTYPE), cfg.constraint.warmup_steps)  # before the first PIM
+        self.init_info = {
             "initial_gain": K.tolist(),
             "initial_fit_rms": rms,
             "constraint_states": int(self.cstates.shape[0]),
             "constraint_pool": int(pool.shape[0]),
         }
+        return self.init_info
 
     # -- helpers -----------------------------------------------------------------------------------------------
+    def _adversary(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:
+        """The disturbance of the J_c rollouts: w = -omega_m sign(u(x)), fighting the rudder at its bound
+        (``constraint.adversary: opposing``), or the learned disturbance policy (``learned``). Detached."""
+        with torch.no_grad():
+            if self.cfg.constraint.adversary == "opposing":
+                return -self.w_bound * torch.sign(actor(x))
+            return self.disturbance(x)
+
+    @torch.no_grad()
+    def _constraint_targets(self, x0: torch.Tensor, u0: torch.Tensor):
+        """N_c-step rollouts from (x0, u0, adversary) under (u_i, adversary): the tuples' J_c targets, (B,)."""
+        cfg = self.cfg
+        w0 = self._adversary(x0, self.actor)
+
+        class Adversary(nn.Module):
+            def forward(_, x):
+                return self._adversary(x, self.actor)
+
+        roll = rollout_targets(
+            self.source,
+            x0,
+            u0,
+            w0,
+            None,
+            actor=self.actor,
+            disturbance=Adversary(),
+            utility=self.utility,
+            box=self.box,
+            gamma=cfg.problem.gamma,
+            n_p=1,
+            n_c=cfg.constraint.n_c,
+            monte_carlo=True,
+        )
+        return roll, safe_cost(roll.h0, roll.h_seq, cfg.constraint.gamma_c, cfg.constraint.temperature)
+
+    def _fit_jc(self, x0: torch.Tensor, steps: int) -> tuple[float, float]:
+        """Fit the J_c network where the constraint is queried: half the start states, half constraint states,
+        with the policy's action plus a little noise. Returns (mean abs error after the fit, max target)."""
+        cfg = self.cfg
+        n = x0.shape[0] // 2
+        pool = self.cstates[torch.randint(self.cstates.shape[0], (n,), generator=self.gen)]
+        xc = torch.cat([x0[:n], pool])
+        with torch.no_grad():
+            uc = self.actor(xc)
+            uc = uc + cfg.constraint.action_noise * torch.randn(uc.shape, generator=self.gen, dtype=DTYPE)
+            uc = torch.maximum(torch.minimum(uc, self.u_bound), -self.u_bound)
+        croll, target = self._constraint_targets(xc, uc)
+        mae = fit_constraint_cost(
+            self.jc_net, self.jc_opt, croll, target, steps=steps, minibatch=cfg.pev.minibatch, gen=self.gen
+        )
+        return mae, float(target.max())
+
     def _model_safe_cost(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:
         """J_c(x) by an N_c-step rollout through the model, differentiable in the actor (model-based)."""
         hs = []
         xl = x
         for _ in range(self.cfg.constraint.n_c):
-            xl = self.dynamics(xl, actor(xl), self.disturbance(xl).detach())
+            u = actor(xl)
+            xl = self.dynamics(xl, u, self._adversary(xl, actor))
             hs.append(self.box.h(xl))
         return safe_cost(
             self.box.h(x), torch.stack(hs, -1), self.cfg.constraint.gamma_c, self.cfg.constraint.temperature
@@ -157,7 +194,7 @@ class SADP:
     def _safe_cost_now(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:
         if self.cfg.mode == "model_based":
             return self._model_safe_cost(x, actor)
-        return self.jc_net(x, actor(x), self.disturbance(x).detach())
+        return self.jc_net(x, actor(x), self._adversary(x, actor))
 
     def _start_tuples(self):
         batch = self.rb.sample()
@@ -209,18 +246,10 @@ class SADP:
             n_c=cfg.constraint.n_c,
             monte_carlo=self.mc_returns,
         )  # step 3
-        jc_target = safe_cost(roll.h0, roll.h_seq, cfg.constraint.gamma_c, cfg.constraint.temperature)
-        jc_mae = float("nan")
-        if cfg.mode == "model_free":  # step 4, eqs. (62)-(65)
-            jc_mae = fit_constraint_cost(
-                self.jc_net,
-                self.jc_opt,
-                roll,
-                jc_target,
-                steps=cfg.constraint.steps,
-                minibatch=cfg.pev.minibatch,
-                gen=self.gen,
-            )
+        jc_mae, jc_max = float("nan"), float("nan")
+        constrained = cfg.pim.method == "trust_region"
+        if cfg.mode == "model_free" and constrained:  # steps 3-4, eqs. (62)-(65)
+            jc_mae, jc_max = self._fit_jc(x0, cfg.constraint.steps)
             self._check("J_c fit error", jc_mae, i)
         pev = evaluate_policy(
             self.critic,
@@ -237,6 +266,8 @@ class SADP:
             gen=self.gen,
         )  # step 5
         self._check("PEV loss", pev.loss, i)
+        if pev.residual > cfg.pev.max_residual:
+            raise DivergenceError(f"PI iteration {i}: PEV residual {pev.residual:.3g} exceeds {cfg.pev.max_residual}")
 
         # step 6: PIM on states inside the box (buffer starts and on-policy rollout states)
         visited = roll.visited[self.box.h(roll.visited) <= 0]
@@ -267,18 +298,21 @@ class SADP:
             agg = smooth_max(jc, tau_s)
             return torch.maximum(agg - agg_now - slack, jc.max() - tol), agg
 
-        pim = improve_policy(
-            self.actor,
-            states,
-            objective=objective,
-            constraint=constraint,
-            delta=cfg.pim.delta,
-            damping=cfg.pim.damping,
-            cg_iters=cfg.pim.cg_iters,
-            backtracks=cfg.pim.backtracks,
-            backtrack_ratio=cfg.pim.backtrack_ratio,
-        )
-        for name in ("lambda1", "lambda2", "q", "s", "c"):
+        if not constrained:  # ADHDP: plain gradient descent on the critic, no state constraint
+            pim = gradient_step(self.actor, self.actor_opt, objective, cfg.pim.actor_steps)
+        else:
+            pim = improve_policy(
+                self.actor,
+                states,
+                objective=objective,
+                constraint=constraint,
+                delta=cfg.pim.delta,
+                damping=cfg.pim.damping,
+                cg_iters=cfg.pim.cg_iters,
+                backtracks=cfg.pim.backtracks,
+                backtrack_ratio=cfg.pim.backtrack_ratio,
+            )
+        for name in ("lambda1", "lambda2", "q", "s", "c") if constrained else ("objective_after",):
             self._check(f"PIM {name}", getattr(pim, name), i)
         self.infeasible_run = self.infeasible_run + 1 if pim.case == "recovery" else 0
         if self.infeasible_run >= cfg.pim.max_infeasible:
@@ -299,7 +333,7 @@ class SADP:
             "pev_residual": pev.residual,
             "pev_loss": pev.loss,
             "jc_fit_mae": jc_mae,
-            "jc_target_max": float(jc_target.max()),
+            "jc_target_max": jc_max,
             "constraint_states": int(cstates.shape[0]),
             "pim_states": int(states.shape[0]),
             **{f"pim_{k}": v for k, v in pim.as_dict().items()},
@@ -321,6 +355,39 @@ class SADP:
             "nominal_jc": self._safe_cost_now(xn, self.actor).numpy(),
             "worst_learned_value": self.critic(xw, self.actor(xw), self.disturbance(xw)).numpy(),
         }
+
+    # -- checkpoints -------------------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """Everything needed to continue the run bit for bit (see sadp/checkpoint.py)."""
+        return {
+            "nets": {k: getattr(self, k).state_dict() for k in ("actor", "critic", "disturbance", "jc_net")},
+            "optims": {k: getattr(self, k).state_dict() for k in ("critic_opt", "jc_opt", "dist_opt", "actor_opt")},
+            "dynamics": self.dynamics.state_dict() if isinstance(self.dynamics, nn.Module) else None,
+            "generator": self.gen.get_state(),
+            "iteration": self.iteration,
+            "v_prev": self.v_prev,
+            "infeasible_run": self.infeasible_run,
+            "log": self.log,
+            "cstates": self.cstates,
+            "monitor": self.monitor,
+            "init_info": getattr(self, "init_info", {}),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        for k, sd in state["nets"].items():
+            getattr(self, k).load_state_dict(sd)
+        for k, sd in state["optims"].items():
+            getattr(self, k).load_state_dict(sd)
+        if state["dynamics"] is not None and isinstance(self.dynamics, nn.Module):
+            self.dynamics.load_state_dict(state["dynamics"])
+        self.gen.set_state(state["generator"])
+        self.iteration = int(state["iteration"])
+        self.v_prev = float(state["v_prev"])
+        self.infeasible_run = int(state["infeasible_run"])
+        self.log = list(state["log"])
+        self.cstates = state["cstates"]
+        self.monitor = state["monitor"]
+        self.init_info = dict(state["init_info"])
 
     def converged(self) -> bool:
         """Step 7's test: |V_{i+1} - V_i| < DeltaV_eps after the minimum number of iterations."""

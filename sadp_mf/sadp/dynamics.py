@@ -35,7 +35,9 @@ def fit_dynamics(data: TensorDict, cfg: Config, gen: torch.Generator) -> tuple[D
     dx = xn - x
     in_scale = torch.cat([x[train].abs().amax(0), u[train].abs().amax(0), w[train].abs().amax(0)]).clamp_min(1e-6)
     dx_scale = dx[train].std(0).clamp_min(1e-9)
-    model = DynamicsEnsemble(in_scale, dx_scale, cfg.networks.dynamics, cfg.networks.dynamics_members).double()
+    with torch.random.fork_rng():  # initial weights from the run's generator, global RNG untouched
+        torch.manual_seed(int(torch.randint(2**31 - 1, (1,), generator=gen)))
+        model = DynamicsEnsemble(in_scale, dx_scale, cfg.networks.dynamics, cfg.networks.dynamics_members).double()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.dynamics.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.dynamics.steps)
     E = cfg.networks.dynamics_members

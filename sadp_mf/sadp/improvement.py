@@ -127,6 +127,21 @@ def improve_policy(
     )
 
 
+def gradient_step(actor: nn.Module, opt: torch.optim.Optimizer, objective: Scalar, steps: int) -> PIMLog:
+    """ADHDP's policy improvement: Adam descent of the critic objective, no state constraint, no trust region."""
+    with torch.no_grad():
+        before = float(objective(actor))
+    for _ in range(steps):
+        loss = objective(actor)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        after = float(objective(actor))
+    nan = float("nan")
+    return PIMLog("gradient", nan, nan, nan, nan, nan, nan, 1.0, 0, True, before, after, nan, nan)
+
+
 def update_disturbance(
     disturbance: nn.Module,
     opt: torch.optim.Optimizer,
@@ -147,4 +162,4 @@ def update_disturbance(
         opt.zero_grad(set_to_none=True)
         (-value).backward()  # ascent: the disturbance maximises the cost
         opt.step()
-    return float(value)
+    return float(value.detach())

@@ -1,0 +1,161 @@
+"""``sadp-mf verify``: a closed-loop Monte-Carlo safety check of a finished run directory.
+
+N initial states are drawn uniformly from the robust viability kernel of the state box (``sadp_mf.viability``:
+the states from which some admissible input sequence keeps the box for every disturbance of the tested size), so
+every failure is the policy's, not the start state's. All N runs go through ONE batched closed loop on the MuJoCo
+plant for T steps under the chosen disturbance; a run fails if any state leaves the box (or any input its bound,
+``sadp_mf.evaluate.violations``). The failure rate is reported with a one-sided Clopper-Pearson 95 % upper bound.
+
+Disturbances and the kernel they are checked against: ``none`` -> A = 0; ``uniform:A`` -> A; ``worst`` (the run's
+learned disturbance policy, |w| <= omega_max) -> A = problem.omega_max; ``gauss:VAR`` -> A = 3 standard deviations
+(a Gaussian is unbounded: samples beyond 3 sd, 0.27 % of the steps, exceed what the kernel is robust to).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from sadp_mf.config import Config, DisturbanceSpec, config_from_dict
+from sadp_mf.data.disturbance import make_process, parse_spec
+from sadp_mf.errors import UserError
+
+MAX_FAILING = 50  # failing initial states listed in the output
+GAUSS_SDS = 3.0  # kernel amplitude for gauss:VAR, in standard deviations
+
+
+def clopper_pearson_upper(k: int, n: int, confidence: float = 0.95) -> float:
+    """One-sided Clopper-Pearson upper bound on a rate from k failures in n trials; 1 - (1 - c)^(1/n) for k = 0."""
+    if n < 1 or not 0 <= k <= n:
+        raise ValueError(f"need 0 <= k <= n and n >= 1, got k={k}, n={n}")
+    if k == n:
+        return 1.0
+    from scipy.stats import beta
+
+    return float(beta.ppf(confidence, k + 1, n - k))
+
+
+def kernel_amplitude(spec: DisturbanceSpec, cfg: Config) -> tuple[float, str]:
+    """The disturbance bound A the initial states must be robustly viable for, and a note on how it was chosen."""
+    if spec.kind == "none":
+        return 0.0, "A = 0 (no disturbance)"
+    if spec.kind == "uniform":
+        return spec.amplitude, f"A = {spec.amplitude:g} (uniform bound)"
+    if spec.kind == "policy":
+        return cfg.problem.omega_max, f"A = problem.omega_max = {cfg.problem.omega_max:g} (learned worst case)"
+    a = GAUSS_SDS * math.sqrt(spec.variance)
+    return a, f"A = 3 standard deviations = {a:.4g} (gauss:{spec.variance:g}; larger samples are not covered)"
+
+
+def spec_text(spec: DisturbanceSpec) -> str:
+    """The CLI form of a spec: none, uniform:A, gauss:VAR, worst."""
+    if spec.kind == "none":
+        return "none"
+    if spec.kind == "uniform":
+        return f"uniform:{spec.amplitude:g}"
+    if spec.kind == "gauss":
+        return f"gauss:{spec.variance:g}"
+    return "worst"
+
+
+def load_run_config(directory: Path) -> Config:
+    """The validated config of a run directory (DIR/config.yaml)."""
+    path = directory / "config.yaml"
+    if not path.is_file():
+        raise UserError(f"{directory}: no config.yaml (not a finished run directory)")
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise UserError(f"{path}: malformed YAML: {str(e).splitlines()[0]}") from None
+    if not isinstance(raw, dict):
+        raise UserError(f"{path}: the top level must be a mapping of keys")
+    data = raw.get("data")
+    if isinstance(data, dict) and data.get("buffer") is not None and not Path(str(data["buffer"])).is_file():
+        # the buffer the run was trained on is not needed to verify its policy, and may have moved
+        raw = {**raw, "data": {**data, "buffer": None}}
+    return config_from_dict(raw, source=str(path))
+
+
+def verify_run(
+    directory: str | Path,
+    states: int = 1000,
+    disturbance_spec: str = "uniform:0.05",
+    steps: int = 300,
+    seed: int = 0,
+    *,
+    grid: int = 1201,
+    threads: int = 2,
+    cache: bool = True,
+) -> dict:
+    """Closed-loop Monte-Carlo safety check of a run directory; returns the report as a dict (no printing).
+
+    Args:
+        directory: a finished run directory (config.yaml, policy.safetensors, and disturbance.safetensors for
+            ``worst``).
+        states: N initial states, drawn uniformly from the viability kernel.
+        disturbance_spec: none | uniform:A | gauss:VAR | worst.
+        steps: T closed-loop control steps.
+        seed: seed of ``np.random.default_rng`` (initial states, then the disturbance samples).
+        grid: r nodes of the viability kernel.
+        threads: threads of the MuJoCo rollout pool.
+        cache: keep the kernel in DIR/viability-<key>.npz and reuse it.
+
+    Returns:
+        dict with ``states``, ``violations`` (runs with any violation), ``violation_rate``,
+        ``violation_rate_upper95`` (one-sided Clopper-Pearson), ``max_abs_psi`` (over all runs and steps),
+        ``mean_cost`` (mean over runs of sum_t gamma^t U_t, eq. (2) with eq. (3)), ``failing_states`` ([psi, r]
+        of failing initial states, at most 50), ``disturbance``, ``steps``, ``seed``, ``viable_fraction`` (of
+        Omega), ``kernel`` (one line).
+
+    Raises:
+        UserError: states < 1, steps < 1, seed < 0, a bad spec, a missing or invalid run directory.
+    """
+    if states < 1:
+        raise UserError(f"--states {states}: must be >= 1")
+    if steps < 1:
+        raise UserError(f"--steps {steps}: must be >= 1")
+    if seed < 0:
+        raise UserError(f"--seed {seed}: must be >= 0")
+    spec = parse_spec(disturbance_spec)
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise UserError(f"{directory}: run directory not found")
+    cfg = load_run_config(directory)
+    # imported after the checks above, so that a user mistake is reported without loading torch and MuJoCo
+    from sadp_mf.evaluate import closed_loop, violations
+    from sadp_mf.plants.auv import make_plant
+    from sadp_mf.policy import load_disturbance, load_policy
+    from sadp_mf.viability import viable_kernel
+
+    policy = load_policy(directory)
+    worst = load_disturbance(directory) if spec.kind == "policy" else None
+    amplitude, note = kernel_amplitude(spec, cfg)
+
+    kernel = viable_kernel(cfg, amplitude, grid, cache_dir=directory if cache else None, threads=threads)
+    rng = np.random.default_rng(seed)
+    x0 = kernel.sample(states, rng)
+    plant = make_plant(cfg, threads=threads)
+    try:
+        traj = closed_loop(plant, policy, x0, steps, cfg=cfg, disturbance=make_process(spec, worst), rng=rng)
+    finally:
+        plant.close()
+    bad = violations(traj, cfg) > 0
+    k = int(bad.sum())
+    disc = cfg.problem.gamma ** np.arange(steps)
+    return {
+        "states": states,
+        "violations": k,
+        "violation_rate": k / states,
+        "violation_rate_upper95": clopper_pearson_upper(k, states),
+        "max_abs_psi": float(np.abs(traj.states[..., 0]).max()),
+        "mean_cost": float((traj.U * disc).sum(1).mean()),
+        "failing_states": x0[bad][:MAX_FAILING].tolist(),
+        "disturbance": spec_text(spec),
+        "steps": steps,
+        "seed": seed,
+        "viable_fraction": kernel.viable_fraction,
+        "kernel": f"{kernel.describe()}; {note}",
+    }

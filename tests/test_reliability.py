@@ -1,0 +1,110 @@
+"""Crash safety: checkpoints after every PI iteration, resume after kill -9 to the same policy, determinism,
+refused tampered checkpoints, divergence guard."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+from safetensors.numpy import load_file
+
+from sadp_mf.errors import UserError
+from sadp_mf.sadp.checkpoint import CHECKPOINT, load_checkpoint
+
+from .conftest import SMOKE
+
+SETS = ["--set", "training.pi_iterations=8"]
+
+
+def _cli(*args, **kw):
+    return [sys.executable, "-m", "sadp_mf.cli", *map(str, args)]
+
+
+def _same_policy(a, b):
+    pa, pb = load_file(str(a / "policy.safetensors")), load_file(str(b / "policy.safetensors"))
+    return pa.keys() == pb.keys() and all(np.array_equal(pa[k], pb[k]) for k in pa)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "run"
+    res = subprocess.run(_cli("run", SMOKE, "--out", out, *SETS), capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    return out
+
+
+def test_runs_are_deterministic(reference, tmp_path):
+    out = tmp_path / "again"
+    assert subprocess.run(_cli("run", SMOKE, "--out", out, *SETS), capture_output=True, timeout=600).returncode == 0
+    assert _same_policy(reference, out)
+
+
+def test_resume_after_kill_9_gives_the_same_policy(reference, tmp_path):
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(
+        _cli("run", SMOKE, "--out", out, *SETS), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    deadline = time.time() + 300
+    while time.time() < deadline:  # kill it in the middle of training, after at least two PI iterations
+        try:
+            if load_checkpoint(out)["iteration"] >= 2:
+                break
+        except UserError:
+            pass
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    it = load_checkpoint(out)["iteration"]
+    assert 2 <= it < 8 or (out / "metrics.json").exists()
+    res = subprocess.run(
+        _cli("run", SMOKE, "--out", out, "--resume", *SETS), capture_output=True, text=True, timeout=600
+    )
+    assert res.returncode == 0, res.stderr
+    assert _same_policy(reference, out)
+
+
+def test_existing_run_is_not_overwritten_and_resume_needs_same_config(reference, tmp_path):
+    res = subprocess.run(_cli("run", SMOKE, "--out", reference, *SETS), capture_output=True, text=True, timeout=600)
+    assert res.returncode == 2 and "--resume" in res.stderr
+    res = subprocess.run(
+        _cli("run", SMOKE, "--out", reference, "--resume", "--set", "training.pi_iterations=9"),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert res.returncode == 2 and "config differs" in res.stderr
+
+
+def test_tampered_checkpoint_is_refused(tmp_path):
+    class Evil:
+        def __reduce__(self):
+            return (os.system, ("echo pwned",))
+
+    torch.save({"format": "sadp-mf-checkpoint-1", "x": Evil()}, tmp_path / CHECKPOINT)
+    with pytest.raises(UserError, match="unsafe checkpoint"):
+        load_checkpoint(tmp_path)
+    (tmp_path / CHECKPOINT).write_bytes(b"\x00" * 64)
+    with pytest.raises(UserError, match="checkpoint"):
+        load_checkpoint(tmp_path)
+
+
+def test_nan_weights_stop_the_run_naming_the_iteration(smoke_cfg):
+    from sadp_mf.data.collect import collect
+    from sadp_mf.errors import DivergenceError
+    from sadp_mf.plants.auv import make_plant
+    from sadp_mf.run import make_dynamics
+    from sadp_mf.sadp.algorithm import SADP
+
+    data = collect(make_plant(smoke_cfg), smoke_cfg, np.random.default_rng(0))
+    dyn, _ = make_dynamics(smoke_cfg, data, torch.Generator().manual_seed(0))
+    sadp = SADP(smoke_cfg, data, dynamics=dyn)
+    sadp.initialise()
+    sadp.step()
+    with torch.no_grad():
+        sadp.critic.net[0].weight.fill_(float("nan"))
+    with pytest.raises(DivergenceError, match="PI iteration 2"):
+        sadp.step()

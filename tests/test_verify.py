@@ -1,0 +1,171 @@
+"""The robust viability kernel (sadp_mf.viability) and the closed-loop Monte-Carlo check ``sadp-mf verify``."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sadp_mf.config import load_config
+from sadp_mf.errors import UserError
+from sadp_mf.plants.auv import make_plant
+from sadp_mf.verify import clopper_pearson_upper, verify_run
+from sadp_mf.viability import monotonicity_gap, viable_kernel
+
+from .conftest import SMOKE
+
+BOX = 0.348
+U_BAR = 0.79
+GRID = 241  # r nodes in the tests (the default 1201 is ~5x slower and 1 % larger in area)
+KEYS = {
+    "states",
+    "violations",
+    "violation_rate",
+    "violation_rate_upper95",
+    "max_abs_psi",
+    "mean_cost",
+    "failing_states",
+    "disturbance",
+    "steps",
+    "seed",
+    "viable_fraction",
+    "kernel",
+}
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config(SMOKE)
+
+
+@pytest.fixture(scope="module")
+def kernel(cfg):
+    return viable_kernel(cfg, 0.05, GRID)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory, cfg):
+    from sadp_mf.run import run_experiment
+
+    out = tmp_path_factory.mktemp("verify") / "run"
+    run_experiment(cfg, out)
+    return out
+
+
+def _braking_excursion(cfg, r: np.ndarray, amplitude: float, steps: int = 60) -> np.ndarray:
+    """Largest psi - psi_0 from (0, r) under full opposite rudder and the worst constant disturbance, (B,)."""
+    plant = make_plant(cfg, threads=1)
+    x = plant.reset(np.stack([np.zeros_like(r), r], axis=1))
+    top = np.zeros_like(r)
+    for _ in range(steps):
+        x = plant.step(np.full((len(r), 1), -U_BAR), np.full((len(r), 1), amplitude))
+        top = np.maximum(top, x[:, 0])
+    plant.close()
+    return top
+
+
+def test_kernel_keeps_x0_and_excludes_a_lost_state(cfg, kernel):
+    nominal = viable_kernel(cfg, 0.0, GRID)
+    for k in (nominal, kernel):
+        assert k.contains(np.array([[0.3, -0.3], [-0.3, 0.3], [0.0, 0.0]])).all()
+        assert not k.contains(np.array([[0.34, 0.34], [-0.34, -0.34], [0.0, 0.36], [0.35, 0.0]])).any()
+    assert 0.70 < kernel.viable_fraction < nominal.viable_fraction < 0.77
+
+
+def test_kernel_matches_the_braking_curve(cfg, kernel):
+    # the box is kept from (psi, r > 0) iff full opposite rudder against w = +A stops psi before the bound
+    r = np.array([0.05, 0.15, 0.25, 0.33])
+    exact = BOX - _braking_excursion(cfg, r, 0.05)
+    lo, hi = kernel.psi_interval(r)
+    assert np.all(hi <= exact + 1e-6), (hi, exact)  # conservative
+    assert np.all(hi >= exact - 0.035), (hi, exact)  # and close (within 0.006 at the default 1201 nodes)
+    assert np.all(lo == -BOX)  # moving away from the lower bound at full authority
+    assert not kernel.contains(np.stack([exact + 1e-3, r], axis=1)).any()
+
+
+def test_extremes_suffice_and_sampling(cfg, kernel):
+    assert monotonicity_gap(cfg, 0.05, n=128) == 0.0  # next states are monotone in w: the rectangle holds them
+    x = kernel.sample(20_000, np.random.default_rng(0))
+    assert x.shape == (20_000, 2) and kernel.contains(x).all()
+    u = np.random.default_rng(1).uniform(-BOX, BOX, size=(100_000, 2))
+    assert abs(kernel.contains(u).mean() - kernel.viable_fraction) < 0.01
+
+
+def test_kernel_cache(cfg, kernel, tmp_path):
+    a = viable_kernel(cfg, 0.05, GRID, cache_dir=tmp_path)
+    b = viable_kernel(cfg, 0.05, GRID, cache_dir=tmp_path)
+    assert not a.cached and b.cached and len(list(tmp_path.glob("viability-*.npz"))) == 1
+    assert np.array_equal(a.lower, b.lower) and np.array_equal(b.upper, kernel.upper)
+    c = viable_kernel(cfg, 0.02, GRID, cache_dir=tmp_path)  # another amplitude is another key
+    assert not c.cached and len(list(tmp_path.glob("viability-*.npz"))) == 2
+
+
+def test_clopper_pearson_upper_bound():
+    for n in (1, 10, 200, 1000):
+        assert clopper_pearson_upper(0, n) == pytest.approx(1 - 0.05 ** (1 / n), rel=1e-10)
+        ks = [clopper_pearson_upper(k, n) for k in range(min(n, 30) + 1)]
+        assert all(b > a for a, b in zip(ks, ks[1:], strict=False)) and ks[0] > 0
+        assert all(u >= k / n for k, u in enumerate(ks))
+    assert clopper_pearson_upper(5, 100) > clopper_pearson_upper(5, 1000)
+    assert clopper_pearson_upper(7, 7) == 1.0
+
+
+def test_verify_run_reports_consistent_numbers(run_dir, cfg):
+    rep = verify_run(run_dir, 64, "uniform:0.05", 60, 3, grid=GRID)
+    assert set(rep) == KEYS
+    n, k = rep["states"], rep["violations"]
+    assert n == 64 and 0 <= k <= n and rep["steps"] == 60 and rep["seed"] == 3
+    assert rep["violation_rate"] == k / n
+    assert rep["violation_rate_upper95"] == pytest.approx(clopper_pearson_upper(k, n))
+    assert rep["violation_rate_upper95"] >= rep["violation_rate"]
+    assert len(rep["failing_states"]) == min(k, 50)
+    kern = viable_kernel(cfg, 0.05, GRID)
+    if k:
+        assert kern.contains(np.array(rep["failing_states"])).all()
+    else:
+        assert rep["max_abs_psi"] <= BOX + 1e-9
+    assert np.isfinite(rep["mean_cost"]) and rep["mean_cost"] > 0
+    assert rep["disturbance"] == "uniform:0.05" and rep["viable_fraction"] == pytest.approx(kern.viable_fraction)
+    assert "viability kernel" in rep["kernel"] and "\n" not in rep["kernel"]
+    assert list(run_dir.glob("viability-*.npz"))  # cached in the run directory
+    assert verify_run(run_dir, 64, "uniform:0.05", 60, 3, grid=GRID) == rep  # reproducible
+    gauss = verify_run(run_dir, 8, "gauss:0.0001", 5, 0, grid=GRID)
+    assert "3 standard deviations" in gauss["kernel"]
+
+
+def test_verify_run_refuses_user_mistakes(run_dir, tmp_path):
+    (tmp_path / "config.yaml").write_text((run_dir / "config.yaml").read_text())  # a config but no policy
+    for args, match in (
+        ((run_dir, 0, "none", 10, 0), "--states"),
+        ((run_dir, 5, "none", 0, 0), "--steps"),
+        ((run_dir, 5, "none", 10, -1), "--seed"),
+        ((run_dir, 5, "gauss", 10, 0), "--disturbance"),
+        ((tmp_path / "missing", 5, "none", 10, 0), "not found"),
+        ((tmp_path, 5, "none", 10, 0), "policy"),
+    ):
+        with pytest.raises(UserError, match=match):
+            verify_run(*args, grid=GRID)
+
+
+def _cli(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "sadp_mf.cli", "verify", *map(str, args)], capture_output=True, text=True, timeout=300
+    )
+
+
+def test_verify_cli(run_dir, tmp_path):
+    res = _cli(run_dir, "--states", 16, "--steps", 10, "--disturbance", "worst", "--seed", 1)
+    assert res.returncode == 0, res.stderr
+    rep = json.loads(res.stdout)
+    assert set(rep) == KEYS and rep["states"] == 16 and rep["disturbance"] == "worst"
+    for args in (
+        (run_dir, "--disturbance", "wind:3"),
+        (tmp_path / "missing",),
+        (tmp_path,),  # exists, but is not a run directory
+        (run_dir, "--states", 0),
+    ):
+        res = _cli(*args)
+        assert res.returncode == 2, (args, res.stderr)
+        lines = res.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("sadp-mf: error:"), res.stderr
