@@ -99,10 +99,9 @@ class SADP:
         """Fit the actor to the initial admissible policy (see sadp/initial.py) and fix the constraint states.
 
         The constraint states are the states of a pool drawn inside the box from which the initial policy keeps
-        the box (J_c <= tolerance, by rollouts from the mode's source) under a disturbance that opposes the
-        rudder at its bound, w = -omega_m sign(u): states known to be robustly viable. The PIM keeps J_c <=
-        tolerance on them in every iteration; one that becomes unsafe is pushed back (the constraint's active
-        and recovery cases), never dropped.
+        the box (J_c <= tolerance, by rollouts from the mode's source under the constraint adversary, see
+        ``_adversary``): states known to be viable. The PIM keeps J_c <= tolerance on them in every iteration;
+        one that becomes unsafe is pushed back (the constraint's active and recovery cases), never dropped.
         """
         cfg = self.cfg
         K = initial_gain(cfg, self.data, self.box)
