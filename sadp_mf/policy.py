@@ -8,12 +8,11 @@ refused with a clear error.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from sadp_mf.atomic import atomic_write
 from sadp_mf.errors import UserError
 
 _ACTS = {
@@ -91,14 +90,7 @@ def save_module(module, path: Path, kind: str) -> None:
     from safetensors.numpy import save_file
 
     tensors, meta = export_module(module, kind)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata=meta)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=meta))
 
 
 def load_file_policy(path: str | Path) -> DeployedPolicy:

@@ -24,6 +24,7 @@ from sadp_mf.evaluate import closed_loop, cost_to_go, metrics
 from sadp_mf.plants.auv import make_plant
 from sadp_mf.policy import DISTURBANCE_FILE, POLICY_FILE, load_disturbance, load_policy, save_module
 
+# the keys of metrics.json that other tools read
 METRIC_KEYS = (
     "mode",
     "closed_loop_cost",
@@ -211,18 +212,7 @@ def run_experiment(
     per_iter = [r["seconds"] for r in sadp.log]
     result = {
         "mode": cfg.mode if cfg.mode == "model_based" else f"model_free/{cfg.training.targets}",
-        **{
-            k: ev["nominal"][k]
-            for k in (
-                "closed_loop_cost",
-                "closed_loop_discounted",
-                "violations",
-                "max_abs_psi",
-                "max_abs_r",
-                "max_abs_u",
-                "final_state",
-            )
-        },
+        **{k: ev["nominal"][k] for k in METRIC_KEYS if k in ev["nominal"]},  # the evaluation's own figures
         "pi_iterations": len(sadp.log),
         "seconds_per_pi_iteration": statistics.median(per_iter),
         "train_seconds": info["train_seconds"],

@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import logging
-import os
-import tempfile
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -25,6 +23,7 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 
+from sadp_mf.atomic import atomic_write
 from sadp_mf.errors import UserError
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # silence its per-buffer INFO line
@@ -78,9 +77,8 @@ def save_h5(path: str | Path, data: TensorDict, *, attrs: dict, force: bool = Fa
     if path.exists() and not force:
         raise UserError(f"{path}: file exists; pass --force to overwrite it")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
+
+    def write(tmp: str) -> None:
         with h5py.File(tmp, "w") as f:
             for key in KEYS.all():
                 f.create_dataset(key, data=data[key].numpy().astype(np.float64))
@@ -88,13 +86,8 @@ def save_h5(path: str | Path, data: TensorDict, *, attrs: dict, force: bool = Fa
             f.attrs["created"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
             for k, v in attrs.items():
                 f.attrs[k] = v
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+
+    return atomic_write(path, write)
 
 
 def load_h5(path: str | Path) -> tuple[TensorDict, dict]:

@@ -8,12 +8,11 @@ truncated file is refused with a clear error.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import torch
 
+from sadp_mf.atomic import atomic_write
 from sadp_mf.errors import UserError
 
 CHECKPOINT = "checkpoint.pt"
@@ -22,18 +21,7 @@ FORMAT = "sadp-mf-checkpoint-1"
 
 def save_checkpoint(directory: Path, state: dict) -> Path:
     """Write ``state`` to DIR/checkpoint.pt atomically."""
-    path = Path(directory) / CHECKPOINT
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save({"format": FORMAT, **state}, tmp)
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(Path(directory) / CHECKPOINT, lambda tmp: torch.save({"format": FORMAT, **state}, tmp))
 
 
 def load_checkpoint(directory: Path) -> dict:
