@@ -1,7 +1,8 @@
 """``sadp-mf run``: YAML -> config -> plant -> D_M -> (learned model) -> SADP -> evaluation -> files.
 
 The run directory holds: config.yaml (resolved), metrics.json, policy.safetensors, disturbance.safetensors,
-log.csv (one row per PI iteration), trajectories.npz, and the figures trajectory.png and cost_to_go.png.
+log.csv (one row per PI iteration), iterates/policy_NNN.safetensors (the actor after PI iteration NNN, 000 the
+initial policy), checkpoint.pt, buffer.h5, trajectories.npz, and the figures trajectory.png and cost_to_go.png.
 """
 
 from __future__ import annotations
@@ -138,6 +139,9 @@ def train(cfg: Config, data, plant, *, out: Path | None = None, resume: bool = F
             save_checkpoint(out, {**sadp.state_dict(), "train_seconds": elapsed, "dynamics_report": dyn_info})
 
     def on_iteration(row: dict) -> None:
+        if out is not None:  # the actor of every PI iteration, for figures of the iterates (paper Fig. 3)
+            (out / "iterates").mkdir(exist_ok=True)
+            save_module(sadp.actor, out / "iterates" / f"policy_{row['iteration']:03d}.safetensors", "actor")
         checkpoint()
         bar.update(1)
         bar.set_postfix(
@@ -150,6 +154,9 @@ def train(cfg: Config, data, plant, *, out: Path | None = None, resume: bool = F
 
     if state is None:
         checkpoint()  # iteration 0: resumable right after the initial policy
+        if out is not None:
+            (out / "iterates").mkdir(exist_ok=True)
+            save_module(sadp.actor, out / "iterates" / "policy_000.safetensors", "actor")
     if not (sadp.log and sadp.converged()):
         sadp.train(on_iteration)
     bar.close()
