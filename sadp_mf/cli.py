@@ -156,6 +156,26 @@ def verify(
     typer.echo(json.dumps(verify_run(directory, states, disturbance, steps, seed), indent=2))
 
 
+@app.command()
+def compare(
+    configs: Annotated[list[Path], typer.Argument(metavar="CONFIG...", help="experiment YAMLs, one row each")],
+    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    reuse: Annotated[
+        list[Path] | None,
+        typer.Option("--reuse", metavar="RUNDIR", help="finished run directory to reuse for the config of its name"),
+    ] = None,
+    force: Annotated[bool, typer.Option("--force", help="write into a non-empty output directory")] = False,
+) -> None:
+    """SADP, ADHDP and MPC side by side: train (or reuse) each config, evaluate, measure the control latency;
+    write compare.json/.md, robustness.md, table2.md and fig3-7.png into DIR."""
+    from sadp_mf.compare import run_compare
+
+    result = run_compare(configs, out, reuse=reuse or [], force=force, progress=sys.stderr.isatty())
+    typer.echo((out / "compare.md").read_text().rstrip())
+    files = "compare.json, compare.md, robustness.md, table2.md, fig3-7.png"
+    typer.echo(f"wrote {len(result['rows'])} rows to {out}: {files}")
+
+
 def main() -> None:
     try:
         app()

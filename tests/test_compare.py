@@ -1,0 +1,105 @@
+"""``sadp-mf compare`` on tiny configs: smoke.yaml (trained) and an MPC copy of it; files, rows, user mistakes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from sadp_mf.compare import ROW_KEYS, is_mpc
+
+from .conftest import SMOKE
+
+FILES = ("compare.json", "compare.md", "robustness.md", "table2.md", "manifest.json", "latency.npz")
+FIGURES = ("fig3.png", "fig4.png", "fig5.png", "fig6.png", "fig7.png")
+
+
+def _cli(*args) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "sadp_mf.cli", *map(str, args)], capture_output=True, text=True, timeout=300
+    )
+
+
+def _mpc_yaml(directory: Path) -> Path:
+    raw = yaml.safe_load(SMOKE.read_text())
+    raw.update({"name": "smoke_mpc", "mpc": {"horizon": 15}, "eval_steps": 30})
+    path = directory / "smoke_mpc.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    return path
+
+
+@pytest.fixture(scope="module")
+def compared(tmp_path_factory) -> tuple[Path, Path, subprocess.CompletedProcess]:
+    tmp = tmp_path_factory.mktemp("compare")
+    mpc = _mpc_yaml(tmp)
+    out = tmp / "out"
+    return out, mpc, _cli("compare", SMOKE, mpc, "--out", out)
+
+
+def test_compare_writes_rows_tables_and_figures(compared):
+    out, _, res = compared
+    assert res.returncode == 0, res.stderr
+    rows = json.loads((out / "compare.json").read_text())["rows"]
+    assert [r["config"] for r in rows] == ["smoke", "smoke_mpc"]
+    for r in rows:
+        assert tuple(r) == ROW_KEYS
+        assert r["latency_us_median"] > 0 and r["latency_us_p99"] >= r["latency_us_median"]
+    sadp, mpc = rows
+    assert sadp["train_seconds"] > 0 and sadp["seconds_per_pi_iteration"] > 0
+    assert mpc["mode"] == "mpc" and mpc["train_seconds"] is None and mpc["seconds_per_pi_iteration"] is None
+    assert mpc["latency_us_median"] > sadp["latency_us_median"]  # an NLP per step vs a 2-16-1 network
+    for name in FILES + FIGURES:
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    md = (out / "compare.md").read_text()
+    assert "| smoke_mpc | mpc |" in md and "Reference optimum" in md and "gap" in md
+    assert (out / "smoke" / "metrics.json").is_file()  # the trained run lives in DIR/<name>
+
+
+def test_compare_reuses_a_run_directory(compared, tmp_path):
+    out, _, res = compared
+    assert res.returncode == 0, res.stderr
+    again = tmp_path / "again"
+    res = _cli("compare", SMOKE, "--out", again, "--reuse", out / "smoke")
+    assert res.returncode == 0, res.stderr
+    (row,) = json.loads((again / "compare.json").read_text())["rows"]
+    (first,) = [r for r in json.loads((out / "compare.json").read_text())["rows"] if r["config"] == "smoke"]
+    assert row["closed_loop_discounted"] == first["closed_loop_discounted"]
+    assert not (again / "smoke").exists()  # nothing trained
+    assert all((again / f).is_file() for f in FIGURES)  # fig7 without an MPC row: the SADP policy alone
+
+
+def test_compare_user_mistakes_exit_2_with_one_line(compared, tmp_path):
+    out, mpc, _ = compared
+    bad = tmp_path / "not_a_run"
+    bad.mkdir()
+    half = tmp_path / "half"
+    half.mkdir()
+    (half / "config.yaml").write_text((out / "smoke" / "config.yaml").read_text())  # no metrics.json
+    cases = [
+        ("compare", SMOKE, "--out", tmp_path / "o1", "--reuse", bad),
+        ("compare", SMOKE, "--out", tmp_path / "o2", "--reuse", half),
+        ("compare", SMOKE, "--out", tmp_path / "o3", "--reuse", tmp_path / "missing"),
+        ("compare", tmp_path / "missing.yaml", "--out", tmp_path / "o4"),
+        ("compare", SMOKE, SMOKE, "--out", tmp_path / "o5"),
+        ("compare", SMOKE, "--out", out),  # non-empty without --force
+    ]
+    for args in cases:
+        res = _cli(*args)
+        assert res.returncode == 2, (args, res.stderr)
+        assert res.stderr.startswith("sadp-mf: error: ") and res.stderr.strip().count("\n") == 0, res.stderr
+        assert "Traceback" not in res.stderr
+    assert not any((tmp_path / f"o{k}").exists() for k in range(1, 6))
+    assert "--force" in _cli("compare", SMOKE, "--out", out).stderr
+
+
+def test_mpc_rule():
+    from sadp_mf.config import load_config
+
+    root = SMOKE.parent
+    assert is_mpc(load_config(root / "auv_mpc.yaml"), root / "auv_mpc.yaml")
+    assert not is_mpc(load_config(SMOKE), SMOKE)
+    assert not is_mpc(load_config(root / "auv_adhdp.yaml"), root / "auv_adhdp.yaml")
