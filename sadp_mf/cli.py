@@ -57,6 +57,8 @@ def collect(
         cfg = cfg.model_copy(update={"data": cfg.data.model_copy(update={"transitions": transitions})})
         if transitions < 1:
             raise UserError(f"--transitions {transitions}: must be >= 1")
+    if out.is_dir():
+        raise UserError(f"--out {out}: is a directory; give a file name such as {out}/buffer.h5")
     if out.exists() and not force:
         raise UserError(f"{out}: file exists; pass --force to overwrite it")
     plant = make_plant(cfg)
@@ -137,6 +139,8 @@ def bench(
     batch 1, seconds per PI iteration model-based vs model-free."""
     from sadp_mf.bench import run_benchmarks
 
+    if repeats < 1 or transitions < 1:
+        raise UserError(f"--repeats {repeats} / --transitions {transitions}: both must be >= 1")
     if only is not None and only not in ("collection", "latency", "pi_iteration"):
         raise UserError(f"--only {only!r}: expected collection, latency or pi_iteration")
     typer.echo(json.dumps(run_benchmarks(config, transitions=transitions, repeats=repeats, only=only), indent=2))
@@ -176,9 +180,19 @@ def compare(
     typer.echo(f"wrote {len(result['rows'])} rows to {out}: {files}")
 
 
-def main() -> None:
+def _click_exceptions():
+    """The click exception types typer uses (typer >= 0.25 vendors click as typer._click)."""
     try:
-        app()
+        from typer._click import exceptions
+    except ImportError:  # pragma: no cover - older typer
+        from click import exceptions
+    return getattr(exceptions, "ClickException", ()), getattr(exceptions, "NoArgsIsHelpError", ())
+
+
+def main() -> None:
+    usage_error, no_args = _click_exceptions()
+    try:
+        code = app(standalone_mode=False)
     except UserError as e:
         print(f"sadp-mf: error: {e}", file=sys.stderr)
         sys.exit(2)
@@ -188,6 +202,15 @@ def main() -> None:
     except KeyboardInterrupt:
         print("sadp-mf: interrupted", file=sys.stderr)
         sys.exit(130)
+    except Exception as e:
+        if no_args and isinstance(e, no_args):  # bare `sadp-mf`: the help text
+            print(e.format_message(), file=sys.stderr)
+            sys.exit(2)
+        if usage_error and isinstance(e, usage_error):  # usage errors: one line, like every other user mistake
+            print(f"sadp-mf: error: {e.format_message()}", file=sys.stderr)
+            sys.exit(e.exit_code)
+        raise
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 if __name__ == "__main__":

@@ -25,6 +25,21 @@ from sadp_mf.evaluate import closed_loop, cost_to_go, metrics
 from sadp_mf.plants.auv import make_plant
 from sadp_mf.policy import DISTURBANCE_FILE, POLICY_FILE, load_disturbance, load_policy, save_module
 
+# what a run writes into its directory (removed first by --force)
+OUTPUTS = (
+    "metrics.json",
+    "policy.safetensors",
+    "disturbance.safetensors",
+    "log.csv",
+    "trajectories.npz",
+    "checkpoint.pt",
+    "iterates",
+    "trajectory.png",
+    "cost_to_go.png",
+    "buffer.h5",
+    "config.yaml",
+)
+
 # the keys of metrics.json that other tools read
 METRIC_KEYS = (
     "mode",
@@ -56,11 +71,25 @@ def _prepare_dir(out: Path, force: bool, resume: bool, cfg: Config) -> None:
                 "config and --set values"
             )
         return
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: exists and is not a directory")
     if out.exists() and any(out.iterdir()) and not force:
         raise UserError(
             f"{out}: run directory exists and is not empty; pass --resume to continue it or --force to overwrite it"
         )
     out.mkdir(parents=True, exist_ok=True)
+    if force:  # no stale result of an earlier run may survive a new one that stops early
+        import shutil
+
+        keep = Path(cfg.data.buffer).resolve() if cfg.data.buffer is not None else None
+        for name in OUTPUTS:
+            target = out / name
+            if keep is not None and target.resolve() == keep:
+                continue  # the buffer the config reuses is data, never an output to clear
+            if target.is_dir():
+                shutil.rmtree(target)
+            else:
+                target.unlink(missing_ok=True)
 
 
 def load_or_collect(cfg: Config, plant, out: Path | None, *, progress: bool = False, resume: bool = False):
@@ -227,7 +256,10 @@ def run_experiment(
         "initial_policy": info["initial_policy"],
         "dynamics_model": info["dynamics"],
     }
-    (out / "metrics.json").write_text(json.dumps(result, indent=2))
+    from sadp_mf.atomic import atomic_write
+
+    text = json.dumps(result, indent=2)
+    atomic_write(out / "metrics.json", lambda tmp: Path(tmp).write_text(text))  # its presence marks a finished run
     from sadp_mf.plots import plot_run
 
     plot_run(out)

@@ -59,7 +59,7 @@ def test_resume_after_kill_9_gives_the_same_policy(reference, tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     it = load_checkpoint(out)["iteration"]
-    assert 2 <= it < 8 or (out / "metrics.json").exists()
+    assert 2 <= it < 8 and not (out / "metrics.json").exists()  # killed in the middle of training
     res = subprocess.run(
         _cli("run", SMOKE, "--out", out, "--resume", *SETS), capture_output=True, text=True, timeout=600
     )

@@ -9,7 +9,13 @@ from scipy.optimize import minimize
 
 from sadp_mf.sadp.trust_region import conjugate_gradient, line_search, solve_dual
 
-torch.set_default_dtype(torch.float64)
+
+@pytest.fixture(autouse=True)
+def _float64():
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(old)
 
 
 def _problem(seed, n=4):
@@ -103,3 +109,18 @@ def test_line_search_never_leaves_the_trust_region_nor_raises_the_constraint():
     ev3 = lambda s: (float(s.sum()), 0.1 - float(s.sum()), 0.0)  # noqa: E731
     res3 = line_search(step, ev3, objective0=0.0, constraint0=0.1, delta=1.0, recovery=True)
     assert res3.accepted and ev3(res3.fraction * step)[1] < 0.1
+    ev4 = lambda s: (float(s.sum()), 0.1 + float(s.sum()), 0.0)  # noqa: E731
+    assert not line_search(step, ev4, objective0=0.0, constraint0=0.1, delta=1.0, recovery=True).accepted
+
+
+def test_infeasible_start_accepts_the_active_step_that_restores_the_constraint():
+    """c > 0 with a reachable feasible set: the dual's step trades objective for feasibility (CPO); the line
+    search must accept it although the objective rises."""
+    H = torch.eye(2)
+    g, b = torch.tensor([-1.0, 0.3]), torch.tensor([1.0, 0.0])
+    c, delta = 0.10, 0.01
+    sol = _solve(H, g, b, c, delta)
+    assert sol.case == "active"
+    ev = lambda s: (float(g @ s), c + float(b @ s), 0.5 * float(s @ s))  # noqa: E731 - exact linear model
+    res = line_search(sol.step, ev, objective0=0.0, constraint0=c, delta=delta * (1 + 1e-9), recovery=False)
+    assert res.accepted and res.constraint < c and res.objective > 0

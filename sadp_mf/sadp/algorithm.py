@@ -166,8 +166,11 @@ class SADP:
         with the policy's action plus a little noise. Returns (mean abs error after the fit, max target)."""
         cfg = self.cfg
         n = x0.shape[0] // 2
-        pool = self.cstates[torch.randint(self.cstates.shape[0], (n,), generator=self.gen)]
-        xc = torch.cat([x0[:n], pool])
+        if self.cstates.shape[0]:
+            pool = self.cstates[torch.randint(self.cstates.shape[0], (n,), generator=self.gen)]
+            xc = torch.cat([x0[:n], pool])
+        else:
+            xc = x0
         with torch.no_grad():
             uc = self.actor(xc)
             uc = uc + cfg.constraint.action_noise * torch.randn(uc.shape, generator=self.gen, dtype=DTYPE)
@@ -289,13 +292,17 @@ class SADP:
             #   c = max(A(u) - A(u_i) - slack, max_x J_c(x) - tol) <= 0,
             # A the log-sum-exp of J_c over the states (>= max; it weights the near-marginal states): the
             # marginal states may get worse on aggregate by at most `slack` per iteration and no state may exceed
-            # the tolerance. The gradient b is that of A.
+            # the tolerance. b is the gradient of a smooth version of the binding part (A, or a sharp
+            # log-sum-exp for the max), so that c and b describe the same function.
             if cstates.shape[0] == 0:
                 zero = 0.0 * sum(p.sum() for p in actor.parameters()) - 1.0
                 return zero, zero
             jc = self._safe_cost_now(cstates, actor)
             agg = smooth_max(jc, tau_s)
-            return torch.maximum(agg - agg_now - slack, jc.max() - tol), agg
+            spread, worst = agg - agg_now - slack, jc.max() - tol
+            if worst >= spread:  # the max is the binding part: b from a sharp log-sum-exp of it
+                return worst, smooth_max(jc, cfg.constraint.temperature)
+            return spread, agg
 
         if not constrained:  # ADHDP: plain gradient descent on the critic, no state constraint
             pim = gradient_step(self.actor, self.actor_opt, objective, cfg.pim.actor_steps)
@@ -313,9 +320,13 @@ class SADP:
             )
         for name in ("lambda1", "lambda2", "q", "s", "c") if constrained else ("objective_after",):
             self._check(f"PIM {name}", getattr(pim, name), i)
-        self.infeasible_run = self.infeasible_run + 1 if pim.case == "recovery" else 0
+        stalled = pim.c > 0 and (not pim.accepted or pim.constraint_after >= pim.c)  # infeasible and not mending
+        self.infeasible_run = self.infeasible_run + 1 if constrained and stalled else 0
         if self.infeasible_run >= cfg.pim.max_infeasible:
-            raise DivergenceError(f"PI iteration {i}: {self.infeasible_run} infeasible PIM steps in a row")
+            raise DivergenceError(
+                f"PI iteration {i}: {self.infeasible_run} infeasible PIM steps in a row that did not "
+                "reduce the constraint"
+            )
         v_dist = update_disturbance(
             self.disturbance, self.dist_opt, self.critic, self.actor, states, cfg.pim.disturbance_steps
         )  # eq. (61)

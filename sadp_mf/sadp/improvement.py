@@ -98,7 +98,7 @@ def improve_policy(
         set_flat_params(actor, theta0 + step)
         with torch.no_grad():
             d = float(((actor(states) - u_old) ** 2).sum(-1).mean())  # actual D, not 1/2 D'HD
-        return float(objective(actor).detach()), float(constraint(actor)[0].detach()), d
+            return float(objective(actor)), float(constraint(actor)[0]), d
 
     if sol.case == "degenerate" or not torch.isfinite(sol.step).all():
         ls_ok, frac, k, obj1, con1, d1 = False, 0.0, 0, float(obj.detach()), c, 0.0

@@ -125,18 +125,20 @@ def line_search(
 
     ``evaluate(fraction * step) -> (objective, constraint, distance D)``. A step is accepted only if
     D <= delta (never outside the trust region) and
-      * normal steps: the objective decreases and the constraint is at most ``max(bound, constraint0)``
-        (it never rises above its bound, and a constraint already above the bound may not rise);
-      * recovery steps: the constraint decreases.
+      * from a feasible point (constraint0 <= bound): the objective decreases and the constraint stays within
+        its bound;
+      * from an infeasible point (constraint0 > bound, the CPO steps that restore feasibility, ``recovery`` or
+        not): the constraint decreases; the objective may rise, as the dual's step trades it for feasibility.
     """
     frac = 1.0
+    restoring = recovery or constraint0 > bound
     for k in range(max_backtracks + 1):
         obj, con, dist = evaluate(frac * step)
         finite = all(math.isfinite(v) for v in (obj, con, dist))
         if finite and dist <= delta:
-            if recovery and con < constraint0:
+            if restoring and con < constraint0:
                 return LineSearchResult(True, frac, k, obj, con, dist)
-            if not recovery and obj < objective0 and con <= max(bound, constraint0):
+            if not restoring and obj < objective0 and con <= bound:
                 return LineSearchResult(True, frac, k, obj, con, dist)
         frac *= ratio
     return LineSearchResult(False, 0.0, max_backtracks, objective0, constraint0, 0.0)
