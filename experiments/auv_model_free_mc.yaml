@@ -32,10 +32,10 @@ data:
 eval_steps: 300
 
 training:
-  targets: monte_carlo     # rollouts on the plant itself
-  batch: 1024              # plant rollouts cost 40 MuJoCo substeps per step: a smaller batch per PI iteration
+  targets: monte_carlo     # rollouts on the plant itself, started at buffer states
+  batch: 256               # plant rollouts cost 40 MuJoCo substeps per step: a small batch per PI iteration
 pev:
-  n_p: 30                  # 30 plant steps then the critic's bootstrap (null: full Monte Carlo, gamma^T < 1e-4)
+  n_p: null                # Monte-Carlo returns (Remark 8): rollouts until gamma^T < 1e-4 (180 steps), no bootstrap
 constraint:
   tolerance: 0.03
 pim:
