@@ -109,3 +109,10 @@ def test_tampered_policy_is_refused(tmp_path):
     (tmp_path / "policy.safetensors").write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json}")
     with pytest.raises(UserError, match="policy"):
         sadp_mf.load_policy(tmp_path)
+
+
+def test_adhdp_baseline_runs_unconstrained(tmp_path):
+    cfg = load_config(SMOKE, ["pim.method=gradient", "training.pi_iterations=2"])
+    result = run_experiment(cfg, tmp_path / "adhdp")
+    log = (tmp_path / "adhdp" / "log.csv").read_text()
+    assert result["pi_iterations"] == 2 and ",gradient," in log
