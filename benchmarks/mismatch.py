@@ -14,6 +14,8 @@ from pathlib import Path
 
 from sadp_mf.baselines.mpc import reference_optimum
 from sadp_mf.config import load_config
+from sadp_mf.errors import DivergenceError
+from sadp_mf.policy import read_metrics
 from sadp_mf.run import run_experiment
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,7 +33,12 @@ def main() -> None:
         for mode in ("model_based", "model_free"):
             cfg = load_config(ROOT / "experiments" / "auv_mismatch.yaml", [*sets, f"mode={mode}"])
             out = args.out / f"d{damping}_k{rudder}_{mode}"
-            m = run_experiment(cfg, out, force=True)
+            try:
+                m = read_metrics(out) if (out / "metrics.json").is_file() else run_experiment(cfg, out, force=True)
+            except DivergenceError as e:  # a result too: the mode cannot learn this plant with these settings
+                rows.append({"damping_scale": damping, "rudder_gain_scale": rudder, "mode": mode, "diverged": str(e)})
+                print(json.dumps(rows[-1]), flush=True)
+                continue
             rows.append(
                 {
                     "damping_scale": damping,
@@ -50,6 +57,11 @@ def main() -> None:
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
+        if "diverged" in r:
+            lines.append(
+                f"| {r['damping_scale']} | {r['rudder_gain_scale']} | {r['mode']} | diverged: {r['diverged']} | | | | |"
+            )
+            continue
         lines.append(
             f"| {r['damping_scale']} | {r['rudder_gain_scale']} | {r['mode']} | {r['closed_loop_discounted']:.3f} "
             f"| {r['optimum']:.3f} | {r['gap_percent']:+.1f} % | {r['violations']} | {r['max_abs_psi']:.3f} |"
