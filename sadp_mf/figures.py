@@ -117,6 +117,14 @@ def iterates(run_dir: Path) -> tuple[list[DeployedPolicy], list[int], bool]:
     return [load_policy(run_dir)], [-1], False
 
 
+def _save(fig, path: Path) -> Path:
+    """Lay out, write and close a figure."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
 def fig3(rows: list[Row], out: Path) -> Path | None:
     """Fig. 3: states and input from x0 of every PI iterate, SADP (first SADP row) vs ADHDP (first ADHDP row)."""
     from sadp_mf.compare import roll
@@ -214,11 +222,7 @@ def fig4(rows: list[Row], out: Path) -> Path | None:
         ax.set_ylim(-1.3 * om, 1.3 * om)
     axes[0].set_ylabel("disturbance w [-] (moment 4.58 w N m)")
     fig.suptitle("Fig. 4: the learned disturbance policy from x0 on the MuJoCo plant", fontsize=12)
-    fig.tight_layout()
-    path = out / "fig4.png"
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return _save(fig, out / "fig4.png")
 
 
 def fig5(rows: list[Row], out: Path) -> Path | None:
@@ -256,11 +260,7 @@ def fig5(rows: list[Row], out: Path) -> Path | None:
         ax.legend(fontsize=9)
     note = "" if picks[0].kind == "sadp" else " (no SADP row: trained rows shown)"
     fig.suptitle(f"Fig. 5: learned vs actual cost-to-go along the closed loop from x0{note}", fontsize=12)
-    fig.tight_layout()
-    path = out / "fig5.png"
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return _save(fig, out / "fig5.png")
 
 
 def fig6(rows: list[Row], out: Path, seed: int = 0) -> Path | None:
@@ -298,11 +298,7 @@ def fig6(rows: list[Row], out: Path, seed: int = 0) -> Path | None:
         "the same for every controller)",
         fontsize=12,
     )
-    fig.tight_layout()
-    path = out / "fig6.png"
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return _save(fig, out / "fig6.png")
 
 
 def fig7(rows: list[Row], out: Path) -> Path | None:
@@ -347,11 +343,7 @@ def fig7(rows: list[Row], out: Path) -> Path | None:
     else:
         title = "Fig. 7: computation time of the control" + (" (no MPC row)" if not mpc else " (no SADP row)")
     ax.set_title(title, fontsize=11)
-    fig.tight_layout()
-    path = out / "fig7.png"
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return _save(fig, out / "fig7.png")
 
 
 def pi_seconds(run_dir: Path) -> list[float]:
