@@ -37,9 +37,10 @@ data:
 
 eval_steps: 300
 
+training:
+  constraint_pool: 16384
 constraint:
-  # The PIM constraint uses the learned J_c network only; its error (mean ~0.01) calls for a looser tolerance
-  # than the model-based mode's 0.005 (h units: 0.03 is about 0.01 rad), or recovery steps chase network noise.
-  tolerance: 0.03
+  tolerance: -0.02         # margin for the learned J_c's error, as in auv_model_free.yaml
+  ratchet_slack: 0.002
 pim:
   max_infeasible: 20

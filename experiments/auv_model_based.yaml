@@ -29,3 +29,6 @@ data:
   disturbance: {kind: uniform, amplitude: 0.05}
 
 eval_steps: 300
+
+pim:
+  constraint_margin: 0.02  # J_c through eq. (67) is exact for the model: steps along the active pieces aim 0.02 inside

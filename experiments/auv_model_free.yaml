@@ -30,9 +30,17 @@ data:
 
 eval_steps: 300
 
+training:
+  constraint_pool: 16384   # buffer states tried as constraint states: dense enough to pin the policy near the
+                           # edge of the viability kernel, where the learned J_c is least accurate
 constraint:
-  # The PIM constraint uses the learned J_c network only; its error (mean ~0.01) calls for a looser tolerance
-  # than the model-based mode's 0.005 (h units: 0.03 is about 0.01 rad), or recovery steps chase network noise.
-  tolerance: 0.03
+  # The PIM constraint uses the learned J_c network only. Its error (mean ~0.008, 99th percentile of the
+  # under-estimate ~0.03 against plant rollouts) is absorbed by a margin: J_c <= -0.02 (h units, 0.007 rad inside
+  # the box) at the constraint states, and a state the network puts above it may rise by at most 0.002 per PIM.
+  # States the initial policy keeps within +0.02 are constraint states too (admission): the ratchet holds those
+  # above the tolerance at their current J_c, so the states at the edge of the viable set keep their braking.
+  tolerance: -0.02
+  admission: 0.02
+  ratchet_slack: 0.002
 pim:
   max_infeasible: 20

@@ -37,6 +37,7 @@ training:
 pev:
   n_p: null                # Monte-Carlo returns (Remark 8): rollouts until gamma^T < 1e-4 (180 steps), no bootstrap
 constraint:
-  tolerance: 0.03
+  tolerance: -0.02        # margin for the learned J_c's error, as in auv_model_free.yaml
+  ratchet_slack: 0.002
 pim:
   max_infeasible: 20

@@ -207,17 +207,27 @@ class ConstraintConfig(_Section):
     """Conservativeness gamma_c of the CBF condition (10)."""
     temperature: PositiveFloat = 0.002
     """tau of the log-sum-exp bound of the max over the horizon (and of the gradient surrogate over states)."""
-    adversary: Literal["opposing", "learned"] = "learned"
-    """Disturbance of the J_c rollouts: opposing (w = -omega_m sign(u), fights the rudder at its bound) or the
-    learned disturbance policy."""
+    adversary: Literal["extremes", "opposing", "learned"] = "extremes"
+    """Disturbance of the J_c rollouts, J_c the max over them: extremes (w = +omega_m and w = -omega_m held over
+    the horizon, two rollouts), opposing (w = -omega_m sign(u), fights the rudder) or the learned disturbance
+    policy (eq. 60)."""
     action_noise: Annotated[float, Field(ge=0)] = 0.05
     """Std (rad) of the noise on the policy's action in the J_c network's training tuples (model-free)."""
-    state_temperature: PositiveFloat = 0.02
-    """tau_s of the log-sum-exp aggregate of J_c over the constraint states (the PIM constraint's smooth part)."""
-    aggregate_slack: Annotated[float, Field(ge=0)] = 0.002
-    """How much the log-sum-exp aggregate of J_c over the constraint states may rise in one PIM."""
-    tolerance: Annotated[float, Field(ge=0)] = 0.005
-    """The PIM keeps max J_c <= tolerance over the states whose J_c is <= tolerance under the current policy."""
+    tolerance: Annotated[float, Field(gt=-1, lt=1)] = 0.0
+    """The PIM keeps J_c <= tolerance (h units, 1 = the whole box half-width) at the constraint states, those
+    where the initial policy has J_c <= tolerance. Negative: a safety margin (-0.02 is 0.007 rad inside the
+    box), e.g. for the learned J_c's error; positive: a slight violation is tolerated."""
+    admission: float | None = None
+    """A pool state becomes a constraint state if the initial policy's J_c there is <= admission (None: the
+    tolerance). Above the tolerance, the ratchet holds it at its current J_c: with a negative tolerance, states
+    near the edge of the viable set (where the policy must brake hard) are still constrained."""
+    ratchet: bool = True
+    """A constraint state whose current J_c is above the tolerance is held to its current J_c (it may not get
+    worse) instead of the tolerance: the learned J_c's error then pins a state instead of forcing recovery steps
+    that chase the network's noise. Off: every state is held to the tolerance (recovery when one exceeds it)."""
+    ratchet_slack: Annotated[float, Field(ge=0)] = 0.0
+    """How much a state held by the ratchet may rise in one PIM (h units): room for the second-order rise of a
+    step along many pinned states at once."""
     lr: PositiveFloat = 2e-3
     """Adam learning rate alpha_s of the constraint-cost network."""
     steps: PositiveInt = 300
@@ -251,6 +261,14 @@ class PIMConfig(_Section):
     """Adam learning rate alpha_w of the disturbance network (gradient ascent, eq. 61)."""
     disturbance_steps: PositiveInt = 20
     """Ascent steps of the disturbance network per PI iteration."""
+    constraint_margin: Annotated[float, Field(ge=0)] = 0.005
+    """The linearised PIM constraint is c + b'Delta <= -constraint_margin (h units): steps along an active
+    constraint aim this far inside it, so that its curvature does not make every line-search step infeasible."""
+    pieces: PositiveInt = 32
+    """The max over the constraint states is linearised by its nearly active pieces, at most this many (1: by the
+    current maximiser alone, the plain CPO step)."""
+    piece_window: Annotated[float, Field(ge=0)] = 0.02
+    """States whose J_c is within this (h units) of the max are the nearly active pieces."""
     max_infeasible: PositiveInt = 10
     """Consecutive infeasible (recovery) PIM steps that stop the run as diverged."""
 
@@ -268,7 +286,7 @@ class TrainingConfig(_Section):
     """DeltaV_eps: stop when the mean |V_{i+1} - V_i| over the monitor states is below it."""
     batch: PositiveInt = 4096
     """Start tuples drawn from D_M per PI iteration."""
-    initial_q_scale: PositiveFloat = 3.0
+    initial_q_scale: PositiveFloat = 30.0
     """The initial admissible policy is a saturated LQR of an identified linear model with Q scaled by this."""
     constraint_pool: PositiveInt = 4096
     """States drawn inside the box to find the constraint states (those the initial policy keeps safe)."""

@@ -28,6 +28,22 @@ def test_reference_optimum_matches_known_values():
     assert free["discounted_cost"] < con["discounted_cost"]
 
 
+def test_robust_optimum_keeps_the_trajectory_in_the_viability_kernel():
+    from sadp_mf.viability import viable_kernel
+
+    cfg = Config()
+    kernel = viable_kernel(cfg, 0.05, grid=121)
+    rob = reference_optimum(cfg, horizon=200, kernel=kernel)
+    assert rob["success"]
+    psi, r = rob["states"][1:, 0], rob["states"][1:, 1]
+    assert np.all(psi >= np.interp(r, kernel.r_nodes, kernel.lower) - 1e-6)  # the rows, linearly interpolated
+    assert np.all(psi <= np.interp(r, kernel.r_nodes, kernel.upper) + 1e-6)
+    # the nominal optimum's braking is gentler than full rudder against |w| <= 0.05 and it ends at r = 0 on the
+    # bound, where the rudder holds it: it is robustly viable, so the robust optimum is the nominal one
+    nominal = reference_optimum(cfg, horizon=200)["discounted_cost"]
+    assert nominal - 1e-6 <= rob["discounted_cost"] <= 1.02 * nominal
+
+
 def test_mpc_closed_loop_on_eq67_respects_bounds():
     cfg = Config(mpc=MPCConfig(horizon=40))
     mpc = MPCController(cfg)

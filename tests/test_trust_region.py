@@ -7,7 +7,7 @@ import pytest
 import torch
 from scipy.optimize import minimize
 
-from sadp_mf.sadp.trust_region import conjugate_gradient, line_search, solve_dual
+from sadp_mf.sadp.trust_region import conjugate_gradient, line_search, solve_bundle, solve_dual
 
 
 @pytest.fixture(autouse=True)
@@ -124,3 +124,131 @@ def test_infeasible_start_accepts_the_active_step_that_restores_the_constraint()
     ev = lambda s: (float(g @ s), c + float(b @ s), 0.5 * float(s @ s))  # noqa: E731 - exact linear model
     res = line_search(sol.step, ev, objective0=0.0, constraint0=c, delta=delta * (1 + 1e-9), recovery=False)
     assert res.accepted and res.constraint < c and res.objective > 0
+
+
+def _bundle(H, g, B, c, delta):
+    hvp = lambda v: H @ v  # noqa: E731
+    Hinv_B = torch.stack([conjugate_gradient(hvp, B[:, k], 50) for k in range(B.shape[1])], 1)
+    return solve_bundle(g, B, c, delta, conjugate_gradient(hvp, g, 50), Hinv_B)
+
+
+@pytest.mark.parametrize("seed", [4, 5, 6])
+def test_bundle_of_pieces_matches_brute_force_with_several_constraints(seed):
+    # min g'x s.t. c_k + b_k'x <= 0 (K = 3 pieces of a max), x'Hx/2 <= delta: the aggregated analytic step must
+    # satisfy every piece and reach the brute-force optimum
+    H, g, _ = _problem(seed, n=5)
+    rng = np.random.default_rng(seed)
+    B = torch.tensor(rng.normal(size=(5, 3)))
+    B[:, 0] = -g + 0.2 * B[:, 0]  # the objective's descent raises the pieces: they bind
+    B[:, 1] = -g + 0.2 * B[:, 1]
+    c = torch.tensor([-0.01, -0.02, -0.5])
+    delta = 0.01
+    sol, weights = _bundle(H, g, B, c, delta)
+    Hn, gn, Bn, cn = H.numpy(), g.numpy(), B.numpy(), c.numpy()
+    cons = [
+        {"type": "ineq", "fun": lambda x: -(cn + Bn.T @ x)},
+        {"type": "ineq", "fun": lambda x: delta - 0.5 * x @ Hn @ x},
+    ]
+    ref = min(
+        (
+            minimize(
+                lambda x: gn @ x,
+                np.random.default_rng(s).normal(size=5) * 0.05,
+                constraints=cons,
+                method="SLSQP",
+                options={"ftol": 1e-12, "maxiter": 500},
+            )
+            for s in range(10)
+        ),
+        key=lambda r: r.fun if (cn + Bn.T @ r.x).max() <= 1e-7 else math.inf,
+    )
+    x = sol.step.numpy()
+    assert (cn + Bn.T @ x).max() <= 1e-6  # every piece, not just the maximiser's
+    assert 0.5 * x @ Hn @ x <= delta * (1 + 1e-6)
+    assert gn @ x == pytest.approx(ref.fun, abs=1e-5)
+    assert sol.case == "active" and float(weights.sum()) == pytest.approx(1.0)
+    # the single-gradient step of the maximiser alone violates the other binding piece
+    single = _solve(H, g, B[:, 0], float(c[0]), delta).step.numpy()
+    assert (cn + Bn.T @ single).max() > 1e-4
+
+
+def test_bundle_is_the_single_dual_for_one_piece_and_recovers_when_no_point_is_feasible():
+    H, g, b = _problem(7)
+    delta = 0.01
+    one, _ = _bundle(H, g, b[:, None], torch.tensor([-0.05]), delta)
+    torch.testing.assert_close(one.step, _solve(H, g, b, -0.05, delta).step)
+    # two opposed pieces that no step in the trust region can both satisfy: recovery lowers the max of them
+    B = torch.stack([b, -b], 1)
+    c = torch.tensor([0.5, 0.5])
+    sol, w = _bundle(H, g, B, c, delta)
+    assert sol.case == "recovery"
+    assert float((c + B.T @ sol.step).max()) <= 0.5 + 1e-9
+
+
+def test_batched_conjugate_gradient_matches_column_by_column():
+    H, g, b = _problem(8, n=6)
+    rhs = torch.stack([g, b, g - 2 * b], 1)
+    X = conjugate_gradient(lambda V: H @ V, rhs, iters=50)
+    for k in range(3):
+        torch.testing.assert_close(X[:, k], conjugate_gradient(lambda v: H @ v, rhs[:, k], iters=50))
+
+
+def test_pim_step_keeps_every_piece_of_the_max_and_the_trust_region():
+    # a small actor; the objective pulls u(x) up everywhere, three pieces forbid u(x_k) > u_0(x_k) + 0.01: every
+    # accepted step lowers the objective, keeps every piece <= 0 (not only the maximiser's) and D <= delta
+    from sadp_mf.nets import Actor
+    from sadp_mf.sadp.improvement import improve_policy
+
+    torch.manual_seed(0)
+    actor = Actor(torch.ones(2), torch.tensor([0.79]), [8], "tanh").double()
+    states = torch.rand(256, 2, dtype=torch.float64) * 2 - 1
+    xk = states[:3]
+    with torch.no_grad():
+        u_ref = actor(xk)[:, 0].clone()
+
+    def objective(a):
+        return -a(states).mean()
+
+    def constraint(a, index):
+        v = a(xk)[:, 0] - u_ref - 0.01
+        return v if index is None else v[index]
+
+    for _ in range(5):
+        log = improve_policy(
+            actor,
+            states,
+            objective=objective,
+            constraint=constraint,
+            delta=1e-3,
+            damping=1e-3,
+            cg_iters=30,
+            backtracks=15,
+            backtrack_ratio=0.7,
+            margin=0.002,
+            pieces=3,
+            window=0.05,
+        )
+        with torch.no_grad():
+            assert float(constraint(actor, None).max()) <= 1e-12
+        assert log.distance <= 1e-3 * (1 + 1e-9)
+        assert log.accepted and log.objective_after < log.objective_before
+
+
+def test_gauss_newton_products_equal_the_hessian_of_the_distance():
+    # H of D(theta) = mean ||u_theta(x) - u_0(x)||^2 at theta0, by double backward, against (2/N) J'J v
+    from sadp_mf.nets import Actor
+    from sadp_mf.sadp.improvement import _output_jacobian
+
+    torch.manual_seed(1)
+    actor = Actor(torch.ones(2), torch.tensor([0.79]), [8], "relu").double()
+    x = torch.rand(64, 2, dtype=torch.float64) * 2 - 1
+    params = list(actor.parameters())
+    with torch.no_grad():
+        u0 = actor(x)
+    d = ((actor(x) - u0) ** 2).sum(-1).mean()
+    grad = torch.cat([g.reshape(-1) for g in torch.autograd.grad(d, params, create_graph=True)])
+    v = torch.randn(grad.shape[0], dtype=torch.float64)
+    hv = torch.cat([h.reshape(-1) for h in torch.autograd.grad(grad @ v, params)])
+    J = _output_jacobian(actor, x)
+    assert J.shape == (64, grad.shape[0])
+    torch.testing.assert_close((2.0 / 64) * (J.T @ (J @ v)), hv)

@@ -344,6 +344,7 @@ def reference_optimum(
     margin: float = 0.0,
     *,
     unconstrained: bool = False,
+    kernel=None,
     substeps: int = 8,
     tol: float = 1e-10,
     max_iter: int = 1000,
@@ -360,6 +361,11 @@ def reference_optimum(
         horizon: number of control steps T.
         margin: tightening of the hard state bounds.
         unconstrained: drop the state box (input bound kept).
+        kernel: a robust viability kernel (``sadp_mf.viability.Kernel``) for |w| <= A: the states x_1..x_T must
+            also lie in it, L(r_t) <= psi_t <= U(r_t) (linear interpolation of its rows; the kernel's own cell rule
+            is slightly stricter). This is the robust
+            optimum: the cheapest nominal trajectory from every state of which some input keeps the box against
+            every disturbance |w| <= A, a lower bound on the nominal cost of any robustly safe policy.
         substeps: RK4 steps per control period.
         tol, max_iter: IPOPT settings.
 
@@ -395,6 +401,15 @@ def reference_optimum(
     if not unconstrained:
         for i, b in bounds.hard:
             lbx[2 + i : nx : 2], ubx[2 + i : nx : 2] = -b, b
+    lbg, ubg = [0.0] * (2 * (T + 1)), [0.0] * (2 * (T + 1))
+    if kernel is not None:
+        rows = np.asarray(kernel.r_nodes, dtype=float)
+        lo = ca.interpolant("kernel_lower", "linear", [rows], np.asarray(kernel.lower, dtype=float))
+        hi = ca.interpolant("kernel_upper", "linear", [rows], np.asarray(kernel.upper, dtype=float))
+        for t in range(1, T + 1):
+            g += [X[0, t] - lo(X[1, t]), hi(X[1, t]) - X[0, t]]  # L(r) <= psi <= U(r)
+            lbg += [0.0, 0.0]
+            ubg += [np.inf, np.inf]
     solver = ca.nlpsol(
         "reference",
         "ipopt",
@@ -409,7 +424,7 @@ def reference_optimum(
         Ug[t] = np.clip(-(K @ Xg[t])[0], -u_bar, u_bar)
         Xg[t + 1] = np.asarray(F(Xg[t], Ug[t])).ravel()
     z0 = np.concatenate([np.clip(Xg.ravel(), lbx[:nx], ubx[:nx]), Ug])
-    sol = solver(x0=z0, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
+    sol = solver(x0=z0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
     status = solver.stats()["return_status"]
     z = np.asarray(sol["x"]).ravel()
     states = z[:nx].reshape(T + 1, 2)

@@ -23,13 +23,36 @@ from sadp_mf.errors import DivergenceError
 from sadp_mf.nets import Actor, ConstraintCost, Critic, Disturbance
 from sadp_mf.plants.base import Plant
 from sadp_mf.problem import make_box, make_utility
-from sadp_mf.sadp.constraint import safe_cost, smooth_max
+from sadp_mf.sadp.constraint import safe_cost
 from sadp_mf.sadp.improvement import gradient_step, improve_policy, update_disturbance
 from sadp_mf.sadp.initial import fit_initial_actor, initial_gain
 from sadp_mf.sadp.pev import evaluate_policy, fit_constraint_cost
-from sadp_mf.sadp.rollout import ModelSource, PlantSource, mc_horizon, rollout_targets
+from sadp_mf.sadp.rollout import ModelSource, PlantSource, concat_rollouts, mc_horizon, rollout_targets
 
 DTYPE = torch.float64
+
+
+class ConstantDisturbance(nn.Module):
+    """w(x) = w for every state: a disturbance held at one value. (B, n) -> (B, k)."""
+
+    def __init__(self, w: torch.Tensor):
+        super().__init__()
+        self.register_buffer("w", w)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.w.expand(x.shape[0], -1)
+
+
+class _Detached(nn.Module):
+    """A disturbance policy evaluated without gradient."""
+
+    def __init__(self, fn):
+        super().__init__()
+        self.fn = fn
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return self.fn(x)
 
 
 class SADP:
@@ -64,10 +87,10 @@ class SADP:
             with torch.no_grad():  # start the disturbance player near w = 0
                 self.disturbance.net[-1].weight.mul_(0.01)
                 self.disturbance.net[-1].bias.zero_()
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.pev.lr)
-        self.jc_opt = torch.optim.Adam(self.jc_net.parameters(), lr=cfg.constraint.lr)
-        self.dist_opt = torch.optim.Adam(self.disturbance.parameters(), lr=cfg.pim.disturbance_lr)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.pim.actor_lr)  # ADHDP only
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.pev.lr, foreach=True)
+        self.jc_opt = torch.optim.Adam(self.jc_net.parameters(), lr=cfg.constraint.lr, foreach=True)
+        self.dist_opt = torch.optim.Adam(self.disturbance.parameters(), lr=cfg.pim.disturbance_lr, foreach=True)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.pim.actor_lr, foreach=True)  # ADHDP only
 
         self.monte_carlo_targets = cfg.mode == "model_free" and cfg.training.targets == "monte_carlo"
         if self.monte_carlo_targets:
@@ -100,7 +123,7 @@ class SADP:
 
         The constraint states are the states of a pool drawn inside the box from which the initial policy keeps
         the box (J_c <= tolerance, by rollouts from the mode's source under the constraint adversary, see
-        ``_adversary``): states known to be viable. The PIM keeps J_c <= tolerance on them in every iteration;
+        ``_adversaries``): states known to be viable. The PIM keeps J_c <= tolerance on them in every iteration;
         one that becomes unsafe is pushed back (the constraint's active and recovery cases), never dropped.
         """
         cfg = self.cfg
@@ -114,7 +137,9 @@ class SADP:
 
         with torch.no_grad():
             _, jc = self._constraint_targets(pool, self.actor(pool))
-        self.cstates = pool[jc <= cfg.constraint.tolerance]  # also reported (not used) by the unconstrained ADHDP
+        admission = cfg.constraint.tolerance if cfg.constraint.admission is None else cfg.constraint.admission
+        # also reported (not used) by the unconstrained ADHDP
+        self.cstates = pool[self._robust(jc, pool.shape[0]) <= admission]
         if cfg.mode == "model_free" and cfg.pim.method == "trust_region" and self.cstates.shape[0]:
             self._fit_jc(self.rb.sample()["x"].to(DTYPE), cfg.constraint.warmup_steps)  # before the first PIM
         self.init_info = {
@@ -126,40 +151,54 @@ class SADP:
         return self.init_info
 
     # -- helpers -----------------------------------------------------------------------------------------------
-    def _adversary(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:
-        """The disturbance of the J_c rollouts: w = -omega_m sign(u(x)), fighting the rudder at its bound
-        (``constraint.adversary: opposing``), or the learned disturbance policy (``learned``). Detached."""
-        with torch.no_grad():
-            if self.cfg.constraint.adversary == "opposing":
-                return -self.w_bound * torch.sign(actor(x))
-            return self.disturbance(x)
+    def _adversaries(self, actor: nn.Module) -> list[nn.Module]:
+        """The disturbance policies of the J_c rollouts; J_c is the max over them (the disturbance maximises).
+
+        ``constraint.adversary``: ``extremes`` (default) rolls out twice, with w = +omega_m and w = -omega_m held
+        for the whole horizon: the extreme disturbances that push the state to either side of the box (for this
+        plant, cooperative in w, they bound every |w| <= omega_m trajectory of a fixed input sequence);
+        ``opposing``: w = -omega_m sign(u(x)), fighting the rudder; ``learned``: the disturbance policy (eq. 60).
+        The outputs are detached.
+        """
+        mode = self.cfg.constraint.adversary
+        if mode == "extremes":
+            return [ConstantDisturbance(self.w_bound), ConstantDisturbance(-self.w_bound)]
+        if mode == "opposing":
+            return [_Detached(lambda x: -self.w_bound * torch.sign(actor(x)))]
+        return [_Detached(self.disturbance)]
 
     @torch.no_grad()
     def _constraint_targets(self, x0: torch.Tensor, u0: torch.Tensor):
-        """N_c-step rollouts from (x0, u0, adversary) under (u_i, adversary): the tuples' J_c targets, (B,)."""
+        """N_c-step rollouts from (x0, u0, w) under (u_i, w) for each adversary w: the J_c targets.
+
+        Returns (rollouts, J_c) with the S adversaries' tuples stacked, S * B rows (adversary-major), and J_c (S * B,).
+        """
         cfg = self.cfg
-        w0 = self._adversary(x0, self.actor)
-
-        class Adversary(nn.Module):
-            def forward(_, x):
-                return self._adversary(x, self.actor)
-
-        roll = rollout_targets(
-            self.source,
-            x0,
-            u0,
-            w0,
-            None,
-            actor=self.actor,
-            disturbance=Adversary(),
-            utility=self.utility,
-            box=self.box,
-            gamma=cfg.problem.gamma,
-            n_p=1,
-            n_c=cfg.constraint.n_c,
-            monte_carlo=True,
-        )
+        rolls = []
+        for adversary in self._adversaries(self.actor):
+            rolls.append(
+                rollout_targets(
+                    self.source,
+                    x0,
+                    u0,
+                    adversary(x0),
+                    None,
+                    actor=self.actor,
+                    disturbance=adversary,
+                    utility=self.utility,
+                    box=self.box,
+                    gamma=cfg.problem.gamma,
+                    n_p=1,
+                    n_c=cfg.constraint.n_c,
+                    monte_carlo=True,
+                )
+            )
+        roll = concat_rollouts(rolls)
         return roll, safe_cost(roll.h0, roll.h_seq, cfg.constraint.gamma_c, cfg.constraint.temperature)
+
+    def _robust(self, jc: torch.Tensor, n: int) -> torch.Tensor:
+        """Per-state max over the adversaries of J_c given adversary-major, (S * n,) -> (n,)."""
+        return jc.reshape(-1, n).amax(0)
 
     def _fit_jc(self, x0: torch.Tensor, steps: int) -> tuple[float, float]:
         """Fit the J_c network where the constraint is queried: half the start states, half constraint states,
@@ -182,21 +221,29 @@ class SADP:
         return mae, float(target.max())
 
     def _model_safe_cost(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:
-        """J_c(x) by an N_c-step rollout through the model, differentiable in the actor (model-based)."""
-        hs = []
-        xl = x
-        for _ in range(self.cfg.constraint.n_c):
-            u = actor(xl)
-            xl = self.dynamics(xl, u, self._adversary(xl, actor))
-            hs.append(self.box.h(xl))
-        return safe_cost(
-            self.box.h(x), torch.stack(hs, -1), self.cfg.constraint.gamma_c, self.cfg.constraint.temperature
-        )
+        """J_c(x), the max over the adversaries of N_c-step rollouts through the model, differentiable in the actor
+        (model-based)."""
+        per_adversary = []
+        for adversary in self._adversaries(actor):
+            hs = []
+            xl = x
+            for _ in range(self.cfg.constraint.n_c):
+                xl = self.dynamics(xl, actor(xl), adversary(xl))
+                hs.append(self.box.h(xl))
+            per_adversary.append(
+                safe_cost(
+                    self.box.h(x), torch.stack(hs, -1), self.cfg.constraint.gamma_c, self.cfg.constraint.temperature
+                )
+            )
+        return torch.stack(per_adversary).amax(0)
 
     def _safe_cost_now(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:
+        """J_c(x) of the policy `actor`: through the model (model-based) or the J_c network (model-free), max over
+        the adversaries. (B,)."""
         if self.cfg.mode == "model_based":
             return self._model_safe_cost(x, actor)
-        return self.jc_net(x, actor(x), self._adversary(x, actor))
+        u = actor(x)
+        return torch.stack([self.jc_net(x, u, adversary(x)) for adversary in self._adversaries(actor)]).amax(0)
 
     def _start_tuples(self):
         batch = self.rb.sample()
@@ -277,32 +324,24 @@ class SADP:
         states = torch.cat([x0[self.box.h(x0) <= 0], visited])
         cstates = self.cstates  # the robustly viable states fixed at initialisation
         tol = cfg.constraint.tolerance
-        tau_s = cfg.constraint.state_temperature
-        slack = cfg.constraint.aggregate_slack
         with torch.no_grad():
             w_states = self.disturbance(states)
-            jc_now = self._safe_cost_now(cstates, self.actor)
-            agg_now = smooth_max(jc_now, tau_s) if cstates.shape[0] else torch.tensor(0.0)
+            # each state's bound: the tolerance, or its current J_c where that is higher (the ratchet: a state
+            # the current J_c (model or network) puts above the tolerance may not get worse)
+            bound = tol
+            if cfg.constraint.ratchet and cstates.shape[0]:
+                jc_now = self._safe_cost_now(cstates, self.actor)
+                bound = torch.where(jc_now > tol, jc_now + cfg.constraint.ratchet_slack, torch.full_like(jc_now, tol))
 
         def objective(actor: nn.Module) -> torch.Tensor:
             return self.critic(states, actor(states), w_states).mean()  # V_i(x, u(x), w_i(x)), eq. (24)
 
-        def constraint(actor: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
-            # eq. (12) as ONE inequality for all states of the set:
-            #   c = max(A(u) - A(u_i) - slack, max_x J_c(x) - tol) <= 0,
-            # A the log-sum-exp of J_c over the states (>= max; it weights the near-marginal states): the
-            # marginal states may get worse on aggregate by at most `slack` per iteration and no state may exceed
-            # the tolerance. b is the gradient of a smooth version of the binding part (A, or a sharp
-            # log-sum-exp for the max), so that c and b describe the same function.
-            if cstates.shape[0] == 0:
-                zero = 0.0 * sum(p.sum() for p in actor.parameters()) - 1.0
-                return zero, zero
-            jc = self._safe_cost_now(cstates, actor)
-            agg = smooth_max(jc, tau_s)
-            spread, worst = agg - agg_now - slack, jc.max() - tol
-            if worst >= spread:  # the max is the binding part: b from a sharp log-sum-exp of it
-                return worst, smooth_max(jc, cfg.constraint.temperature)
-            return spread, agg
+        def constraint(actor: nn.Module, index: torch.Tensor | None) -> torch.Tensor:
+            # eq. (12) as ONE inequality for all constraint states: c = max_x (J_c(x) - bound(x)) <= 0; the PIM
+            # linearises the max by its nearly active pieces (see solve_bundle).
+            if index is None:
+                return self._safe_cost_now(cstates, actor) - bound
+            return self._safe_cost_now(cstates[index], actor) - (bound[index] if cfg.constraint.ratchet else bound)
 
         if not constrained:  # ADHDP: plain gradient descent on the critic, no state constraint
             pim = gradient_step(self.actor, self.actor_opt, objective, cfg.pim.actor_steps)
@@ -317,6 +356,9 @@ class SADP:
                 cg_iters=cfg.pim.cg_iters,
                 backtracks=cfg.pim.backtracks,
                 backtrack_ratio=cfg.pim.backtrack_ratio,
+                margin=cfg.pim.constraint_margin,
+                pieces=cfg.pim.pieces,
+                window=cfg.pim.piece_window,
             )
         for name in ("lambda1", "lambda2", "q", "s", "c") if constrained else ("objective_after",):
             self._check(f"PIM {name}", getattr(pim, name), i)

@@ -2,9 +2,10 @@
 
 The objective and the constraint enter as callables of the actor, so that both modes share this code:
     objective(actor) -> mean_x V_i(x, u(x), w_i(x))     (the action-dependent critic, both modes)
-    constraint(actor) -> (c, c_smooth): c the aggregated constraint value of eq. (12) (<= 0 is safe) and c_smooth
-                         a smooth surrogate of it whose gradient gives b (model-free: from the learned J_c
-                         network; model-based: from N_c-step rollouts through eq. (67)).
+    constraint(actor, index) -> (S,) the constraint pieces J_c(x_k) - tolerance at the constraint states x_k (all
+                         of them, or those of ``index``); the aggregated constraint of eq. (12) is their max,
+                         c = max_k (J_c(x_k) - tolerance) <= 0 (model-free: J_c from the learned network;
+                         model-based: from N_c-step rollouts through eq. (67)).
 """
 
 from __future__ import annotations
@@ -16,10 +17,10 @@ import torch
 from torch import nn
 
 from sadp_mf.nets import flat_params, set_flat_params
-from sadp_mf.sadp.trust_region import conjugate_gradient, line_search, solve_dual
+from sadp_mf.sadp.trust_region import conjugate_gradient, line_search, solve_bundle
 
 Scalar = Callable[[nn.Module], torch.Tensor]
-Pair = Callable[[nn.Module], tuple[torch.Tensor, torch.Tensor]]
+Pieces = Callable[[nn.Module, torch.Tensor | None], torch.Tensor]
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,8 @@ class PIMLog:
     objective_after: float
     constraint_after: float
     distance: float
+    pieces: int = 1
+    """Pieces of the max over states in the linearisation (the nearly active constraint states)."""
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -52,17 +55,36 @@ def _flat_grad(y: torch.Tensor, params, **kw) -> torch.Tensor:
     )
 
 
+def _output_jacobian(actor: nn.Module, states: torch.Tensor) -> torch.Tensor:
+    """Jacobian of the actor's outputs at the states w.r.t. its parameters, (N * m, P), in parameter order."""
+    from torch.func import functional_call, jacrev, vmap
+
+    theta = {k: v.detach() for k, v in actor.named_parameters()}
+
+    def u_of(th, x):
+        return functional_call(actor, th, (x.unsqueeze(0),))[0]
+
+    jac = vmap(jacrev(u_of), in_dims=(None, 0))(theta, states)  # name -> (N, m, *shape)
+    N = states.shape[0]
+    return torch.cat([jac[k].reshape(N, -1, jac[k][0, 0].numel()) for k in theta], -1).reshape(
+        -1, sum(v.numel() for v in theta.values())
+    )
+
+
 def improve_policy(
     actor: nn.Module,
     states: torch.Tensor,
     *,
     objective: Scalar,
-    constraint: Pair,
+    constraint: Pieces,
     delta: float,
     damping: float,
     cg_iters: int,
     backtracks: int,
     backtrack_ratio: float,
+    margin: float = 0.0,
+    pieces: int = 1,
+    window: float = 0.0,
 ) -> PIMLog:
     """One constrained trust-region step of the actor's parameters (problem (47), dual (55)/(58)).
 
@@ -72,6 +94,11 @@ def improve_policy(
         objective, constraint: see the module docstring; the line search checks the actual c <= 0.
         delta: trust-region size of D(u, u_i) <= delta (eq. 27).
         damping: added to H so that it is positive definite.
+        margin: the linearised subproblem asks c_k + b_k'Delta <= -margin_k of each piece, margin_k = min(margin,
+            a quarter of what the trust region can do to piece k), so that a step along an active constraint aims
+            slightly inside it and its second-order rise is absorbed; the line search checks the actual c <= 0.
+        pieces, window: the max over states is linearised by the pieces within `window` of it, at most `pieces`
+            of them (1: by its maximiser alone, the single-gradient CPO step; see ``solve_bundle``).
     """
     params = [p for p in actor.parameters()]
     theta0 = flat_params(actor)
@@ -80,25 +107,53 @@ def improve_policy(
 
     obj = objective(actor)
     g = _flat_grad(obj, params)  # eq. (48): gradient of the linearised objective (24)
-    con, con_smooth = constraint(actor)
-    b = _flat_grad(con_smooth, params)  # eq. (49): gradient of the linearised constraint (25)
-    c = float(con.detach())  # eq. (50)
+    with torch.no_grad():
+        values = constraint(actor, None)
+    if values.numel() == 0:  # no constraint states: a constant, inactive constraint
+        c, index = -1.0, None
+    else:
+        c = float(values.max())  # eq. (50): the aggregated constraint, max over the states
+        order = torch.argsort(values, descending=True)[:pieces]
+        index = order[values[order] >= c - window]
+    if index is None:
+        cvec, B = torch.tensor([c], dtype=g.dtype), torch.zeros(g.shape[0], 1, dtype=g.dtype)
+    else:
+        vals = constraint(actor, index)
+        cvec = vals.detach()
+        eye = torch.eye(vals.shape[0], dtype=vals.dtype)
+        rows = torch.autograd.grad(vals, params, grad_outputs=eye, is_grads_batched=True, allow_unused=True)
+        B = torch.cat(  # eq. (49): the gradient of each piece, (P, K), in one batched backward pass
+            [
+                (r if r is not None else torch.zeros(vals.shape[0], *p.shape, dtype=vals.dtype)).reshape(
+                    vals.shape[0], -1
+                )
+                for r, p in zip(rows, params, strict=True)
+            ],
+            1,
+        ).T
+    J = _output_jacobian(actor, states)  # (N m, P): d u(x_j) / d theta at theta0
+    n_states = states.shape[0]
 
-    dist = ((actor(states) - u_old) ** 2).sum(-1).mean()  # eq. (26) at theta0 (zero, with its graph)
-    grad_d = _flat_grad(dist, params, create_graph=True)
+    def hvp(V: torch.Tensor) -> torch.Tensor:  # eq. (51): H V with H the Hessian of D (eq. 26) at theta0
+        # D = mean_j ||u(x_j) - u_i(x_j)||^2 vanishes at theta0 with its residuals, so its Hessian there is the
+        # Gauss-Newton matrix (2 / N) J'J: products J'(J V), never H itself
+        return (2.0 / n_states) * (J.T @ (J @ V)) + damping * V
 
-    def hvp(v: torch.Tensor) -> torch.Tensor:  # eq. (51): H v, H the Hessian of D (= Gauss-Newton at theta0)
-        return _flat_grad(grad_d @ v, params, retain_graph=True) + damping * v
-
-    Hinv_g = conjugate_gradient(hvp, g, cg_iters)
-    Hinv_b = conjugate_gradient(hvp, b, cg_iters)
-    sol = solve_dual(g, b, c, delta, Hinv_g, Hinv_b)  # eqs. (55)-(59)
+    Hinv = conjugate_gradient(hvp, torch.cat([g[:, None], B], 1), cg_iters)  # H^-1 [g, B] by CG
+    Hinv_g, Hinv_B = Hinv[:, 0], Hinv[:, 1:]
+    # per piece at most a quarter of the decrease the trust region allows it (sqrt(2 delta b'H^-1 b)), so that a
+    # piece the actor cannot move (e.g. a state at full rudder) does not make the subproblem infeasible
+    reach = torch.sqrt(2 * delta * (B * Hinv_B).sum(0).clamp(min=0.0))
+    sol, _ = solve_bundle(g, B, cvec + torch.clamp(0.25 * reach, max=margin), delta, Hinv_g, Hinv_B)  # (55)-(59)
+    if sol.case == "recovery" and c <= 0:  # feasible, only the margins conflict: solve without them
+        sol, _ = solve_bundle(g, B, cvec, delta, Hinv_g, Hinv_B)
 
     def evaluate(step: torch.Tensor) -> tuple[float, float, float]:
         set_flat_params(actor, theta0 + step)
         with torch.no_grad():
             d = float(((actor(states) - u_old) ** 2).sum(-1).mean())  # actual D, not 1/2 D'HD
-            return float(objective(actor)), float(constraint(actor)[0]), d
+            values = constraint(actor, None)
+            return float(objective(actor)), float(values.max()) if values.numel() else -1.0, d
 
     if sol.case == "degenerate" or not torch.isfinite(sol.step).all():
         ls_ok, frac, k, obj1, con1, d1 = False, 0.0, 0, float(obj.detach()), c, 0.0
@@ -123,7 +178,21 @@ def improve_policy(
         )
     set_flat_params(actor, theta0 + frac * sol.step if ls_ok else theta0)  # eq. (52)
     return PIMLog(
-        sol.case, sol.lambda1, sol.lambda2, sol.q, sol.r, sol.s, c, frac, k, ls_ok, float(obj.detach()), obj1, con1, d1
+        sol.case,
+        sol.lambda1,
+        sol.lambda2,
+        sol.q,
+        sol.r,
+        sol.s,
+        c,
+        frac,
+        k,
+        ls_ok,
+        float(obj.detach()),
+        obj1,
+        con1,
+        d1,
+        B.shape[1] if index is not None else 0,
     )
 
 
@@ -139,7 +208,7 @@ def gradient_step(actor: nn.Module, opt: torch.optim.Optimizer, objective: Scala
     with torch.no_grad():
         after = float(objective(actor))
     nan = float("nan")
-    return PIMLog("gradient", nan, nan, nan, nan, nan, nan, 1.0, 0, True, before, after, nan, nan)
+    return PIMLog("gradient", nan, nan, nan, nan, nan, nan, 1.0, 0, True, before, after, nan, nan, 0)
 
 
 def update_disturbance(

@@ -114,6 +114,15 @@ def rollout_targets(
     return Rollouts(x0, u0, w0, ret, x_boot, box.h(x0), h_seq, xs.reshape(-1, n))
 
 
+def concat_rollouts(rolls: list[Rollouts]) -> Rollouts:
+    """Stack the samples of several batches of rollouts (same N_p, N_c) into one."""
+    if len(rolls) == 1:
+        return rolls[0]
+    cat = lambda name: torch.cat([getattr(r, name) for r in rolls])  # noqa: E731
+    x_boot = None if rolls[0].x_boot is None else cat("x_boot")
+    return Rollouts(cat("x0"), cat("u0"), cat("w0"), cat("ret"), x_boot, cat("h0"), cat("h_seq"), cat("visited"))
+
+
 def mc_horizon(gamma: float, tolerance: float) -> int:
     """Smallest T with gamma^T < tolerance (the Monte-Carlo horizon of N_p -> infinity)."""
     if gamma >= 1.0:

@@ -13,28 +13,37 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 Hvp = Callable[[torch.Tensor], torch.Tensor]
 
 
 def conjugate_gradient(hvp: Hvp, rhs: torch.Tensor, iters: int = 20, tol: float = 1e-12) -> torch.Tensor:
-    """Solve H x = rhs for a symmetric positive-definite H given only products H v."""
-    x = torch.zeros_like(rhs)
-    r = rhs.clone()
-    p = r.clone()
-    rr = r @ r
+    """Solve H x = rhs for a symmetric positive-definite H given only products H v.
+
+    rhs is (P,) or (P, K): K independent systems solved together (one batched product per iteration, each column
+    with its own step sizes; a converged column stops moving). ``hvp`` maps (P,) -> (P,) or (P, K) -> (P, K).
+    """
+    single = rhs.dim() == 1
+    R = rhs.reshape(rhs.shape[0], -1).clone()
+    X = torch.zeros_like(R)
+    Pd = R.clone()
+    rr = (R * R).sum(0)
     for _ in range(iters):
-        if rr <= tol:
+        live = rr > tol
+        if not bool(live.any()):
             break
-        Hp = hvp(p)
-        alpha = rr / (p @ Hp)
-        x += alpha * p
-        r -= alpha * Hp
-        rr_new = r @ r
-        p = r + (rr_new / rr) * p
+        HP = hvp(Pd[:, 0]).reshape(-1, 1) if single else hvp(Pd)
+        pHp = (Pd * HP).sum(0)
+        alpha = torch.where(live, rr / torch.where(live, pHp, torch.ones_like(pHp)), torch.zeros_like(rr))
+        X += alpha * Pd
+        R -= alpha * HP
+        rr_new = (R * R).sum(0)
+        beta = torch.where(live, rr_new / torch.where(live, rr, torch.ones_like(rr)), torch.zeros_like(rr))
+        Pd = R + beta * Pd
         rr = rr_new
-    return x
+    return X[:, 0] if single else X
 
 
 @dataclass(frozen=True)
@@ -97,6 +106,90 @@ def solve_dual(
     step = -(Hinv_g + lam1 * Hinv_b) / lam2  # eq. (59)
     case = "active" if lam1 > 0 else "unconstrained"
     return DualSolution(case, lam1, lam2, step, q, r, s, c)
+
+
+def _max_concave(fun, grad, x0, bounds, constraints=()):
+    """Maximise a smooth concave function of a few variables (SLSQP on its negative, analytic gradient)."""
+    from scipy.optimize import minimize
+
+    res = minimize(
+        lambda x: -fun(x),
+        x0,
+        jac=lambda x: -grad(x),
+        method="SLSQP",
+        bounds=bounds,
+        constraints=constraints,
+        options={"ftol": 1e-14, "maxiter": 200},
+    )
+    return res.x, float(fun(res.x))
+
+
+def solve_bundle(
+    g: torch.Tensor, B: torch.Tensor, c: torch.Tensor, delta: float, Hinv_g: torch.Tensor, Hinv_B: torch.Tensor
+) -> tuple[DualSolution, torch.Tensor]:
+    """The dual (58) for the aggregated constraint max_k (c_k + b_k' Delta) <= 0 linearised by its K nearly
+    active pieces (a bundle of the non-smooth max over states), reduced to ONE inequality and its analytic dual.
+
+    The max over thousands of constraint states is non-smooth: a single gradient linearises only the piece of the
+    current maximiser, and a step along it raises the other nearly active pieces at first order. With all K
+    pieces, (47) becomes  min g'Delta  s.t.  c + B'Delta <= 0 (K rows),  1/2 Delta'H Delta <= delta, whose dual
+    for fixed multipliers lambda >= 0 of the rows is that of (58) with l1 b = B lambda. So:
+      * infeasible (Remark 7): the best the trust region can do for the max of the rows is
+        max_{mu in simplex} mu'c - sqrt(2 delta mu'S mu) (S = B'H^-1 B); if it is > 0 there is no feasible
+        point: the recovery step of the single constraint with b = B mu;
+      * otherwise lambda maximises the concave dual lambda'c - sqrt(2 delta (q + 2 lambda'r + lambda'S lambda))
+        (r = B'H^-1 g) over lambda >= 0; lambda = 0 is the unconstrained step; else the aggregated constraint
+        b = B lambda / sum(lambda), c = lambda'c / sum(lambda) has the same dual optimum on the ray of lambda,
+        and ``solve_dual`` gives the multipliers l1 = sum(lambda), l2 and the step (59) in closed form.
+    With K = 1 this is ``solve_dual`` itself.
+
+    Args:
+        g: (P,) objective gradient; B: (P, K) constraint pieces' gradients; c: (K,) their values.
+        Hinv_g: (P,); Hinv_B: (P, K) (conjugate gradient on Hessian-vector products).
+
+    Returns:
+        (the solution, with q, r, s, c of the aggregated constraint; the weights (K,) of the pieces in b).
+    """
+    K = B.shape[1]
+    if K == 1:
+        return solve_dual(g, B[:, 0], float(c[0]), delta, Hinv_g, Hinv_B[:, 0]), torch.ones(1, dtype=g.dtype)
+    S = (B.T @ Hinv_B).double().numpy()
+    S = 0.5 * (S + S.T)
+    r = (B.T @ Hinv_g).double().numpy()
+    q = float(g @ Hinv_g)
+    cv = c.double().numpy()
+
+    def worst(mu):  # min over the trust region of mu'(c + B'Delta), for mu on the simplex
+        return float(mu @ cv - math.sqrt(max(2 * delta * float(mu @ S @ mu), 0.0)))
+
+    def worst_grad(mu):
+        quad = max(float(mu @ S @ mu), 1e-300)
+        return cv - math.sqrt(2 * delta / quad) * (S @ mu)
+
+    mu0 = np.zeros(K)
+    mu0[int(np.argmax(cv))] = 1.0
+    mu, best = _max_concave(worst, worst_grad, mu0, [(0.0, 1.0)] * K, ({"type": "eq", "fun": lambda m: m.sum() - 1.0},))
+    if best > 0:  # no point of the trust region satisfies every linearised piece: recovery along B mu
+        w = torch.as_tensor(np.clip(mu, 0, None), dtype=g.dtype)
+        w = w / w.sum()
+        return solve_dual(g, B @ w, float(w @ c), delta, Hinv_g, Hinv_B @ w), w
+
+    def dual(lam):
+        quad = max(q + 2 * float(lam @ r) + float(lam @ S @ lam), 0.0)
+        return float(lam @ cv) - math.sqrt(2 * delta * quad)
+
+    def dual_grad(lam):
+        quad = max(q + 2 * float(lam @ r) + float(lam @ S @ lam), 1e-300)
+        return cv - math.sqrt(2 * delta / quad) * (r + S @ lam)
+
+    lam, _ = _max_concave(dual, dual_grad, np.zeros(K), [(0.0, None)] * K)
+    lam = np.clip(lam, 0.0, None)
+    total = float(lam.sum())
+    if total <= 1e-12:  # unconstrained: b of the current maximiser is only reported
+        w = torch.as_tensor(mu0, dtype=g.dtype)
+    else:
+        w = torch.as_tensor(lam / total, dtype=g.dtype)
+    return solve_dual(g, B @ w, float(w @ c), delta, Hinv_g, Hinv_B @ w), w
 
 
 @dataclass(frozen=True)
