@@ -92,14 +92,30 @@ def _prepare_dir(out: Path, force: bool, resume: bool, cfg: Config) -> None:
                 target.unlink(missing_ok=True)
 
 
+def _check_buffer(path, data, attrs: dict, cfg: Config, plant) -> None:
+    """A reused D_M must come from this plant (MJCF and overrides) and have this problem's widths."""
+    digest = attrs.get("plant_xml_digest")
+    if digest is not None and digest != plant.xml_digest:
+        raise UserError(
+            f"{path}: plant_xml_digest {str(digest)[:12]}... is not this run's plant ({plant.xml_digest[:12]}...): "
+            "the buffer was collected on another plant (MJCF or plant.overrides); collect it again"
+        )
+    widths = {"x": len(cfg.problem.x0), "u": len(cfg.problem.input_bound), "w": 1}
+    for key, n in widths.items():
+        if data[key].shape[-1] != n:
+            raise UserError(f"{path}: dataset {key} has width {data[key].shape[-1]}, the config needs {n}")
+
+
 def load_or_collect(cfg: Config, plant, out: Path | None, *, progress: bool = False, resume: bool = False):
     """D_M from ``data.buffer``, from the run's own out/buffer.h5 when resuming, or freshly collected (and saved
     as out/buffer.h5)."""
     if cfg.data.buffer is not None:
-        data, _ = load_h5(cfg.data.buffer)
+        data, attrs = load_h5(cfg.data.buffer)
+        _check_buffer(cfg.data.buffer, data, attrs, cfg, plant)
         return data
     if resume and out is not None and (out / "buffer.h5").is_file():
-        data, _ = load_h5(out / "buffer.h5")
+        data, attrs = load_h5(out / "buffer.h5")
+        _check_buffer(out / "buffer.h5", data, attrs, cfg, plant)
         return data
     data = collect(plant, cfg, np.random.default_rng(cfg.seed), progress=progress)
     if out is not None:

@@ -60,3 +60,14 @@ def test_user_mistakes_exit_2_with_one_line(tmp_path):
         assert res.returncode == 2, (args, res.stderr)
         lines = [ln for ln in res.stderr.splitlines() if ln.startswith("sadp-mf: error:")]
         assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+
+
+def test_run_refuses_a_buffer_of_another_plant(tmp_path):
+    # D_M collected on a plant with scaled damping is not data of the nominal plant: refused, exit 2, one line
+    buf = tmp_path / "other.h5"
+    res = _cli("collect", SMOKE, "--out", buf, "--transitions", 200, "--set", "plant.overrides.damping_scale=0.7")
+    assert res.returncode == 0, res.stderr
+    res = _cli("run", SMOKE, "--out", tmp_path / "run", "--set", f"data.buffer={buf}")
+    assert res.returncode == 2, res.stderr
+    assert "plant_xml_digest" in res.stderr and res.stderr.strip().count("\n") == 0
+    assert "Traceback" not in res.stderr
