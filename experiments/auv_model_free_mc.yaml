@@ -34,10 +34,12 @@ eval_steps: 300
 training:
   targets: monte_carlo     # rollouts on the plant itself, started at buffer states
   batch: 256               # plant rollouts cost 40 MuJoCo substeps per step: a small batch per PI iteration
+  initial_q_scale: 100     # as in auv_model_free.yaml
 pev:
   n_p: null                # Monte-Carlo returns (Remark 8): rollouts until gamma^T < 1e-4 (180 steps), no bootstrap
 constraint:
   tolerance: -0.02        # margin for the learned J_c's error, as in auv_model_free.yaml
+  admission: 0.02
   ratchet_slack: 0.002
 pim:
   max_infeasible: 20

@@ -206,30 +206,41 @@ class ConstraintConfig(_Section):
     gamma_c: Annotated[float, Field(gt=0, le=1)] = 0.3
     """Conservativeness gamma_c of the CBF condition (10)."""
     temperature: PositiveFloat = 0.002
-    """tau of the log-sum-exp bound of the max over the horizon (and of the gradient surrogate over states)."""
+    """tau of the log-sum-exp bound of the max over the horizon in J_c."""
     adversary: Literal["extremes", "opposing", "learned"] = "extremes"
     """Disturbance of the J_c rollouts, J_c the max over them: extremes (w = +omega_m and w = -omega_m held over
-    the horizon, two rollouts), opposing (w = -omega_m sign(u), fights the rudder) or the learned disturbance
-    policy (eq. 60)."""
+    the horizon, two rollouts; a heuristic worst case with the policy in the loop), opposing (w = -omega_m
+    sign(u), fights the rudder) or the learned disturbance policy (eq. 60)."""
     action_noise: Annotated[float, Field(ge=0)] = 0.05
     """Std (rad) of the noise on the policy's action in the J_c network's training tuples (model-free)."""
     tolerance: Annotated[float, Field(gt=-1, lt=1)] = 0.0
-    """The PIM keeps J_c <= tolerance (h units, 1 = the whole box half-width) at the constraint states, those
-    where the initial policy has J_c <= tolerance. Negative: a safety margin (-0.02 is 0.007 rad inside the
-    box), e.g. for the learned J_c's error; positive: a slight violation is tolerated."""
+    """The PIM keeps J_c <= tolerance (h units, 1 = the whole box half-width) at the constraint states (see
+    admission). Negative: a safety margin (-0.02 is 0.007 rad inside the box), e.g. for the learned J_c's error;
+    positive: a slight violation is tolerated."""
     admission: float | None = None
     """A pool state becomes a constraint state if the initial policy's J_c there is <= admission (None: the
-    tolerance). Above the tolerance, the ratchet holds it at its current J_c: with a negative tolerance, states
-    near the edge of the viable set (where the policy must brake hard) are still constrained."""
+    tolerance; it must be >= the tolerance, and above it only with the ratchet). Above the tolerance, the ratchet
+    holds it at its current J_c: with a negative tolerance, states near the edge of the viable set (where the
+    policy must brake hard) are still constrained."""
     ratchet: bool = True
     """A constraint state whose current J_c is above the tolerance is held to its current J_c (it may not get
     worse) instead of the tolerance: the learned J_c's error then pins a state instead of forcing recovery steps
     that chase the network's noise. Off: every state is held to the tolerance (recovery when one exceeds it)."""
     ratchet_slack: Annotated[float, Field(ge=0)] = 0.0
     """How much a state held by the ratchet may rise in one PIM (h units): room for the second-order rise of a
-    step along many pinned states at once."""
+    step along many pinned states at once. It can accumulate over iterations (at most pi_iterations times)."""
     lr: PositiveFloat = 2e-3
     """Adam learning rate alpha_s of the constraint-cost network."""
+
+    @model_validator(mode="after")
+    def _admission_above_tolerance(self):
+        if self.admission is not None:
+            if self.admission < self.tolerance:
+                raise ValueError(f"admission {self.admission} must be >= tolerance {self.tolerance}")
+            if self.admission > self.tolerance and not self.ratchet:
+                raise ValueError("admission above the tolerance needs ratchet: true (the run would start infeasible)")
+        return self
+
     steps: PositiveInt = 300
     """Adam steps of the constraint-cost fit per PI iteration."""
     warmup_steps: PositiveInt = 3000
@@ -262,8 +273,10 @@ class PIMConfig(_Section):
     disturbance_steps: PositiveInt = 20
     """Ascent steps of the disturbance network per PI iteration."""
     constraint_margin: Annotated[float, Field(ge=0)] = 0.005
-    """The linearised PIM constraint is c + b'Delta <= -constraint_margin (h units): steps along an active
-    constraint aim this far inside it, so that its curvature does not make every line-search step infeasible."""
+    """Each linearised piece of the PIM constraint must satisfy c_k + b_k'Delta <= -margin_k (h units), margin_k
+    = min(constraint_margin, a quarter of what the trust region can do to piece k): steps along an active
+    constraint aim inside it, so that its curvature does not make every line-search step infeasible. If only the
+    margins make the subproblem infeasible, it is solved without them."""
     pieces: PositiveInt = 32
     """The max over the constraint states is linearised by its nearly active pieces, at most this many (1: by the
     current maximiser alone, the plain CPO step)."""

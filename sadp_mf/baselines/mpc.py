@@ -404,8 +404,11 @@ def reference_optimum(
     lbg, ubg = [0.0] * (2 * (T + 1)), [0.0] * (2 * (T + 1))
     if kernel is not None:
         rows = np.asarray(kernel.r_nodes, dtype=float)
-        lo = ca.interpolant("kernel_lower", "linear", [rows], np.asarray(kernel.lower, dtype=float))
-        hi = ca.interpolant("kernel_upper", "linear", [rows], np.asarray(kernel.upper, dtype=float))
+        big = float(kernel.bounds[0]) + 1.0  # an empty row (L = +inf, U = -inf) as finite values the NLP can use
+        lower = np.nan_to_num(np.asarray(kernel.lower, dtype=float), posinf=big, neginf=-big)
+        upper = np.nan_to_num(np.asarray(kernel.upper, dtype=float), posinf=big, neginf=-big)
+        lo = ca.interpolant("kernel_lower", "linear", [rows], lower)
+        hi = ca.interpolant("kernel_upper", "linear", [rows], upper)
         for t in range(1, T + 1):
             g += [X[0, t] - lo(X[1, t]), hi(X[1, t]) - X[0, t]]  # L(r) <= psi <= U(r)
             lbg += [0.0, 0.0]

@@ -121,10 +121,11 @@ class SADP:
     def initialise(self) -> dict:
         """Fit the actor to the initial admissible policy (see sadp/initial.py) and fix the constraint states.
 
-        The constraint states are the states of a pool drawn inside the box from which the initial policy keeps
-        the box (J_c <= tolerance, by rollouts from the mode's source under the constraint adversary, see
-        ``_adversaries``): states known to be viable. The PIM keeps J_c <= tolerance on them in every iteration;
-        one that becomes unsafe is pushed back (the constraint's active and recovery cases), never dropped.
+        The constraint states are the states of a pool drawn inside the box where the initial policy's J_c is
+        <= ``constraint.admission`` (default: the tolerance), by rollouts from the mode's source under the
+        constraint adversaries (``_adversaries``). The PIM keeps J_c <= tolerance on them in every iteration; a
+        state above the tolerance is held at its current J_c (the ratchet; or pushed back by recovery steps without
+        it); none is ever dropped.
         """
         cfg = self.cfg
         K = initial_gain(cfg, self.data, self.box)
@@ -154,9 +155,10 @@ class SADP:
     def _adversaries(self, actor: nn.Module) -> list[nn.Module]:
         """The disturbance policies of the J_c rollouts; J_c is the max over them (the disturbance maximises).
 
-        ``constraint.adversary``: ``extremes`` (default) rolls out twice, with w = +omega_m and w = -omega_m held
-        for the whole horizon: the extreme disturbances that push the state to either side of the box (for this
-        plant, cooperative in w, they bound every |w| <= omega_m trajectory of a fixed input sequence);
+        ``constraint.adversary``: ``extremes`` (default) rolls out twice, with w = +omega_m and w = -omega_m held for
+        the whole horizon: the disturbances that push the state furthest to either side of the box for a fixed
+        input sequence (the plant is cooperative in w). With the policy in the loop this is a heuristic, not a
+        bound: a sign-switching disturbance could do worse (``sadp-mf verify`` measures the result);
         ``opposing``: w = -omega_m sign(u(x)), fighting the rudder; ``learned``: the disturbance policy (eq. 60).
         The outputs are detached.
         """
@@ -327,7 +329,9 @@ class SADP:
         with torch.no_grad():
             w_states = self.disturbance(states)
             # each state's bound: the tolerance, or its current J_c where that is higher (the ratchet: a state
-            # the current J_c (model or network) puts above the tolerance may not get worse)
+            # the current J_c (model or network) puts above the tolerance may not get worse than + ratchet_slack).
+            # The slack can accumulate over iterations (no ceiling: capping it at the admission level stalled the
+            # model-free run at cost 5.1, measured); the closed-loop result is checked by `sadp-mf verify`.
             bound = tol
             if cfg.constraint.ratchet and cstates.shape[0]:
                 jc_now = self._safe_cost_now(cstates, self.actor)
