@@ -215,7 +215,7 @@ class SADP:
         with torch.no_grad():
             uc = self.actor(xc)
             uc = uc + cfg.constraint.action_noise * torch.randn(uc.shape, generator=self.gen, dtype=DTYPE)
-            uc = torch.maximum(torch.minimum(uc, self.u_bound), -self.u_bound)
+            uc = uc.clamp(-self.u_bound, self.u_bound)
         croll, target = self._constraint_targets(xc, uc)
         mae = fit_constraint_cost(
             self.jc_net, self.jc_opt, croll, target, steps=steps, minibatch=cfg.pev.minibatch, gen=self.gen
@@ -225,18 +225,12 @@ class SADP:
     def _model_safe_cost(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:
         """J_c(x), the max over the adversaries of N_c-step rollouts through the model, differentiable in the actor
         (model-based)."""
+        n_c, h0 = self.cfg.constraint.n_c, self.box.h(x)
         per_adversary = []
         for adversary in self._adversaries(actor):
-            hs = []
-            xl = x
-            for _ in range(self.cfg.constraint.n_c):
-                xl = self.dynamics(xl, actor(xl), adversary(xl))
-                hs.append(self.box.h(xl))
-            per_adversary.append(
-                safe_cost(
-                    self.box.h(x), torch.stack(hs, -1), self.cfg.constraint.gamma_c, self.cfg.constraint.temperature
-                )
-            )
+            x1 = self.dynamics(x, actor(x), adversary(x))
+            hs = self.box.h(ModelSource(self.dynamics).rollout(x1, n_c, actor, adversary))  # (B, N_c)
+            per_adversary.append(safe_cost(h0, hs, self.cfg.constraint.gamma_c, self.cfg.constraint.temperature))
         return torch.stack(per_adversary).amax(0)
 
     def _safe_cost_now(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:
@@ -332,10 +326,11 @@ class SADP:
             # the current J_c (model or network) puts above the tolerance may not get worse than + ratchet_slack).
             # The slack can accumulate over iterations (no ceiling: capping it at the admission level stalled the
             # model-free run at cost 5.1, measured); the closed-loop result is checked by `sadp-mf verify`.
-            bound = tol
+            bound, pieces_now = tol, None
             if cfg.constraint.ratchet and cstates.shape[0]:
                 jc_now = self._safe_cost_now(cstates, self.actor)
                 bound = torch.where(jc_now > tol, jc_now + cfg.constraint.ratchet_slack, torch.full_like(jc_now, tol))
+                pieces_now = jc_now - bound  # the constraint at u_i, reused by the PIM
 
         def objective(actor: nn.Module) -> torch.Tensor:
             return self.critic(states, actor(states), w_states).mean()  # V_i(x, u(x), w_i(x)), eq. (24)
@@ -363,6 +358,7 @@ class SADP:
                 margin=cfg.pim.constraint_margin,
                 pieces=cfg.pim.pieces,
                 window=cfg.pim.piece_window,
+                constraint_now=pieces_now,
             )
         for name in ("lambda1", "lambda2", "q", "s", "c") if constrained else ("objective_after",):
             self._check(f"PIM {name}", getattr(pim, name), i)

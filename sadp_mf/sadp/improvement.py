@@ -48,11 +48,20 @@ class PIMLog:
         return asdict(self)
 
 
-def _flat_grad(y: torch.Tensor, params, **kw) -> torch.Tensor:
-    grads = torch.autograd.grad(y, params, allow_unused=True, **kw)
-    return torch.cat(
-        [(g if g is not None else torch.zeros_like(p)).reshape(-1) for g, p in zip(grads, params, strict=True)]
+def _flat_grad(y: torch.Tensor, params, batched: bool = False, **kw) -> torch.Tensor:
+    """d y / d params as one flat vector (P,); batched: the gradients of each entry of y (K,), (P, K)."""
+    if batched:
+        kw["grad_outputs"] = torch.eye(y.shape[0], dtype=y.dtype)
+    grads = torch.autograd.grad(y, params, allow_unused=True, is_grads_batched=batched, **kw)
+    lead = (y.shape[0],) if batched else ()
+    flat = torch.cat(
+        [
+            (g if g is not None else p.new_zeros(*lead, *p.shape)).reshape(*lead, -1)
+            for g, p in zip(grads, params, strict=True)
+        ],
+        -1,
     )
+    return flat.T if batched else flat
 
 
 def _output_jacobian(actor: nn.Module, states: torch.Tensor) -> torch.Tensor:
@@ -65,10 +74,7 @@ def _output_jacobian(actor: nn.Module, states: torch.Tensor) -> torch.Tensor:
         return functional_call(actor, th, (x.unsqueeze(0),))[0]
 
     jac = vmap(jacrev(u_of), in_dims=(None, 0))(theta, states)  # name -> (N, m, *shape)
-    N = states.shape[0]
-    return torch.cat([jac[k].reshape(N, -1, jac[k][0, 0].numel()) for k in theta], -1).reshape(
-        -1, sum(v.numel() for v in theta.values())
-    )
+    return torch.cat([jac[k].flatten(0, 1).flatten(1) for k in theta], 1)
 
 
 def improve_policy(
@@ -85,6 +91,7 @@ def improve_policy(
     margin: float = 0.0,
     pieces: int = 1,
     window: float = 0.0,
+    constraint_now: torch.Tensor | None = None,
 ) -> PIMLog:
     """One constrained trust-region step of the actor's parameters (problem (47), dual (55)/(58)).
 
@@ -99,6 +106,7 @@ def improve_policy(
             slightly inside it and its second-order rise is absorbed; the line search checks the actual c <= 0.
         pieces, window: the max over states is linearised by the pieces within `window` of it, at most `pieces`
             of them (1: by its maximiser alone, the single-gradient CPO step; see ``solve_bundle``).
+        constraint_now: ``constraint(actor, None)`` at u_i if the caller has already computed it.
     """
     params = [p for p in actor.parameters()]
     theta0 = flat_params(actor)
@@ -107,8 +115,10 @@ def improve_policy(
 
     obj = objective(actor)
     g = _flat_grad(obj, params)  # eq. (48): gradient of the linearised objective (24)
-    with torch.no_grad():
-        values = constraint(actor, None)
+    if constraint_now is None:
+        with torch.no_grad():
+            constraint_now = constraint(actor, None)
+    values = constraint_now
     if values.numel() == 0:  # no constraint states: a constant, inactive constraint
         c, index = -1.0, None
     else:
@@ -120,17 +130,7 @@ def improve_policy(
     else:
         vals = constraint(actor, index)
         cvec = vals.detach()
-        eye = torch.eye(vals.shape[0], dtype=vals.dtype)
-        rows = torch.autograd.grad(vals, params, grad_outputs=eye, is_grads_batched=True, allow_unused=True)
-        B = torch.cat(  # eq. (49): the gradient of each piece, (P, K), in one batched backward pass
-            [
-                (r if r is not None else torch.zeros(vals.shape[0], *p.shape, dtype=vals.dtype)).reshape(
-                    vals.shape[0], -1
-                )
-                for r, p in zip(rows, params, strict=True)
-            ],
-            1,
-        ).T
+        B = _flat_grad(vals, params, batched=True)  # eq. (49): the gradient of each piece, (P, K), one pass
     J = _output_jacobian(actor, states)  # (N m, P): d u(x_j) / d theta at theta0
     n_states = states.shape[0]
 
