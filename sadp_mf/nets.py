@@ -50,11 +50,17 @@ class Critic(_Scaled):
         self.quadratic = features == "quadratic"
         self.net = mlp(d + d * (d + 1) // 2 if self.quadratic else d, hidden, 1, activation)
 
-    def forward(self, x, u, w):
+    def features(self, x, u, w):
+        """The hidden layer's input: scaled (x, u, w) and, with quadratic features, their products. (B, F)."""
         z = torch.cat([x, u, w], -1) / self.scale
-        if self.quadratic:
-            z = quadratic_features(z)
-        return self.net(z).squeeze(-1)  # eq. (41)
+        return quadratic_features(z) if self.quadratic else z
+
+    def head(self, z):
+        """V from precomputed ``features``: (B, F) -> (B,). A regression reuses the features of its samples."""
+        return self.net(z).squeeze(-1)
+
+    def forward(self, x, u, w):
+        return self.head(self.features(x, u, w))  # eq. (41)
 
 
 class ConstraintCost(Critic):

@@ -21,12 +21,13 @@ class PEVResult:
     loss: float  # final mean squared evaluation error, eq. (42)
 
 
-def _regress(net, opt, inputs, target, steps, minibatch, gen) -> float:
+def _regress(net, opt, features, target, steps, minibatch, gen) -> float:
+    """Adam on 1/2 (net.head(features) - target)^2 over random minibatches; features (N, F) are fixed inputs."""
     n = target.shape[0]
     loss = torch.tensor(0.0)
     for _ in range(steps):
         idx = torch.randint(n, (min(minibatch, n),), generator=gen)
-        pred = net(*(a[idx] for a in inputs))
+        pred = net.head(features[idx])
         loss = 0.5 * ((pred - target[idx]) ** 2).mean()  # eqs. (42), (63): E = 1/2 e^2
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -50,20 +51,20 @@ def evaluate_policy(
     gen: torch.Generator,
 ) -> PEVResult:
     """Inner loop of Algorithm 1, step 5: until mean |V_{j+1} - V_j| < eps_j or j_N iterations."""
-    inputs = (roll.x0, roll.u0, roll.w0)
-    with torch.no_grad():
+    with torch.no_grad():  # the samples' features do not change over the inner loop: computed once
+        features = critic.features(roll.x0, roll.u0, roll.w0)
         if roll.x_boot is not None:
-            u_b, w_b = actor(roll.x_boot), disturbance(roll.x_boot)
-        v_prev = critic(*inputs)
+            boot = critic.features(roll.x_boot, actor(roll.x_boot), disturbance(roll.x_boot))
+        v_prev = critic.head(features)
     residual, loss, j = float("inf"), float("nan"), 0
     for j in range(1, max_iters + 1):  # noqa: B007 - j is reported after the loop
         with torch.no_grad():
             target = roll.ret.clone()  # Monte Carlo: no bootstrap
             if roll.x_boot is not None:
-                target += gamma**n_p * critic(roll.x_boot, u_b, w_b)  # eq. (44), V_{i,j-1} at x_{t+N_p}
-        loss = _regress(critic, opt, inputs, target, steps_per_iter, minibatch, gen)  # eqs. (43), (45)
+                target += gamma**n_p * critic.head(boot)  # eq. (44), V_{i,j-1} at x_{t+N_p}
+        loss = _regress(critic, opt, features, target, steps_per_iter, minibatch, gen)  # eqs. (43), (45)
         with torch.no_grad():
-            v = critic(*inputs)
+            v = critic.head(features)
             residual = float((v - v_prev).abs().mean())
             v_prev = v
         if residual < eps:
@@ -85,6 +86,8 @@ def fit_constraint_cost(
 
     Returns the mean absolute error after the fit.
     """
-    _regress(net, opt, (roll.x0, roll.u0, roll.w0), target, steps, minibatch, gen)
     with torch.no_grad():
-        return float((net(roll.x0, roll.u0, roll.w0) - target).abs().mean())
+        features = net.features(roll.x0, roll.u0, roll.w0)
+    _regress(net, opt, features, target, steps, minibatch, gen)
+    with torch.no_grad():
+        return float((net.head(features) - target).abs().mean())
