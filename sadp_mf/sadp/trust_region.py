@@ -108,20 +108,60 @@ def solve_dual(
     return DualSolution(case, lam1, lam2, step, q, r, s, c)
 
 
-def _max_concave(fun, grad, x0, bounds, constraints=()):
-    """Maximise a smooth concave function of a few variables (SLSQP on its negative, analytic gradient)."""
-    from scipy.optimize import minimize
+def _nnqp(S: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """argmin_{lam >= 0} 1/2 lam'S lam + p'lam for a PSD S (K, K), as the non-negative least squares
+    min ||L'lam + L^-1 p|| with S = L L' (Cholesky, with a tiny ridge for a singular S)."""
+    from scipy.linalg import cho_factor, solve_triangular
+    from scipy.optimize import nnls
 
-    res = minimize(
-        lambda x: -fun(x),
-        x0,
-        jac=lambda x: -grad(x),
-        method="SLSQP",
-        bounds=bounds,
-        constraints=constraints,
-        options={"ftol": 1e-14, "maxiter": 200},
-    )
-    return res.x, float(fun(res.x))
+    K = S.shape[0]
+    ridge = 1e-12 * max(float(np.trace(S)) / K, 1e-300)
+    L, _ = cho_factor(S + ridge * np.eye(K), lower=True)
+    L = np.tril(L)
+    lam, _ = nnls(L.T, -solve_triangular(L, p, lower=True), maxiter=50 * K)
+    return lam
+
+
+def _bundle_multipliers(q: float, r: np.ndarray, S: np.ndarray, c: np.ndarray, delta: float) -> np.ndarray:
+    """argmax_{lam >= 0} lam'c - sqrt(2 delta (q + 2 lam'r + lam'S lam)), the dual of the K-row problem.
+
+    sqrt(2 delta Q) = min_{nu > 0} Q / (2 nu) + nu delta turns it into max_nu max_lam, jointly concave: for fixed
+    nu the inner problem is the non-negative QP min 1/2 lam'S lam + lam'(r - nu c), and the outer optimum solves
+    Q(lam(nu)) = 2 delta nu^2 (envelope theorem), monotone in nu: bisection on log nu.
+    """
+
+    def phi(nu):  # > 0 below the optimum nu, < 0 above it
+        lam = _nnqp(S, r - nu * c)
+        return float(q + 2 * lam @ r + lam @ S @ lam) - 2 * delta * nu * nu, lam
+
+    nu0 = math.sqrt(max(q, 1e-300) / (2 * delta))
+    lo, hi = nu0, nu0
+    f_lo, lam = phi(lo)
+    for _ in range(200):  # bracket the root
+        if f_lo > 0:
+            break
+        lo /= 2
+        f_lo, lam = phi(lo)
+    f_hi, lam_hi = phi(hi)
+    for _ in range(200):
+        if f_hi < 0:
+            break
+        hi *= 2
+        f_hi, lam_hi = phi(hi)
+    if f_lo <= 0:  # Q(lam) = 0 at every nu (g in -cone(B)): any small nu; lam of the smallest
+        return lam
+    if f_hi >= 0:
+        return lam_hi
+    for _ in range(100):
+        mid = math.sqrt(lo * hi)
+        f_mid, lam = phi(mid)
+        if f_mid > 0:
+            lo = mid
+        else:
+            hi = mid
+        if hi / lo - 1 < 1e-13:
+            break
+    return lam
 
 
 def solve_bundle(
@@ -133,15 +173,18 @@ def solve_bundle(
     The max over thousands of constraint states is non-smooth: a single gradient linearises only the piece of the
     current maximiser, and a step along it raises the other nearly active pieces at first order. With all K
     pieces, (47) becomes  min g'Delta  s.t.  c + B'Delta <= 0 (K rows),  1/2 Delta'H Delta <= delta, whose dual
-    for fixed multipliers lambda >= 0 of the rows is that of (58) with l1 b = B lambda. So:
-      * infeasible (Remark 7): the best the trust region can do for the max of the rows is
-        max_{mu in simplex} mu'c - sqrt(2 delta mu'S mu) (S = B'H^-1 B); if it is > 0 there is no feasible
-        point: the recovery step of the single constraint with b = B mu;
+    for fixed multipliers lambda >= 0 of the rows is that of (58) with l1 b = B lambda. So (S = B'H^-1 B):
+      * infeasible (Remark 7): the smallest step satisfying every row has 1/2 Delta'H Delta =
+        max_{lambda >= 0} lambda'c - 1/2 lambda'S lambda (a non-negative QP); if that exceeds delta there is no
+        feasible point: the recovery step of the single constraint with b = B lambda (towards the nearest point
+        that satisfies every row);
       * otherwise lambda maximises the concave dual lambda'c - sqrt(2 delta (q + 2 lambda'r + lambda'S lambda))
-        (r = B'H^-1 g) over lambda >= 0; lambda = 0 is the unconstrained step; else the aggregated constraint
-        b = B lambda / sum(lambda), c = lambda'c / sum(lambda) has the same dual optimum on the ray of lambda,
-        and ``solve_dual`` gives the multipliers l1 = sum(lambda), l2 and the step (59) in closed form.
-    With K = 1 this is ``solve_dual`` itself.
+        (r = B'H^-1 g) over lambda >= 0 (``_bundle_multipliers``); lambda = 0 is the unconstrained step; else the
+        aggregated constraint b = B lambda / sum(lambda), c = lambda'c / sum(lambda) has the same dual optimum on
+        the ray of lambda, and ``solve_dual`` gives the multipliers l1 = sum(lambda), l2 and the step (59) in
+        closed form.
+    With K = 1 this is ``solve_dual`` itself. The K-dimensional problems are solved by non-negative least squares
+    (a few milliseconds for K = 32; a general solver such as SLSQP took ~0.1 s each, measured).
 
     Args:
         g: (P,) objective gradient; B: (P, K) constraint pieces' gradients; c: (K,) their values.
@@ -159,34 +202,17 @@ def solve_bundle(
     q = float(g @ Hinv_g)
     cv = c.double().numpy()
 
-    def worst(mu):  # min over the trust region of mu'(c + B'Delta), for mu on the simplex
-        return float(mu @ cv - math.sqrt(max(2 * delta * float(mu @ S @ mu), 0.0)))
+    if cv.max() > 0:  # is any point of the trust region feasible for every row?
+        lam_min = _nnqp(S, -cv)  # the minimum-norm feasible step: 1/2 Delta'H Delta = lam'c - 1/2 lam'S lam
+        if float(lam_min @ cv - 0.5 * lam_min @ S @ lam_min) > delta * (1 + 1e-9):  # no: recovery
+            w = torch.as_tensor(lam_min / lam_min.sum(), dtype=g.dtype)
+            return solve_dual(g, B @ w, float(w @ c), delta, Hinv_g, Hinv_B @ w), w
 
-    def worst_grad(mu):
-        quad = max(float(mu @ S @ mu), 1e-300)
-        return cv - math.sqrt(2 * delta / quad) * (S @ mu)
-
-    mu0 = np.zeros(K)
-    mu0[int(np.argmax(cv))] = 1.0
-    mu, best = _max_concave(worst, worst_grad, mu0, [(0.0, 1.0)] * K, ({"type": "eq", "fun": lambda m: m.sum() - 1.0},))
-    if best > 0:  # no point of the trust region satisfies every linearised piece: recovery along B mu
-        w = torch.as_tensor(np.clip(mu, 0, None), dtype=g.dtype)
-        w = w / w.sum()
-        return solve_dual(g, B @ w, float(w @ c), delta, Hinv_g, Hinv_B @ w), w
-
-    def dual(lam):
-        quad = max(q + 2 * float(lam @ r) + float(lam @ S @ lam), 0.0)
-        return float(lam @ cv) - math.sqrt(2 * delta * quad)
-
-    def dual_grad(lam):
-        quad = max(q + 2 * float(lam @ r) + float(lam @ S @ lam), 1e-300)
-        return cv - math.sqrt(2 * delta / quad) * (r + S @ lam)
-
-    lam, _ = _max_concave(dual, dual_grad, np.zeros(K), [(0.0, None)] * K)
-    lam = np.clip(lam, 0.0, None)
+    lam = _bundle_multipliers(q, r, S, cv, delta)
     total = float(lam.sum())
     if total <= 1e-12:  # unconstrained: b of the current maximiser is only reported
-        w = torch.as_tensor(mu0, dtype=g.dtype)
+        w = torch.zeros(K, dtype=g.dtype)
+        w[int(np.argmax(cv))] = 1.0
     else:
         w = torch.as_tensor(lam / total, dtype=g.dtype)
     return solve_dual(g, B @ w, float(w @ c), delta, Hinv_g, Hinv_B @ w), w
