@@ -117,9 +117,32 @@ class DynamicsEnsemble(nn.Module):
         self.nets = nn.ModuleList(mlp(n_in, hidden, n_out, activation) for _ in range(members))
 
     def members_delta(self, x, u, w) -> torch.Tensor:
-        """Scaled state change predicted by every member: (E, B, n)."""
-        z = torch.cat([x, u, w], -1) / self.in_scale
-        return torch.stack([lin(z) + net(z) for lin, net in zip(self.linear, self.nets, strict=True)])
+        """Scaled state change predicted by every member: (B, .) inputs, or (E, B, .) with one batch per member,
+        -> (E, B, n)."""
+        return self.members_delta_scaled(torch.cat([x, u, w], -1) / self.in_scale)
+
+    def members_delta_scaled(self, z: torch.Tensor) -> torch.Tensor:
+        """Members' outputs on scaled inputs z (B, d) or (E, B, d) -> (E, B, n): all members in one batched
+        matrix product per layer (the members' weights stacked), not one small product per member."""
+        E = len(self.nets)
+        if z.dim() == 2:
+            z = z.expand(E, *z.shape)
+
+        def layer(mods, h):  # mods: the E members' nn.Linear at one depth
+            W = torch.stack([m.weight for m in mods])  # (E, out, in)
+            b = torch.stack([m.bias for m in mods])  # (E, out)
+            return torch.baddbmm(b.unsqueeze(1), h, W.transpose(1, 2))
+
+        out = layer(self.linear, z)
+        h = z
+        depth = len(self.nets[0])
+        for k in range(depth):
+            first = self.nets[0][k]
+            if isinstance(first, nn.Linear):
+                h = layer([net[k] for net in self.nets], h)
+            else:
+                h = first(h)  # the activation (the same module type in every member)
+        return out + h
 
     def forward(self, x, u, w):
         """x: (B, n), u: (B, m), w: (B, k) -> x_next: (B, n)."""

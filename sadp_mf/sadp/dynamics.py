@@ -44,14 +44,7 @@ def fit_dynamics(data: TensorDict, cfg: Config, gen: torch.Generator) -> tuple[D
     for _ in range(cfg.dynamics.steps):
         idx = train[torch.randint(train.numel(), (E, min(cfg.dynamics.batch, train.numel())), generator=gen)]
         # every member sees its own minibatch (bootstrap-like diversity)
-        pred = torch.stack(
-            [
-                lin(z) + net(z)
-                for lin, net, z in zip(
-                    model.linear, model.nets, torch.cat([x[idx], u[idx], w[idx]], -1) / model.in_scale, strict=True
-                )
-            ]
-        )
+        pred = model.members_delta(x[idx], u[idx], w[idx])  # (E, batch, n)
         loss = ((pred - dx[idx] / model.dx_scale) ** 2).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()

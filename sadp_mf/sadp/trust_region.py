@@ -108,21 +108,19 @@ def solve_dual(
     return DualSolution(case, lam1, lam2, step, q, r, s, c)
 
 
-def _nnqp(S: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """argmin_{lam >= 0} 1/2 lam'S lam + p'lam for a PSD S (K, K), as the non-negative least squares
-    min ||L'lam + L^-1 p|| with S = L L' (Cholesky, with a tiny ridge for a singular S)."""
-    from scipy.linalg import cho_factor, solve_triangular
+def _nnqp(S: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """p -> argmin_{lam >= 0} 1/2 lam'S lam + p'lam for a symmetric PSD S (K, K): the non-negative least squares
+    min ||A lam - y|| with A = E^1/2 V', y = -E^-1/2 V'p from S = V E V', factorised once (eigenvalues below
+    1e-12 of the largest clipped: S from conjugate-gradient products can be slightly indefinite)."""
     from scipy.optimize import nnls
 
-    K = S.shape[0]
-    ridge = 1e-12 * max(float(np.trace(S)) / K, 1e-300)
-    L, _ = cho_factor(S + ridge * np.eye(K), lower=True)
-    L = np.tril(L)
-    lam, _ = nnls(L.T, -solve_triangular(L, p, lower=True), maxiter=50 * K)
-    return lam
+    e, V = np.linalg.eigh(S)
+    root = np.sqrt(np.maximum(e, 1e-12 * max(float(e[-1]), 1e-300)))
+    A, P = root[:, None] * V.T, V.T / root[:, None]
+    return lambda p: nnls(A, -(P @ p), maxiter=50 * S.shape[0])[0]
 
 
-def _bundle_multipliers(q: float, r: np.ndarray, S: np.ndarray, c: np.ndarray, delta: float) -> np.ndarray:
+def _bundle_multipliers(q: float, r: np.ndarray, S: np.ndarray, c: np.ndarray, delta: float, solve=None) -> np.ndarray:
     """argmax_{lam >= 0} lam'c - sqrt(2 delta (q + 2 lam'r + lam'S lam)), the dual of the K-row problem.
 
     sqrt(2 delta Q) = min_{nu > 0} Q / (2 nu) + nu delta turns it into max_nu max_lam, jointly concave: for fixed
@@ -130,8 +128,10 @@ def _bundle_multipliers(q: float, r: np.ndarray, S: np.ndarray, c: np.ndarray, d
     Q(lam(nu)) = 2 delta nu^2 (envelope theorem), monotone in nu: bisection on log nu.
     """
 
+    solve = _nnqp(S) if solve is None else solve
+
     def phi(nu):  # > 0 below the optimum nu, < 0 above it
-        lam = _nnqp(S, r - nu * c)
+        lam = solve(r - nu * c)
         return float(q + 2 * lam @ r + lam @ S @ lam) - 2 * delta * nu * nu, lam
 
     nu0 = math.sqrt(max(q, 1e-300) / (2 * delta))
@@ -202,13 +202,14 @@ def solve_bundle(
     q = float(g @ Hinv_g)
     cv = c.double().numpy()
 
+    solve = _nnqp(S)
     if cv.max() > 0:  # is any point of the trust region feasible for every row?
-        lam_min = _nnqp(S, -cv)  # the minimum-norm feasible step: 1/2 Delta'H Delta = lam'c - 1/2 lam'S lam
+        lam_min = solve(-cv)  # the minimum-norm feasible step: 1/2 Delta'H Delta = lam'c - 1/2 lam'S lam
         if float(lam_min @ cv - 0.5 * lam_min @ S @ lam_min) > delta * (1 + 1e-9):  # no: recovery
             w = torch.as_tensor(lam_min / lam_min.sum(), dtype=g.dtype)
             return solve_dual(g, B @ w, float(w @ c), delta, Hinv_g, Hinv_B @ w), w
 
-    lam = _bundle_multipliers(q, r, S, cv, delta)
+    lam = _bundle_multipliers(q, r, S, cv, delta, solve)
     total = float(lam.sum())
     if total <= 1e-12:  # unconstrained: b of the current maximiser is only reported
         w = torch.zeros(K, dtype=g.dtype)
