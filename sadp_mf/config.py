@@ -215,8 +215,9 @@ class ConstraintConfig(_Section):
     """Std (rad) of the noise on the policy's action in the J_c network's training tuples (model-free)."""
     tolerance: Annotated[float, Field(gt=-1, lt=1)] = 0.0
     """The PIM keeps J_c <= tolerance (h units, 1 = the whole box half-width) at the constraint states (see
-    admission). Negative: a safety margin (-0.02 is 0.007 rad inside the box), e.g. for the learned J_c's error;
-    positive: a slight violation is tolerated."""
+    admission), J_c being the CBF condition of the box tightened to h <= tolerance (see sadp/constraint.py).
+    Negative: a safety margin (-0.02 is 0.007 rad inside the box), e.g. for the learned J_c's error; positive: a
+    slight violation is tolerated."""
     admission: float | None = None
     """A pool state becomes a constraint state if the initial policy's J_c there is <= admission (None: the
     tolerance; it must be >= the tolerance, and above it only with the ratchet). Above the tolerance, the ratchet

@@ -43,3 +43,28 @@ def test_horizon_covers_the_braking_distance():
         if x[1] <= 0:
             break
     assert k <= n_c
+
+
+def test_tightened_safe_cost_keeps_the_tightened_box_and_lets_states_approach_it():
+    """J_c(level) <= level: from a state in the tightened box every step has h <= level, from a state between it
+    and the box every step stays in the box (h <= h_0 <= 0); and a trajectory that approaches h = level at the CBF
+    rate is admitted, where comparing the untightened J_c with the level would stop it at level / gamma_c."""
+    g = torch.Generator().manual_seed(1)
+    level, gamma_c = -0.02, 0.3
+    h0 = -0.1 * torch.rand(20000, generator=g, dtype=torch.float64)
+    h = torch.rand(20000, 12, generator=g, dtype=torch.float64) * 0.12 - 0.11
+    jc = safe_cost(h0, h, gamma_c=gamma_c, tau=0.002, level=level)
+    safe = jc <= level
+    assert safe.any() and (~safe).any()
+    inner = safe & (h0 <= level)
+    assert inner.any() and bool((h[inner] <= level + 1e-12).all())
+    band = safe & (h0 > level)
+    assert band.any() and bool((h[band] <= h0[band, None] + 1e-12).all())
+    # a state at h = -0.04 that approaches the tightened boundary more slowly than the CBF rate (1 - gamma_c):
+    # to within 0.001 of it: h_l - (level - 0.001) = 0.8^l (h_0 - level + 0.001)
+    h_start = torch.tensor([-0.04], dtype=torch.float64)
+    approach = (level - 0.001 + 0.8 ** torch.arange(1, 26, dtype=torch.float64) * (h_start - level + 0.001))[None]
+    tau = 1e-4
+    assert float(safe_cost(h_start, approach, gamma_c, tau, level=level)) <= level
+    # the untightened form with the level as a bound rejects it (and any approach below |level| / gamma_c)
+    assert float(safe_cost(h_start, approach, gamma_c, tau)) > level

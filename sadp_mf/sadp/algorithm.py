@@ -196,7 +196,8 @@ class SADP:
                 )
             )
         roll = concat_rollouts(rolls)
-        return roll, safe_cost(roll.h0, roll.h_seq, cfg.constraint.gamma_c, cfg.constraint.temperature)
+        c = cfg.constraint
+        return roll, safe_cost(roll.h0, roll.h_seq, c.gamma_c, c.temperature, c.tolerance)
 
     def _robust(self, jc: torch.Tensor, n: int) -> torch.Tensor:
         """Per-state max over the adversaries of J_c given adversary-major, (S * n,) -> (n,)."""
@@ -225,12 +226,12 @@ class SADP:
     def _model_safe_cost(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:
         """J_c(x), the max over the adversaries of N_c-step rollouts through the model, differentiable in the actor
         (model-based)."""
-        n_c, h0 = self.cfg.constraint.n_c, self.box.h(x)
+        c, h0 = self.cfg.constraint, self.box.h(x)
         per_adversary = []
         for adversary in self._adversaries(actor):
             x1 = self.dynamics(x, actor(x), adversary(x))
-            hs = self.box.h(ModelSource(self.dynamics).rollout(x1, n_c, actor, adversary))  # (B, N_c)
-            per_adversary.append(safe_cost(h0, hs, self.cfg.constraint.gamma_c, self.cfg.constraint.temperature))
+            hs = self.box.h(ModelSource(self.dynamics).rollout(x1, c.n_c, actor, adversary))  # (B, N_c)
+            per_adversary.append(safe_cost(h0, hs, c.gamma_c, c.temperature, c.tolerance))
         return torch.stack(per_adversary).amax(0)
 
     def _safe_cost_now(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:
