@@ -283,6 +283,10 @@ class PIMConfig(_Section):
     current maximiser alone, the plain CPO step)."""
     piece_window: Annotated[float, Field(ge=0)] = 0.02
     """States whose J_c is within this (h units) of the max are the nearly active pieces."""
+    cut_rounds: Annotated[int, Field(ge=0)] = 0
+    """Cutting-plane rounds of the bundle: the states that end above their bound at the proposed step (pieces
+    outside the bundle that rise at first order) join it, up to `pieces` per round, and the subproblem is solved
+    again. 0: the bundle of the nearly active pieces only."""
     max_infeasible: PositiveInt = 10
     """Consecutive infeasible (recovery) PIM steps that stop the run as diverged."""
 
@@ -304,6 +308,12 @@ class TrainingConfig(_Section):
     """The initial admissible policy is a saturated LQR of an identified linear model with Q scaled by this."""
     constraint_pool: PositiveInt = 4096
     """States drawn inside the box to find the constraint states (those the initial policy keeps safe)."""
+    pool_edge_fraction: Annotated[float, Field(ge=0, le=1)] = 0.0
+    """Share of the pool drawn from the states near the box's boundary (h(x) > -pool_edge_width), the rest
+    uniformly: where the viable set is thin (|r| near its bound) a uniform pool has few states, and the J_c
+    network, fitted half on constraint states, is least accurate."""
+    pool_edge_width: Annotated[float, Field(gt=0, le=1)] = 0.05
+    """Width (h units) of the boundary layer of pool_edge_fraction."""
     initial_fit_steps: PositiveInt = 800
     """Adam steps fitting the actor to the initial policy."""
 

@@ -252,3 +252,44 @@ def test_gauss_newton_products_equal_the_hessian_of_the_distance():
     J = _output_jacobian(actor, x)
     assert J.shape == (64, grad.shape[0])
     torch.testing.assert_close((2.0 / 64) * (J.T @ (J @ v)), hv)
+
+
+def test_cutting_planes_add_the_pieces_that_rise_outside_the_bundle():
+    # 40 pieces u(x_k) <= u_0(x_k) + 0.01..0.014 and a bundle of the one nearest its bound: the single-gradient
+    # step raises the other pieces at first order; with cutting planes the pieces that end above the bound at the
+    # proposed step join the bundle; either way the accepted step keeps every piece
+    from sadp_mf.nets import Actor
+    from sadp_mf.sadp.improvement import improve_policy
+
+    torch.manual_seed(0)
+    states = torch.rand(256, 2, dtype=torch.float64) * 2 - 1
+    xk = states[:40]
+    for cuts in (0, 3):
+        torch.manual_seed(0)
+        actor = Actor(torch.ones(2), torch.tensor([0.79]), [8], "tanh").double()
+        with torch.no_grad():
+            u_ref = actor(xk)[:, 0].clone()
+
+        def constraint(a, index, u_ref=u_ref):
+            v = a(xk)[:, 0] - u_ref - 0.01 - 0.004 * torch.arange(40, dtype=torch.float64) / 40
+            return v if index is None else v[index]
+
+        log = improve_policy(
+            actor,
+            states,
+            objective=lambda a: -a(states).mean(),
+            constraint=constraint,
+            delta=1e-3,
+            damping=1e-3,
+            cg_iters=30,
+            backtracks=20,
+            backtrack_ratio=0.7,
+            pieces=8,
+            window=0.0,
+            cut_rounds=cuts,
+        )
+        with torch.no_grad():
+            assert float(constraint(actor, None).max()) <= 1e-12
+        assert log.accepted
+        if cuts:
+            assert log.pieces > 1

@@ -132,9 +132,7 @@ class SADP:
         rms = fit_initial_actor(
             self.actor, K, self.inside_states, self.u_bound, cfg.training.initial_fit_steps, self.gen
         )
-        pool = self.inside_states[
-            torch.randperm(self.inside_states.shape[0], generator=self.gen)[: cfg.training.constraint_pool]
-        ]
+        pool = self._draw_pool()
 
         with torch.no_grad():
             _, jc = self._constraint_targets(pool, self.actor(pool))
@@ -152,6 +150,20 @@ class SADP:
         return self.init_info
 
     # -- helpers -----------------------------------------------------------------------------------------------
+    def _draw_pool(self) -> torch.Tensor:
+        """training.constraint_pool states inside the box: a share pool_edge_fraction from the boundary layer
+        h > -pool_edge_width, the rest uniformly over the buffer's inside states. (N, n)."""
+        t, x = self.cfg.training, self.inside_states
+        n_edge = int(round(t.pool_edge_fraction * t.constraint_pool))
+        edge = self.box.h(x) > -t.pool_edge_width
+        parts = []
+        if n_edge:
+            layer = x[edge]
+            parts.append(layer[torch.randperm(layer.shape[0], generator=self.gen)[:n_edge]])
+            x = x[~edge]
+        parts.append(x[torch.randperm(x.shape[0], generator=self.gen)[: t.constraint_pool - n_edge]])
+        return torch.cat(parts)
+
     def _adversaries(self, actor: nn.Module) -> list[nn.Module]:
         """The disturbance policies of the J_c rollouts; J_c is the max over them (the disturbance maximises).
 
@@ -360,6 +372,7 @@ class SADP:
                 pieces=cfg.pim.pieces,
                 window=cfg.pim.piece_window,
                 constraint_now=pieces_now,
+                cut_rounds=cfg.pim.cut_rounds,
             )
         for name in ("lambda1", "lambda2", "q", "s", "c") if constrained else ("objective_after",):
             self._check(f"PIM {name}", getattr(pim, name), i)

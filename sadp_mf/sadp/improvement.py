@@ -92,6 +92,7 @@ def improve_policy(
     pieces: int = 1,
     window: float = 0.0,
     constraint_now: torch.Tensor | None = None,
+    cut_rounds: int = 0,
 ) -> PIMLog:
     """One constrained trust-region step of the actor's parameters (problem (47), dual (55)/(58)).
 
@@ -107,6 +108,8 @@ def improve_policy(
         pieces, window: the max over states is linearised by the pieces within `window` of it, at most `pieces`
             of them (1: by its maximiser alone, the single-gradient CPO step; see ``solve_bundle``).
         constraint_now: ``constraint(actor, None)`` at u_i if the caller has already computed it.
+        cut_rounds: rounds of cutting planes: the pieces that end above their bound at the proposed step are added
+            to the bundle (up to `pieces` per round) and the subproblem is solved again.
     """
     params = [p for p in actor.parameters()]
     theta0 = flat_params(actor)
@@ -125,12 +128,6 @@ def improve_policy(
         c = float(values.max())  # eq. (50): the aggregated constraint, max over the states
         order = torch.argsort(values, descending=True)[:pieces]
         index = order[values[order] >= c - window]
-    if index is None:
-        cvec, B = torch.tensor([c], dtype=g.dtype), torch.zeros(g.shape[0], 1, dtype=g.dtype)
-    else:
-        vals = constraint(actor, index)
-        cvec = vals.detach()
-        B = _flat_grad(vals, params, batched=True)  # eq. (49): the gradient of each piece, (P, K), one pass
     J = _output_jacobian(actor, states)  # (N m, P): d u(x_j) / d theta at theta0
     n_states = states.shape[0]
 
@@ -139,14 +136,42 @@ def improve_policy(
         # Gauss-Newton matrix (2 / N) J'J: products J'(J V), never H itself
         return (2.0 / n_states) * (J.T @ (J @ V)) + damping * V
 
-    Hinv = conjugate_gradient(hvp, torch.cat([g[:, None], B], 1), cg_iters)  # H^-1 [g, B] by CG
-    Hinv_g, Hinv_B = Hinv[:, 0], Hinv[:, 1:]
-    # per piece at most a quarter of the decrease the trust region allows it (sqrt(2 delta b'H^-1 b)), so that a
-    # piece the actor cannot move (e.g. a state at full rudder) does not make the subproblem infeasible
-    reach = torch.sqrt(2 * delta * (B * Hinv_B).sum(0).clamp(min=0.0))
-    sol, _ = solve_bundle(g, B, cvec + torch.clamp(0.25 * reach, max=margin), delta, Hinv_g, Hinv_B)  # (55)-(59)
-    if sol.case == "recovery" and c <= 0:  # feasible, only the margins conflict: solve without them
-        sol, _ = solve_bundle(g, B, cvec, delta, Hinv_g, Hinv_B)
+    Hinv_g = conjugate_gradient(hvp, g, cg_iters)
+
+    def bundle(index):
+        """Linearise the pieces `index` at theta0 and solve the dual: (solution, B)."""
+        if index is None:
+            cvec, B = torch.tensor([c], dtype=g.dtype), torch.zeros(g.shape[0], 1, dtype=g.dtype)
+        else:
+            vals = constraint(actor, index)
+            cvec = vals.detach()
+            B = _flat_grad(vals, params, batched=True)  # eq. (49): the gradient of each piece, (P, K), one pass
+        Hinv_B = conjugate_gradient(hvp, B, cg_iters)  # H^-1 b_1..b_K by one batched CG
+        # per piece at most a quarter of the decrease the trust region allows it (sqrt(2 delta b'H^-1 b)), so that
+        # a piece the actor cannot move (e.g. a state at full rudder) does not make the subproblem infeasible
+        reach = torch.sqrt(2 * delta * (B * Hinv_B).sum(0).clamp(min=0.0))
+        sol, _ = solve_bundle(g, B, cvec + torch.clamp(0.25 * reach, max=margin), delta, Hinv_g, Hinv_B)  # (55)-(59)
+        if sol.case == "recovery" and c <= 0:  # feasible, only the margins conflict: solve without them
+            sol, _ = solve_bundle(g, B, cvec, delta, Hinv_g, Hinv_B)
+        return sol, B
+
+    sol, B = bundle(index)
+    # cutting planes: a state outside the bundle can rise above the bound along the step at first order (the
+    # pieces just below the window); evaluate every piece at the proposed step, add those that end above the
+    # bound to the bundle, and solve again (at most `cut_rounds` times, `pieces` new ones each)
+    for _ in range(cut_rounds if index is not None else 0):
+        if sol.case == "degenerate" or not torch.isfinite(sol.step).all():
+            break
+        set_flat_params(actor, theta0 + sol.step)
+        with torch.no_grad():
+            after = constraint(actor, None)
+        set_flat_params(actor, theta0)
+        rising = torch.nonzero(after > 0).squeeze(-1)
+        rising = rising[~torch.isin(rising, index)]
+        if rising.numel() == 0:
+            break
+        index = torch.cat([index, rising[torch.argsort(after[rising], descending=True)[:pieces]]])
+        sol, B = bundle(index)
 
     def evaluate(step: torch.Tensor) -> tuple[float, float, float]:
         set_flat_params(actor, theta0 + step)
