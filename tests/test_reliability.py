@@ -145,3 +145,14 @@ def test_repeated_infeasible_pim_steps_stop_the_run(monkeypatch):
     sadp.step()  # one stalled step is tolerated
     with pytest.raises(DivergenceError, match="PI iteration 2: 2 infeasible PIM steps"):
         sadp.step()
+
+
+def test_constraint_pool_takes_its_share_from_the_boundary_layer():
+    sadp = _smoke_learner(["training.constraint_pool=200", "training.pool_edge_fraction=0.25"])
+    assert sadp.inside_states.shape[0] > 200
+    pool = sadp._draw_pool()
+    h = sadp.box.h(pool)
+    assert pool.shape[0] == 200 and bool((h <= 0).all()) and torch.unique(pool, dim=0).shape[0] == 200
+    layer = int((h > -0.05).sum())
+    uniform_share = float((sadp.box.h(sadp.inside_states) > -0.05).float().mean())
+    assert layer >= 50 and layer / 200 > uniform_share + 0.1  # 50 drawn from the layer, the rest uniform
