@@ -44,3 +44,4 @@ constraint:
   ratchet_slack: 0.002
 pim:
   max_infeasible: 20
+  cut_rounds: 2             # pieces that rise above their bound outside the bundle join it (the pool is large)

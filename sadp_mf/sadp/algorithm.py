@@ -87,10 +87,10 @@ class SADP:
             with torch.no_grad():  # start the disturbance player near w = 0
                 self.disturbance.net[-1].weight.mul_(0.01)
                 self.disturbance.net[-1].bias.zero_()
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.pev.lr, foreach=True)
-        self.jc_opt = torch.optim.Adam(self.jc_net.parameters(), lr=cfg.constraint.lr, foreach=True)
-        self.dist_opt = torch.optim.Adam(self.disturbance.parameters(), lr=cfg.pim.disturbance_lr, foreach=True)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.pim.actor_lr, foreach=True)  # ADHDP only
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.pev.lr, fused=True)
+        self.jc_opt = torch.optim.Adam(self.jc_net.parameters(), lr=cfg.constraint.lr, fused=True)
+        self.dist_opt = torch.optim.Adam(self.disturbance.parameters(), lr=cfg.pim.disturbance_lr, fused=True)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.pim.actor_lr, fused=True)  # ADHDP only
 
         self.monte_carlo_targets = cfg.mode == "model_free" and cfg.training.targets == "monte_carlo"
         if self.monte_carlo_targets:

@@ -38,7 +38,7 @@ def fit_dynamics(data: TensorDict, cfg: Config, gen: torch.Generator) -> tuple[D
     with torch.random.fork_rng():  # initial weights from the run's generator, global RNG untouched
         torch.manual_seed(int(torch.randint(2**31 - 1, (1,), generator=gen)))
         model = DynamicsEnsemble(in_scale, dx_scale, cfg.networks.dynamics, cfg.networks.dynamics_members).double()
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.dynamics.lr, foreach=True)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.dynamics.lr, fused=True)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.dynamics.steps)
     E = cfg.networks.dynamics_members
     for _ in range(cfg.dynamics.steps):

@@ -56,7 +56,7 @@ def fit_initial_actor(
     Kt = torch.as_tensor(K, dtype=states.dtype)
     pre = -(states @ Kt.T) / bound
     target = bound * torch.tanh(pre)
-    opt = torch.optim.Adam(actor.parameters(), lr=1e-2, foreach=True)
+    opt = torch.optim.Adam(actor.parameters(), lr=1e-2, fused=True)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     for _ in range(steps):
         idx = torch.randint(states.shape[0], (min(1024, states.shape[0]),), generator=gen)
