@@ -42,7 +42,8 @@ def plot_run(run_dir: str | Path) -> list[Path]:
     a = ax[1, 1]
     if "nominal_jc" in t:
         a.plot(steps, t["nominal_jc"], label="J_c along the nominal run")
-        a.axhline(0.0, color="r", lw=0.8, ls=":", label="J_c = 0")
+        tol = cfg.get("constraint", {}).get("tolerance", 0.0)
+        a.axhline(tol, color="r", lw=0.8, ls=":", label=f"bound J_c = tolerance ({tol:g})")
     a.set_ylabel("J_c [-]")
     a.set_xlabel("control step (0.2 s)")
     a.legend(fontsize=8)

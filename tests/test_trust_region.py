@@ -172,6 +172,30 @@ def test_bundle_of_pieces_matches_brute_force_with_several_constraints(seed):
     assert (cn + Bn.T @ single).max() > 1e-4
 
 
+@pytest.mark.parametrize("shift", [0.0, 0.02])
+def test_bundle_with_the_optimum_inside_the_trust_region_and_more_pieces_than_parameters(shift):
+    # g = -(b_1 + b_2) lies in -cone(B): the linearised optimum sits inside the trust region (the optimal
+    # multiplier of the trust region is 0); K = 8 > P = 3 makes S singular. The step must still keep every row
+    # and reach the brute-force optimum (the aggregated closed form would divide by a vanishing multiplier)
+    H, _, _ = _problem(7, n=3)
+    rng = np.random.default_rng(7)
+    B = torch.tensor(rng.normal(size=(3, 8)))
+    g = -(B[:, 0] + B[:, 1])
+    c = torch.tensor(-0.05 + 0.01 * rng.random(8)) + torch.tensor([shift] + [0.0] * 7)
+    delta = 1.0
+    sol, _ = _bundle(H, g, B, c, delta)
+    Hn, gn, Bn, cn = H.numpy(), g.numpy(), B.numpy(), c.numpy()
+    cons = [
+        {"type": "ineq", "fun": lambda x: -(cn + Bn.T @ x)},
+        {"type": "ineq", "fun": lambda x: delta - 0.5 * x @ Hn @ x},
+    ]
+    ref = minimize(lambda x: gn @ x, np.zeros(3), constraints=cons, method="SLSQP", options={"ftol": 1e-14})
+    x = sol.step.numpy()
+    assert (cn + Bn.T @ x).max() <= 1e-7
+    assert 0.5 * x @ Hn @ x <= delta * (1 + 1e-9)
+    assert gn @ x == pytest.approx(ref.fun, abs=1e-6)
+
+
 def test_bundle_is_the_single_dual_for_one_piece_and_recovers_when_no_point_is_feasible():
     H, g, b = _problem(7)
     delta = 0.01

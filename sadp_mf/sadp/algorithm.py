@@ -154,8 +154,8 @@ class SADP:
         """training.constraint_pool states inside the box: a share pool_edge_fraction from the boundary layer
         h > -pool_edge_width, the rest uniformly over the buffer's inside states. (N, n)."""
         t, x = self.cfg.training, self.inside_states
-        n_edge = int(round(t.pool_edge_fraction * t.constraint_pool))
         edge = self.box.h(x) > -t.pool_edge_width
+        n_edge = min(int(round(t.pool_edge_fraction * t.constraint_pool)), int(edge.sum()))  # the rest uniform
         parts = []
         if n_edge:
             layer = x[edge]

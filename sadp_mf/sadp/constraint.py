@@ -42,7 +42,8 @@ def safe_cost(h0: torch.Tensor, h_seq: torch.Tensor, gamma_c: float, tau: float,
         gamma_c: conservativeness, in (0, 1].
         tau: log-sum-exp temperature (> 0); the bound exceeds the max by at most tau * log N_c.
         level: the tightened box h <= level that the CBF condition approaches; J_c <= level means every step of
-            the horizon has h <= level.
+            the horizon has h <= level from a state with h(x_t) <= level, and h <= h(x_t) <= 0 from a state
+            between the tightened box and the box (it returns towards the tightened box at the CBF rate).
 
     Returns:
         J_c, (B,).

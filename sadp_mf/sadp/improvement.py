@@ -163,9 +163,11 @@ def improve_policy(
         if sol.case == "degenerate" or not torch.isfinite(sol.step).all():
             break
         set_flat_params(actor, theta0 + sol.step)
-        with torch.no_grad():
-            after = constraint(actor, None)
-        set_flat_params(actor, theta0)
+        try:
+            with torch.no_grad():
+                after = constraint(actor, None)
+        finally:
+            set_flat_params(actor, theta0)
         rising = torch.nonzero(after > 0).squeeze(-1)
         rising = rising[~torch.isin(rising, index)]
         if rising.numel() == 0:

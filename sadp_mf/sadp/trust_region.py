@@ -111,57 +111,87 @@ def solve_dual(
 def _nnqp(S: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
     """p -> argmin_{lam >= 0} 1/2 lam'S lam + p'lam for a symmetric PSD S (K, K): the non-negative least squares
     min ||A lam - y|| with A = E^1/2 V', y = -E^-1/2 V'p from S = V E V', factorised once (eigenvalues below
-    1e-12 of the largest clipped: S from conjugate-gradient products can be slightly indefinite)."""
-    from scipy.optimize import nnls
+    1e-12 of the largest clipped: S from conjugate-gradient products can be slightly indefinite). The answer is
+    checked against the optimality conditions (S lam + p >= 0, = 0 where lam > 0) and refined by a bounded
+    quasi-Newton solve if they fail (some SciPy versions' NNLS can stop short)."""
+    from scipy.optimize import minimize, nnls
 
     e, V = np.linalg.eigh(S)
     root = np.sqrt(np.maximum(e, 1e-12 * max(float(e[-1]), 1e-300)))
     A, P = root[:, None] * V.T, V.T / root[:, None]
-    return lambda p: nnls(A, -(P @ p), maxiter=50 * S.shape[0])[0]
+
+    def solve(p: np.ndarray) -> np.ndarray:
+        lam = nnls(A, -(P @ p), maxiter=50 * S.shape[0])[0]
+        grad = S @ lam + p
+        tol = 1e-7 * max(float(np.abs(p).max()), float(np.abs(S @ lam).max()), 1e-300)
+        if grad.min() >= -tol and float(np.abs(lam * grad).max()) <= tol * max(float(lam.max()), 1.0):
+            return lam
+        res = minimize(
+            lambda x: (0.5 * x @ S @ x + p @ x, S @ x + p),
+            lam,
+            jac=True,
+            method="L-BFGS-B",
+            bounds=[(0.0, None)] * S.shape[0],
+            options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 1000},
+        )
+        return np.maximum(res.x, 0.0)
+
+    return solve
 
 
-def _bundle_multipliers(q: float, r: np.ndarray, S: np.ndarray, c: np.ndarray, delta: float, solve=None) -> np.ndarray:
+def _bundle_multipliers(
+    q: float, r: np.ndarray, S: np.ndarray, c: np.ndarray, delta: float, solve=None
+) -> tuple[np.ndarray, float | None]:
     """argmax_{lam >= 0} lam'c - sqrt(2 delta (q + 2 lam'r + lam'S lam)), the dual of the K-row problem.
 
     sqrt(2 delta Q) = min_{nu > 0} Q / (2 nu) + nu delta turns it into max_nu max_lam, jointly concave: for fixed
     nu the inner problem is the non-negative QP min 1/2 lam'S lam + lam'(r - nu c), and the outer optimum solves
     Q(lam(nu)) = 2 delta nu^2 (envelope theorem), monotone in nu: bisection on log nu.
+
+    Returns (lam, nu_inside): nu_inside is None in the regular case; if Q(lam(nu)) vanishes (g + B lam = 0 for
+    some lam >= 0: the optimum is inside the trust region and the optimal nu is 0) it is the nu at which that was
+    found, and the step must be the inner problem's primal -(H^-1 g + H^-1 B lam) / nu, which satisfies every
+    row and the trust region there (the closed form of the aggregated row would divide by nu ~ 0).
     """
 
     solve = _nnqp(S) if solve is None else solve
 
-    def phi(nu):  # > 0 below the optimum nu, < 0 above it
+    def phi(nu):  # > 0 below the optimum nu, < 0 above it; and whether Q(lam(nu)) is zero up to rounding
         lam = solve(r - nu * c)
-        return float(q + 2 * lam @ r + lam @ S @ lam) - 2 * delta * nu * nu, lam
+        quad = float(q + 2 * lam @ r + lam @ S @ lam)
+        vanishes = quad <= 1e-12 * max(q, float(lam @ S @ lam), abs(float(lam @ r)), 1e-300)
+        return quad - 2 * delta * nu * nu, lam, vanishes
 
     nu0 = math.sqrt(max(q, 1e-300) / (2 * delta))
     lo, hi = nu0, nu0
-    f_lo, lam = phi(lo)
+    f_lo, lam, vanishes = phi(lo)
     for _ in range(200):  # bracket the root
+        if vanishes:
+            return lam, lo
         if f_lo > 0:
             break
         lo /= 2
-        f_lo, lam = phi(lo)
-    f_hi, lam_hi = phi(hi)
+        f_lo, lam, vanishes = phi(lo)
+    f_hi, lam_hi, _ = phi(hi)
     for _ in range(200):
         if f_hi < 0:
             break
         hi *= 2
-        f_hi, lam_hi = phi(hi)
-    if f_lo <= 0:  # Q(lam) = 0 at every nu (g in -cone(B)): any small nu; lam of the smallest
-        return lam
+        f_hi, lam_hi, _ = phi(hi)
+    if f_lo <= 0:  # no sign change found below nu0: treat as the vanishing case at the last nu tried
+        return lam, lo
     if f_hi >= 0:
-        return lam_hi
+        return lam_hi, None
     for _ in range(100):
         mid = math.sqrt(lo * hi)
-        f_mid, lam = phi(mid)
+        f_mid, lam, _ = phi(mid)
         if f_mid > 0:
             lo = mid
         else:
             hi = mid
         if hi / lo - 1 < 1e-13:
             break
-    return lam
+    return lam, None
 
 
 def solve_bundle(
@@ -184,7 +214,8 @@ def solve_bundle(
         the ray of lambda, and ``solve_dual`` gives the multipliers l1 = sum(lambda), l2 and the step (59) in
         closed form.
     With K = 1 this is ``solve_dual`` itself. The K-dimensional problems are solved by non-negative least squares
-    (a few milliseconds for K = 32; a general solver such as SLSQP took ~0.1 s each, measured).
+    (a few milliseconds for K = 32; SLSQP took 22 ms on
+    random bundles and up to 0.17 s on the runs' ill-conditioned ones, measured).
 
     Args:
         g: (P,) objective gradient; B: (P, K) constraint pieces' gradients; c: (K,) their values.
@@ -209,8 +240,14 @@ def solve_bundle(
             w = torch.as_tensor(lam_min / lam_min.sum(), dtype=g.dtype)
             return solve_dual(g, B @ w, float(w @ c), delta, Hinv_g, Hinv_B @ w), w
 
-    lam = _bundle_multipliers(q, r, S, cv, delta, solve)
+    lam, nu_inside = _bundle_multipliers(q, r, S, cv, delta, solve)
     total = float(lam.sum())
+    if nu_inside is not None and total > 1e-12:  # the optimum inside the trust region: the inner primal step
+        w = torch.as_tensor(lam / total, dtype=g.dtype)
+        lam_t = torch.as_tensor(lam, dtype=g.dtype)
+        agg = solve_dual(g, B @ w, float(w @ c), delta, Hinv_g, Hinv_B @ w)  # q, r, s, c of the aggregated row
+        step = -(Hinv_g + Hinv_B @ lam_t) / nu_inside
+        return DualSolution("active", total, nu_inside, step, agg.q, agg.r, agg.s, agg.c), w
     if total <= 1e-12:  # unconstrained: b of the current maximiser is only reported
         w = torch.zeros(K, dtype=g.dtype)
         w[int(np.argmax(cv))] = 1.0
