@@ -217,11 +217,27 @@ def test_batched_conjugate_gradient_matches_column_by_column():
         torch.testing.assert_close(X[:, k], conjugate_gradient(lambda v: H @ v, rhs[:, k], iters=50))
 
 
+def _pim_step(actor, states, objective, constraint, **kw):
+    """One PIM on a toy actor: delta = damping = 1e-3, 30 CG iterations, backtracking by 0.7."""
+    from sadp_mf.sadp.improvement import improve_policy
+
+    return improve_policy(
+        actor,
+        states,
+        objective=objective,
+        constraint=constraint,
+        delta=1e-3,
+        damping=1e-3,
+        cg_iters=30,
+        backtrack_ratio=0.7,
+        **kw,
+    )
+
+
 def test_pim_step_keeps_every_piece_of_the_max_and_the_trust_region():
     # a small actor; the objective pulls u(x) up everywhere, three pieces forbid u(x_k) > u_0(x_k) + 0.01: every
     # accepted step lowers the objective, keeps every piece <= 0 (not only the maximiser's) and D <= delta
     from sadp_mf.nets import Actor
-    from sadp_mf.sadp.improvement import improve_policy
 
     torch.manual_seed(0)
     actor = Actor(torch.ones(2), torch.tensor([0.79]), [8], "tanh").double()
@@ -238,20 +254,7 @@ def test_pim_step_keeps_every_piece_of_the_max_and_the_trust_region():
         return v if index is None else v[index]
 
     for _ in range(5):
-        log = improve_policy(
-            actor,
-            states,
-            objective=objective,
-            constraint=constraint,
-            delta=1e-3,
-            damping=1e-3,
-            cg_iters=30,
-            backtracks=15,
-            backtrack_ratio=0.7,
-            margin=0.002,
-            pieces=3,
-            window=0.05,
-        )
+        log = _pim_step(actor, states, objective, constraint, backtracks=15, margin=0.002, pieces=3, window=0.05)
         with torch.no_grad():
             assert float(constraint(actor, None).max()) <= 1e-12
         assert log.distance <= 1e-3 * (1 + 1e-9)
@@ -283,7 +286,6 @@ def test_cutting_planes_add_the_pieces_that_rise_outside_the_bundle():
     # step raises the other pieces at first order; with cutting planes the pieces that end above the bound at the
     # proposed step join the bundle; either way the accepted step keeps every piece
     from sadp_mf.nets import Actor
-    from sadp_mf.sadp.improvement import improve_policy
 
     torch.manual_seed(0)
     states = torch.rand(256, 2, dtype=torch.float64) * 2 - 1
@@ -298,19 +300,8 @@ def test_cutting_planes_add_the_pieces_that_rise_outside_the_bundle():
             v = a(xk)[:, 0] - u_ref - 0.01 - 0.004 * torch.arange(40, dtype=torch.float64) / 40
             return v if index is None else v[index]
 
-        log = improve_policy(
-            actor,
-            states,
-            objective=lambda a: -a(states).mean(),
-            constraint=constraint,
-            delta=1e-3,
-            damping=1e-3,
-            cg_iters=30,
-            backtracks=20,
-            backtrack_ratio=0.7,
-            pieces=8,
-            window=0.0,
-            cut_rounds=cuts,
+        log = _pim_step(
+            actor, states, lambda a: -a(states).mean(), constraint, backtracks=20, pieces=8, window=0.0, cut_rounds=cuts
         )
         with torch.no_grad():
             assert float(constraint(actor, None).max()) <= 1e-12

@@ -242,7 +242,7 @@ class SADP:
         per_adversary = []
         for adversary in self._adversaries(actor):
             x1 = self.dynamics(x, actor(x), adversary(x))
-            hs = self.box.h(ModelSource(self.dynamics).rollout(x1, c.n_c, actor, adversary))  # (B, N_c)
+            hs = self.box.h(self.source.rollout(x1, c.n_c, actor, adversary))  # (B, N_c), self.source: eq. (67)
             per_adversary.append(safe_cost(h0, hs, c.gamma_c, c.temperature, c.tolerance))
         return torch.stack(per_adversary).amax(0)
 

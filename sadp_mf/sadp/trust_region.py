@@ -214,8 +214,8 @@ def solve_bundle(
         the ray of lambda, and ``solve_dual`` gives the multipliers l1 = sum(lambda), l2 and the step (59) in
         closed form.
     With K = 1 this is ``solve_dual`` itself. The K-dimensional problems are solved by non-negative least squares
-    (a few milliseconds for K = 32; SLSQP took 22 ms on
-    random bundles and up to 0.17 s on the runs' ill-conditioned ones, measured).
+    (a few milliseconds for K = 32; SLSQP took 22 ms on random bundles and up to 0.17 s on the runs'
+    ill-conditioned ones, measured).
 
     Args:
         g: (P,) objective gradient; B: (P, K) constraint pieces' gradients; c: (K,) their values.
