@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import statistics
 import time
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -103,7 +104,7 @@ def bench_pi_iteration(iterations: int = 5) -> dict:
     from sadp_mf.run import make_dynamics
     from sadp_mf.sadp.algorithm import SADP
 
-    root = Path(__file__).resolve().parents[1] / "experiments"
+    root = Path(str(resources.files("sadp_mf.experiments")))  # experiments/ (see pyproject.toml)
     out = {}
     data = None
     for name in ("auv_model_based", "auv_model_free"):
@@ -112,10 +113,12 @@ def bench_pi_iteration(iterations: int = 5) -> dict:
             plant = make_plant(cfg)
             data = collect(plant, cfg, np.random.default_rng(cfg.seed))
             plant.close()
+        torch.set_num_threads(cfg.training.threads)  # as in ``sadp-mf run``
         dyn, _ = make_dynamics(cfg, data, torch.Generator().manual_seed(1))
         sadp = SADP(cfg, data, dynamics=dyn)
         sadp.initialise()
         times = [sadp.step()["seconds"] for _ in range(iterations)]
         out[cfg.mode] = round(statistics.median(times), 3)
+    out["torch_threads"] = torch.get_num_threads()
     out["ratio_model_based_over_model_free"] = round(out["model_based"] / out["model_free"], 2)
     return out

@@ -298,6 +298,11 @@ class TrainingConfig(_Section):
     """Model-free source of PEV and J_c targets: a learned dynamics model, or rollouts on the MuJoCo plant."""
     pi_iterations: PositiveInt = 40
     """i_N, the cap on policy iterations."""
+    threads: PositiveInt = 1
+    """Torch threads of the learner (and of the whole run's torch work). Its tensors are small (batches of a few
+    thousand rows through 16-64-unit layers), where a second thread costs more in synchronisation than it saves:
+    model-free 1.47-1.56 s per PI iteration at 1 thread vs 1.67-1.70 s at 2 (measured; model-based the same
+    within noise). The MuJoCo rollout pool has its own, ``data.threads``."""
     min_pi_iterations: Annotated[int, Field(ge=0)] = 5
     """Iterations run before the convergence test may stop the loop."""
     delta_v_eps: PositiveFloat = 1e-6

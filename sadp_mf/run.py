@@ -247,7 +247,7 @@ def run_experiment(
     _prepare_dir(out, force, resume, cfg)
     if not resume:
         write_resolved(cfg, out)
-    torch.set_num_threads(max(1, cfg.data.threads))
+    torch.set_num_threads(cfg.training.threads)
     plant = make_plant(cfg)
     try:
         data = load_or_collect(cfg, plant, out, progress=progress, resume=resume)

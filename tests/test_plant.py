@@ -125,3 +125,15 @@ def test_torchrl_wrapper_rollout(rng):
     td = env.rollout(4)
     assert td["next", "x"].shape == (4, 2)
     assert td["action"].abs().max() <= 0.79 + 1e-12
+
+
+def test_assets_and_experiments_ship_as_package_data():
+    # the top-level assets/ and experiments/ are the data packages sadp_mf.assets and sadp_mf.experiments
+    # (pyproject.toml), so the plant and `sadp-mf bench` find them in a non-editable install too
+    from importlib import resources
+
+    from sadp_mf.plants.auv import default_xml
+
+    assert default_xml().is_file() and default_xml().name == "auv_yaw.xml"
+    names = {p.name for p in resources.files("sadp_mf.experiments").iterdir()}
+    assert {"auv_model_based.yaml", "auv_model_free.yaml", "smoke.yaml"} <= names

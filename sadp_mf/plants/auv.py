@@ -5,6 +5,7 @@ Physical constants live in ``assets/auv_yaw.xml``; nothing here repeats them. St
 
 from __future__ import annotations
 
+from importlib import resources
 from pathlib import Path
 
 import mujoco
@@ -15,7 +16,7 @@ from sadp_mf.config import Config, PlantOverrides
 from sadp_mf.errors import UserError
 from sadp_mf.plants.base import Plant, StateBox
 
-_ASSET = Path(__file__).resolve().parents[2] / "assets" / "auv_yaw.xml"
+_ASSET = Path(str(resources.files("sadp_mf.assets") / "auv_yaw.xml"))  # assets/ (see pyproject.toml)
 _JOINT = "yaw"
 _RUDDER = "rudder"
 _DISTURBANCE = "disturbance"
