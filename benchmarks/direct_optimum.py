@@ -1,0 +1,130 @@
+"""Is the 3 % target out of reach of SADP's constraint set, or of its policy iteration? A diagnostic.
+
+From a finished run, keep its constraint states, their J_c (the learner's own: rollouts through eq. (67) in the
+model-based mode, the J_c network in the model-free one) and tolerance, and minimise the cost from x0 directly:
+
+    min_theta  sum_{t < T} gamma^t U(x_t, u_theta(x_t), 0)  +  penalty * sum_x max(0, J_c(x) - tolerance)^2
+
+by Adam, the trajectory rolled out through the learner's model (eq. (67) or the learned ensemble), starting from the
+run's actor (or, with --hidden, from a wider actor distilled onto it). The result is evaluated in closed loop on
+the MuJoCo plant. If this reaches the target while the run does not, the constraint formulation admits the policy
+and the limit is the policy iteration (its objective over the state distribution, the critic, the trust region),
+not the constraint set. The penalty leaves a few constraint states slightly above the tolerance (printed).
+
+    python benchmarks/direct_optimum.py runs/final_model_based [--hidden 64,64] [--steps 1000]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sadp_mf.baselines.mpc import reference_optimum
+from sadp_mf.config import DisturbanceSpec
+from sadp_mf.data.buffer import load_h5
+from sadp_mf.data.disturbance import make_process
+from sadp_mf.evaluate import closed_loop, metrics
+from sadp_mf.nets import Actor
+from sadp_mf.plants.auv import make_plant
+from sadp_mf.run import make_dynamics
+from sadp_mf.sadp.algorithm import DTYPE, SADP
+from sadp_mf.sadp.checkpoint import load_checkpoint
+from sadp_mf.verify import load_run_config
+
+
+def load_learner(run: Path):
+    cfg = load_run_config(run)
+    data, _ = load_h5(Path(cfg.data.buffer) if cfg.data.buffer else run / "buffer.h5")
+    dynamics, _ = make_dynamics(cfg, data, torch.Generator().manual_seed(cfg.seed + 1), fit=False)
+    if dynamics is None:
+        raise SystemExit(f"{run}: monte_carlo targets have no model to roll the objective through")
+    learner = SADP(cfg, data, dynamics=dynamics)
+    learner.load_state_dict(load_checkpoint(run))
+    return cfg, learner
+
+
+def distil(actor: Actor, hidden: list[int], states: torch.Tensor, steps: int = 3000) -> tuple[Actor, float]:
+    """A new actor with the given hidden widths fitted to ``actor`` on ``states`` (N, 2). Returns (actor, rms)."""
+    torch.manual_seed(0)
+    new = Actor(actor.scale, actor.bound, hidden, "relu").to(DTYPE)
+    opt = torch.optim.Adam(new.parameters(), lr=3e-3)
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        target = actor(states)
+    for _ in range(steps):
+        idx = torch.randint(states.shape[0], (2048,), generator=gen)
+        loss = ((new(states[idx]) - target[idx]) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return new, float(loss.detach().sqrt())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run", type=Path)
+    ap.add_argument("--hidden", default=None, help="widths of a wider actor distilled from the run's, e.g. 64,64")
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--penalty", type=float, default=1e4)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--horizon", type=int, default=150, help="steps of the model rollout from x0 (gamma^150 ~ 5e-4)")
+    args = ap.parse_args()
+
+    cfg, s = load_learner(args.run)
+    actor = s.actor
+    if args.hidden:
+        actor, rms = distil(actor, [int(h) for h in args.hidden.split(",")], s.inside_states)
+        print(f"distilled onto {args.hidden}: rms {rms:.4f} rad")
+    x0 = torch.tensor([cfg.problem.x0], dtype=DTYPE)
+    w0 = torch.zeros(1, 1, dtype=DTYPE)
+    tol = cfg.constraint.tolerance
+
+    def cost_from_x0() -> torch.Tensor:
+        x, total = x0, torch.zeros((), dtype=DTYPE)
+        for t in range(args.horizon):
+            u = actor(x)
+            total = total + cfg.problem.gamma**t * s.utility(x, u, w0).sum()  # eq. (3), discounted
+            x = s.dynamics(x, u, w0)
+        return total
+
+    opt = torch.optim.Adam(actor.parameters(), lr=args.lr)
+    for k in range(args.steps + 1):
+        f = cost_from_x0()
+        jc = s._safe_cost_now(s.cstates, actor)  # the learner's J_c at its constraint states
+        loss = f + args.penalty * (torch.relu(jc - tol) ** 2).sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if k % 200 == 0:
+            above = int((jc > tol).sum())
+            print(
+                f"step {k:5d}: model cost from x0 {f.item():.4f}, max J_c - tol {jc.max().item() - tol:+.4f}, "
+                f"states above {above} of {jc.shape[0]}",
+                flush=True,
+            )
+
+    plant = make_plant(cfg)
+    policy = lambda x: actor(torch.as_tensor(x, dtype=DTYPE)).detach().numpy()  # noqa: E731
+    traj = closed_loop(
+        plant,
+        policy,
+        np.array([cfg.problem.x0]),
+        cfg.eval_steps,
+        cfg=cfg,
+        disturbance=make_process(DisturbanceSpec(kind="none"), None),
+        rng=np.random.default_rng(0),
+    )
+    m = metrics(traj, cfg)
+    opt_cost = reference_optimum(cfg)["discounted_cost"]
+    gap = 100 * (m["closed_loop_discounted"] / opt_cost - 1)
+    print(
+        f"on the MuJoCo plant from x0: discounted cost {m['closed_loop_discounted']:.4f} ({gap:+.1f} % of the "
+        f"optimum {opt_cost:.4f}), violations {m['violations']}, max abs psi {m['max_abs_psi']:.4f}"
+    )
+
+
+if __name__ == "__main__":
+    main()
