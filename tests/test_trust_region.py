@@ -30,21 +30,27 @@ def _solve(H, g, b, c, delta):
     return solve_dual(g, b, c, delta, conjugate_gradient(hvp, g, 50), conjugate_gradient(hvp, b, 50))
 
 
-def _brute(H, g, b, c, delta):
-    """min g'x s.t. c + b'x <= 0, x'Hx/2 <= delta, by SLSQP from many starts."""
-    Hn, gn, bn = H.numpy(), g.numpy(), b.numpy()
+def _brute_pieces(H, g, B, c, delta, starts, ftol=1e-12):
+    """min g'x s.t. c_k + b_k'x <= 0 for every column b_k of B (P, K), x'Hx/2 <= delta, by SLSQP from each of
+    ``starts``; the best feasible answer (None if none is)."""
+    Hn, gn, Bn, cn = H.numpy(), g.numpy(), B.numpy(), np.asarray(c, dtype=float)
     cons = [
-        {"type": "ineq", "fun": lambda x: -(c + bn @ x)},
+        {"type": "ineq", "fun": lambda x: -(cn + Bn.T @ x)},
         {"type": "ineq", "fun": lambda x: delta - 0.5 * x @ Hn @ x},
     ]
     best = None
-    for s in range(20):
-        x0 = np.random.default_rng(s).normal(size=len(gn)) * 0.1
-        r = minimize(lambda x: gn @ x, x0, constraints=cons, method="SLSQP", options={"ftol": 1e-12, "maxiter": 500})
-        ok = c + bn @ r.x <= 1e-7 and 0.5 * r.x @ Hn @ r.x <= delta + 1e-7
+    for x0 in starts:
+        r = minimize(lambda x: gn @ x, x0, constraints=cons, method="SLSQP", options={"ftol": ftol, "maxiter": 500})
+        ok = (cn + Bn.T @ r.x).max() <= 1e-7 and 0.5 * r.x @ Hn @ r.x <= delta + 1e-7
         if ok and (best is None or r.fun < best.fun):
             best = r
     return best
+
+
+def _brute(H, g, b, c, delta):
+    """min g'x s.t. c + b'x <= 0, x'Hx/2 <= delta, by SLSQP from many starts."""
+    starts = [np.random.default_rng(s).normal(size=g.shape[0]) * 0.1 for s in range(20)]
+    return _brute_pieces(H, g, b[:, None], [c], delta, starts)
 
 
 def test_conjugate_gradient_solves_spd_system():
@@ -145,23 +151,7 @@ def test_bundle_of_pieces_matches_brute_force_with_several_constraints(seed):
     delta = 0.01
     sol, weights = _bundle(H, g, B, c, delta)
     Hn, gn, Bn, cn = H.numpy(), g.numpy(), B.numpy(), c.numpy()
-    cons = [
-        {"type": "ineq", "fun": lambda x: -(cn + Bn.T @ x)},
-        {"type": "ineq", "fun": lambda x: delta - 0.5 * x @ Hn @ x},
-    ]
-    ref = min(
-        (
-            minimize(
-                lambda x: gn @ x,
-                np.random.default_rng(s).normal(size=5) * 0.05,
-                constraints=cons,
-                method="SLSQP",
-                options={"ftol": 1e-12, "maxiter": 500},
-            )
-            for s in range(10)
-        ),
-        key=lambda r: r.fun if (cn + Bn.T @ r.x).max() <= 1e-7 else math.inf,
-    )
+    ref = _brute_pieces(H, g, B, cn, delta, [np.random.default_rng(s).normal(size=5) * 0.05 for s in range(10)])
     x = sol.step.numpy()
     assert (cn + Bn.T @ x).max() <= 1e-6  # every piece, not just the maximiser's
     assert 0.5 * x @ Hn @ x <= delta * (1 + 1e-6)
@@ -185,11 +175,7 @@ def test_bundle_with_the_optimum_inside_the_trust_region_and_more_pieces_than_pa
     delta = 1.0
     sol, _ = _bundle(H, g, B, c, delta)
     Hn, gn, Bn, cn = H.numpy(), g.numpy(), B.numpy(), c.numpy()
-    cons = [
-        {"type": "ineq", "fun": lambda x: -(cn + Bn.T @ x)},
-        {"type": "ineq", "fun": lambda x: delta - 0.5 * x @ Hn @ x},
-    ]
-    ref = minimize(lambda x: gn @ x, np.zeros(3), constraints=cons, method="SLSQP", options={"ftol": 1e-14})
+    ref = _brute_pieces(H, g, B, cn, delta, [np.zeros(3)], ftol=1e-14)
     x = sol.step.numpy()
     assert (cn + Bn.T @ x).max() <= 1e-7
     assert 0.5 * x @ Hn @ x <= delta * (1 + 1e-9)
