@@ -30,5 +30,10 @@ data:
 
 eval_steps: 300
 
+training:
+  select: model_cost       # return the iterate with the lowest predicted cost from x0 (the iterates oscillate)
+
 pim:
+  initial_share: 0.5       # half the mass of the PIM's states on the trajectory from x0 (weights gamma^t): the
+                           # state distribution of the cost from x0, which the evaluation judges
   constraint_margin: 0.02  # J_c through eq. (67) is exact for the model: steps along the active pieces aim 0.02 inside

@@ -31,6 +31,8 @@ data:
 eval_steps: 300
 
 training:
+  select: model_cost       # return the iterate with the lowest predicted cost from x0 (the iterates oscillate)
+  pi_iterations: 60        # still improving at 40 (the selected iterates of three seeds: 55-57 of 60)
   initial_q_scale: 100     # a harder initial brake than the default 30: robustly safe on 96.6 % of the kernel
   constraint_pool: 16384   # buffer states tried as constraint states: dense enough to pin the policy near the
                            # edge of the viability kernel, where the learned J_c is least accurate
@@ -44,5 +46,7 @@ constraint:
   admission: 0.02
   ratchet_slack: 0.002
 pim:
+  initial_share: 0.5       # half the mass of the PIM's states on the trajectory from x0 (weights gamma^t): the
+                           # state distribution of the cost from x0, which the evaluation judges
   max_infeasible: 20
   cut_rounds: 2             # pieces that rise above their bound outside the bundle join it (the pool is large)

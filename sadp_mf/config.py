@@ -289,6 +289,14 @@ class PIMConfig(_Section):
     again. 0: the bundle of the nearly active pieces only."""
     max_infeasible: PositiveInt = 10
     """Consecutive infeasible (recovery) PIM steps that stop the run as diverged."""
+    initial_share: Annotated[float, Field(ge=0, lt=1)] = 0.0
+    """Probability mass of the PIM's state distribution (the objective (24) and the distance D (26)) on the
+    on-policy trajectory from problem.x0 (through the mode's source, under the disturbance policy), step t with
+    weight gamma^t: the discounted state distribution of the cost from x0, for which the objective's gradient is
+    the deterministic policy gradient of that cost. The rest is uniform over the buffer and rollout states. 0:
+    those only."""
+    initial_horizon: Annotated[int, Field(ge=2)] = 100
+    """Steps of that trajectory (gamma^100 = 0.006 at gamma 0.95)."""
 
 
 class TrainingConfig(_Section):
@@ -298,6 +306,12 @@ class TrainingConfig(_Section):
     """Model-free source of PEV and J_c targets: a learned dynamics model, or rollouts on the MuJoCo plant."""
     pi_iterations: PositiveInt = 40
     """i_N, the cap on policy iterations."""
+    select: Literal["last", "model_cost"] = "last"
+    """The policy the run returns: the last iterate (Algorithm 1), or the iterate (the initial policy included)
+    with the lowest discounted nominal cost from problem.x0 over eval_steps predicted by the learner's own source
+    (eq. (67) model-based, the learned model or the plant rollouts of the model-free targets), among those whose
+    predicted trajectory stays in the box and whose PIM ended feasible. The iterates oscillate by several per
+    cent late in a run; this is early stopping on the learner's own prediction of the objective."""
     threads: PositiveInt = 1
     """Torch threads of the learner (and of the whole run's torch work). Its tensors are small (batches of a few
     thousand rows through 16-64-unit layers), where a second thread costs more in synchronisation than it saves:

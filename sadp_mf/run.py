@@ -205,7 +205,13 @@ def train(cfg: Config, data, plant, *, out: Path | None = None, resume: bool = F
     if not (sadp.log and sadp.converged()):
         sadp.train(on_iteration)
     bar.close()
-    info = {"train_seconds": before + time.perf_counter() - t0, "initial_policy": sadp.init_info, "dynamics": dyn_info}
+    selected = sadp.select_policy()
+    info = {
+        "train_seconds": before + time.perf_counter() - t0,
+        "initial_policy": sadp.init_info,
+        "dynamics": dyn_info,
+        "selected_iteration": selected,
+    }
     return sadp, info
 
 
@@ -266,6 +272,7 @@ def run_experiment(
         "mode": cfg.mode if cfg.mode == "model_based" else f"model_free/{cfg.training.targets}",
         **{k: ev["nominal"][k] for k in METRIC_KEYS if k in ev["nominal"]},  # the evaluation's own figures
         "pi_iterations": len(sadp.log),
+        "selected_iteration": info["selected_iteration"],
         "seconds_per_pi_iteration": statistics.median(per_iter),
         "train_seconds": info["train_seconds"],
         "worst_case_disturbance": ev["worst"],

@@ -3,8 +3,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 os.environ.setdefault("MUJOCO_GL", "disable")
+
+from sadp_mf.config import load_config  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "experiments" / "smoke.yaml"
@@ -17,6 +20,19 @@ def rng():
 
 @pytest.fixture
 def smoke_cfg():
-    from sadp_mf.config import load_config
-
     return load_config(SMOKE)
+
+
+def smoke_learner(overrides):
+    """An initialised SADP learner on a fresh smoke buffer, with config overrides."""
+    from sadp_mf.data.collect import collect
+    from sadp_mf.plants.auv import make_plant
+    from sadp_mf.run import make_dynamics
+    from sadp_mf.sadp.algorithm import SADP
+
+    cfg = load_config(SMOKE, overrides)
+    data = collect(make_plant(cfg), cfg, np.random.default_rng(0))
+    dyn, _ = make_dynamics(cfg, data, torch.Generator().manual_seed(0))
+    sadp = SADP(cfg, data, dynamics=dyn)
+    sadp.initialise()
+    return sadp

@@ -15,7 +15,7 @@ from safetensors.numpy import load_file
 from sadp_mf.errors import UserError
 from sadp_mf.sadp.checkpoint import CHECKPOINT, load_checkpoint
 
-from .conftest import SMOKE
+from .conftest import SMOKE, smoke_learner
 
 SETS = ["--set", "training.pi_iterations=8"]
 
@@ -110,25 +110,10 @@ def test_nan_weights_stop_the_run_naming_the_iteration(smoke_cfg):
         sadp.step()
 
 
-def _smoke_learner(overrides):
-    from sadp_mf.config import load_config
-    from sadp_mf.data.collect import collect
-    from sadp_mf.plants.auv import make_plant
-    from sadp_mf.run import make_dynamics
-    from sadp_mf.sadp.algorithm import SADP
-
-    cfg = load_config(SMOKE, overrides)
-    data = collect(make_plant(cfg), cfg, np.random.default_rng(0))
-    dyn, _ = make_dynamics(cfg, data, torch.Generator().manual_seed(0))
-    sadp = SADP(cfg, data, dynamics=dyn)
-    sadp.initialise()
-    return sadp
-
-
 def test_exploding_pev_residual_stops_the_run():
     from sadp_mf.errors import DivergenceError
 
-    sadp = _smoke_learner(["pev.max_residual=1e-12"])
+    sadp = smoke_learner(["pev.max_residual=1e-12"])
     with pytest.raises(DivergenceError, match="PI iteration 1: PEV residual"):
         sadp.step()
 
@@ -139,7 +124,7 @@ def test_repeated_infeasible_pim_steps_stop_the_run(monkeypatch):
     from sadp_mf.sadp import algorithm
     from sadp_mf.sadp.improvement import PIMLog
 
-    sadp = _smoke_learner(["pim.max_infeasible=2"])
+    sadp = smoke_learner(["pim.max_infeasible=2"])
     stuck = PIMLog("recovery", 0.0, 0.0, 1.0, 0.0, 1.0, 0.5, 0.0, 12, False, 1.0, 1.0, 0.5, 0.0, 1)
     monkeypatch.setattr(algorithm, "improve_policy", lambda *a, **k: stuck)
     sadp.step()  # one stalled step is tolerated
@@ -148,7 +133,7 @@ def test_repeated_infeasible_pim_steps_stop_the_run(monkeypatch):
 
 
 def test_constraint_pool_takes_its_share_from_the_boundary_layer():
-    sadp = _smoke_learner(["training.constraint_pool=200", "training.pool_edge_fraction=0.25"])
+    sadp = smoke_learner(["training.constraint_pool=200", "training.pool_edge_fraction=0.25"])
     assert sadp.inside_states.shape[0] > 200
     pool = sadp._draw_pool()
     h = sadp.box.h(pool)

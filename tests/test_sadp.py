@@ -15,7 +15,7 @@ from sadp_mf.plants import auv_model
 from sadp_mf.policy import load_file_policy
 from sadp_mf.run import run_experiment
 
-from .conftest import SMOKE
+from .conftest import SMOKE, smoke_learner
 
 
 def _forbid_analytic_model(monkeypatch):
@@ -116,3 +116,87 @@ def test_adhdp_baseline_runs_unconstrained(tmp_path):
     result = run_experiment(cfg, tmp_path / "adhdp")
     log = (tmp_path / "adhdp" / "log.csv").read_text()
     assert result["pi_iterations"] == 2 and ",gradient," in log
+
+
+def test_pim_state_distribution_puts_its_share_on_the_discounted_trajectory_from_x0(monkeypatch):
+    """pim.initial_share: the PIM's objective and distance weight the on-policy trajectory from x0 by gamma^t, with
+    that share of the mass; the rest is uniform over the buffer and rollout states."""
+    from sadp_mf.sadp import algorithm
+
+    sadp = smoke_learner(["pim.initial_share=0.3", "pim.initial_horizon=20"])
+    cfg = sadp.cfg
+    with torch.no_grad():  # the trajectory, rolled out here step by step through the same model
+        x = torch.tensor([cfg.problem.x0], dtype=torch.float64)
+        traj = [x]
+        for _ in range(19):
+            x = sadp.dynamics(x, sadp.actor(x), sadp.disturbance(x))
+            traj.append(x)
+        traj = torch.cat(traj)
+    seen = {}
+    real = algorithm.improve_policy
+
+    def spy(actor, states, **kw):
+        seen.update(states=states, weights=kw["weights"], objective=kw["objective"](actor))
+        return real(actor, states, **kw)
+
+    monkeypatch.setattr(algorithm, "improve_policy", spy)
+    sadp.step()
+    states, w = seen["states"], seen["weights"]
+    n = states.shape[0] - 20
+    assert torch.allclose(states[n:], traj, atol=1e-12, rtol=0)
+    p = cfg.problem.gamma ** torch.arange(20.0, dtype=torch.float64)
+    assert torch.allclose(w[n:], 0.3 * p / p.sum(), rtol=1e-12)
+    assert torch.allclose(w[:n], torch.full((n,), 0.7 / n, dtype=w.dtype))
+    assert abs(float(w.sum()) - 1) < 1e-12
+
+
+def test_weighted_trust_region_is_the_uniform_one_with_equal_weights():
+    """improve_policy with weights 1/N takes the same step as without weights (D and H weighted alike)."""
+    import copy
+
+    from sadp_mf.sadp.improvement import improve_policy
+
+    sadp = smoke_learner([])
+    states = sadp.inside_states[:300]
+    target = torch.tensor([0.1], dtype=torch.float64)
+    kw = dict(
+        objective=lambda a: ((a(states) - target) ** 2).mean(),
+        constraint=lambda a, idx: a(states[:5]).sum(-1) - 0.5 if idx is None else a(states[idx]).sum(-1) - 0.5,
+        delta=1e-3,
+        damping=1e-2,
+        cg_iters=20,
+        backtracks=10,
+        backtrack_ratio=0.7,
+        pieces=3,
+        window=1.0,
+    )
+    a1, a2 = copy.deepcopy(sadp.actor), copy.deepcopy(sadp.actor)
+    log1 = improve_policy(a1, states, **kw)
+    log2 = improve_policy(a2, states, weights=torch.full((300,), 1 / 300, dtype=torch.float64), **kw)
+    assert log1.accepted and log1.distance > 0
+    assert abs(log1.distance - log2.distance) < 1e-12 and abs(log1.step_size - log2.step_size) < 1e-12
+    assert all(torch.allclose(p, q, atol=1e-10, rtol=0) for p, q in zip(a1.parameters(), a2.parameters(), strict=True))
+
+
+def test_selected_policy_is_the_cheapest_admissible_iterate_by_the_learners_prediction():
+    """training.select: model_cost keeps the iterate with the lowest predicted cost from x0 among the admissible
+    ones (the initial policy included) and loads it at the end; the prediction is a plain rollout of the model."""
+    sadp = smoke_learner(["training.select=model_cost", "pim.delta=0.05"])
+    cfg = sadp.cfg
+    with torch.no_grad():  # the prediction, by hand: eval_steps through the learned model with w = 0
+        x, cost, zero = torch.tensor([cfg.problem.x0], dtype=torch.float64), 0.0, torch.zeros(1, 1, dtype=torch.float64)
+        for t in range(cfg.eval_steps):
+            u = sadp.actor(x)
+            cost += cfg.problem.gamma**t * float(sadp.utility(x, u, zero))
+            x = sadp.dynamics(x, u, zero)
+    assert abs(sadp.predicted_cost()[0] - cost) < 1e-9
+    costs = {0: sadp.best["cost"]}
+    actors = {0: [p.detach().clone() for p in sadp.actor.parameters()]}
+    for _ in range(4):
+        row = sadp.step()
+        if row["x0_predicted_max_h"] <= 0 and row["pim_constraint_after"] <= 0:
+            costs[row["iteration"]] = row["x0_predicted_cost"]
+        actors[row["iteration"]] = [p.detach().clone() for p in sadp.actor.parameters()]
+    best = min(costs, key=costs.get)
+    assert sadp.select_policy() == best
+    assert all(torch.equal(p, q) for p, q in zip(sadp.actor.parameters(), actors[best], strict=True))

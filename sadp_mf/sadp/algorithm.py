@@ -116,6 +116,7 @@ class SADP:
         self.v_prev = math.inf
         self.infeasible_run = 0
         self.log: list[dict] = []
+        self.best: dict | None = None  # the selected iterate (training.select: model_cost)
 
     # -- Algorithm 1, initialisation ---------------------------------------------------------------------------
     def initialise(self) -> dict:
@@ -141,6 +142,7 @@ class SADP:
         self.cstates = pool[self._robust(jc, pool.shape[0]) <= admission]
         if cfg.mode == "model_free" and cfg.pim.method == "trust_region" and self.cstates.shape[0]:
             self._fit_jc(self.rb.sample()["x"].to(DTYPE), cfg.constraint.warmup_steps)  # before the first PIM
+        self._consider(0, *self.predicted_cost(), feasible=True)
         self.init_info = {
             "initial_gain": K.tolist(),
             "initial_fit_rms": rms,
@@ -254,6 +256,46 @@ class SADP:
         u = actor(x)
         return torch.stack([self.jc_net(x, u, adversary(x)) for adversary in self._adversaries(actor)]).amax(0)
 
+    @torch.no_grad()
+    def _initial_states(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The on-policy trajectory x_0..x_{T-1} from problem.x0 (the mode's source, under (u_i, w_i)), T =
+        pim.initial_horizon, and its discounted state distribution gamma^t / sum_s gamma^s: (T, n), (T,)."""
+        x0 = torch.tensor([self.cfg.problem.x0], dtype=DTYPE)
+        x1 = self.source.first(x0, self.actor(x0), self.disturbance(x0))
+        tail = self.source.rollout(x1, self.cfg.pim.initial_horizon - 1, self.actor, self.disturbance)[0]
+        traj = torch.cat([x0, tail])
+        p = self.cfg.problem.gamma ** torch.arange(traj.shape[0], dtype=DTYPE)
+        return traj, p / p.sum()
+
+    @torch.no_grad()
+    def predicted_cost(self) -> tuple[float, float]:
+        """The current actor's discounted nominal cost sum_t gamma^t U(x_t, u_t, 0) from problem.x0 over eval_steps
+        and the max of h along that trajectory, both as the learner's source predicts them (eq. (67), the learned
+        model, or the plant with monte_carlo targets)."""
+        cfg = self.cfg
+        x0 = torch.tensor([cfg.problem.x0], dtype=DTYPE)
+        calm = ConstantDisturbance(torch.zeros(1, self.w_bound.numel(), dtype=DTYPE))
+        x1 = self.source.first(x0, self.actor(x0), calm(x0))
+        xs = torch.cat([x0, self.source.rollout(x1, cfg.eval_steps - 1, self.actor, calm)[0]])  # (T, n)
+        U = self.utility(xs, self.actor(xs), calm(xs))
+        cost = float(U @ cfg.problem.gamma ** torch.arange(xs.shape[0], dtype=DTYPE))
+        return cost, float(self.box.h(xs).max())
+
+    def _consider(self, iteration: int, cost: float, max_h: float, *, feasible: bool) -> None:
+        """Keep the actor as the selected iterate if it is admissible and the cheapest so far."""
+        if self.cfg.training.select != "model_cost" or not (feasible and max_h <= 0 and math.isfinite(cost)):
+            return
+        if self.best is None or cost < self.best["cost"]:
+            actor = {k: v.clone() for k, v in self.actor.state_dict().items()}
+            self.best = {"iteration": iteration, "cost": cost, "actor": actor}
+
+    def select_policy(self) -> int:
+        """Load the selected iterate into the actor (training.select: model_cost); returns its iteration."""
+        if self.best is None:
+            return self.iteration
+        self.actor.load_state_dict(self.best["actor"])
+        return int(self.best["iteration"])
+
     def _start_tuples(self):
         batch = self.rb.sample()
         x0 = batch["x"].to(DTYPE)
@@ -331,6 +373,12 @@ class SADP:
         visited = roll.visited[self.box.h(roll.visited) <= 0]
         visited = visited[torch.randperm(visited.shape[0], generator=self.gen)[: x0.shape[0]]]
         states = torch.cat([x0[self.box.h(x0) <= 0], visited])
+        weights = None  # uniform
+        if cfg.pim.initial_share > 0:  # the discounted state distribution of the cost from x0, a share of it
+            traj, p_traj = self._initial_states()
+            uniform = torch.full((states.shape[0],), (1 - cfg.pim.initial_share) / states.shape[0], dtype=DTYPE)
+            states = torch.cat([states, traj])
+            weights = torch.cat([uniform, cfg.pim.initial_share * p_traj])
         cstates = self.cstates  # the robustly viable states fixed at initialisation
         tol = cfg.constraint.tolerance
         with torch.no_grad():
@@ -346,7 +394,8 @@ class SADP:
                 pieces_now = jc_now - bound  # the constraint at u_i, reused by the PIM
 
         def objective(actor: nn.Module) -> torch.Tensor:
-            return self.critic(states, actor(states), w_states).mean()  # V_i(x, u(x), w_i(x)), eq. (24)
+            v = self.critic(states, actor(states), w_states)  # V_i(x, u(x), w_i(x)), eq. (24), its expectation
+            return v.mean() if weights is None else v @ weights
 
         def constraint(actor: nn.Module, index: torch.Tensor | None) -> torch.Tensor:
             # eq. (12) as ONE inequality for all constraint states: c = max_x (J_c(x) - bound(x)) <= 0; the PIM
@@ -373,6 +422,7 @@ class SADP:
                 window=cfg.pim.piece_window,
                 constraint_now=pieces_now,
                 cut_rounds=cfg.pim.cut_rounds,
+                weights=weights,
             )
         for name in ("lambda1", "lambda2", "q", "s", "c") if constrained else ("objective_after",):
             self._check(f"PIM {name}", getattr(pim, name), i)
@@ -393,6 +443,9 @@ class SADP:
         dv = abs(v_mon - self.v_prev)
         self.v_prev = v_mon
         self.iteration = i
+        x0_cost, x0_max_h = self.predicted_cost()
+        feasible = not constrained or pim.constraint_after <= 0  # the PIM constraint (with the ratchet's bounds)
+        self._consider(i, x0_cost, x0_max_h, feasible=feasible)
         row = {
             "iteration": i,
             "pev_iterations": pev.iterations,
@@ -406,6 +459,8 @@ class SADP:
             "v_disturbance": v_dist,
             "v_monitor": v_mon,
             "delta_v": dv,
+            "x0_predicted_cost": x0_cost,
+            "x0_predicted_max_h": x0_max_h,
             "seconds": time.perf_counter() - t0,
         }
         self.log.append(row)
@@ -437,6 +492,7 @@ class SADP:
             "cstates": self.cstates,
             "monitor": self.monitor,
             "init_info": getattr(self, "init_info", {}),
+            "best": self.best,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -454,6 +510,7 @@ class SADP:
         self.cstates = state["cstates"]
         self.monitor = state["monitor"]
         self.init_info = dict(state["init_info"])
+        self.best = state.get("best")
 
     def converged(self) -> bool:
         """Step 7's test: |V_{i+1} - V_i| < DeltaV_eps after the minimum number of iterations."""

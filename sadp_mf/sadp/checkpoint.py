@@ -1,7 +1,7 @@
 """Checkpoints of a SADP run, written after every PI iteration, atomically (temporary file, then rename).
 
 Contents: the four networks, their optimisers, the learned dynamics model (model-free), the random generator's
-state, the iteration counter, the log, the constraint and monitor states. Loaded with
+state, the iteration counter, the log, the constraint and monitor states, the selected iterate. Loaded with
 ``torch.load(weights_only=True)``: tensors and plain containers only, no arbitrary unpickling; a tampered or
 truncated file is refused with a clear error.
 """

@@ -93,12 +93,15 @@ def improve_policy(
     window: float = 0.0,
     constraint_now: torch.Tensor | None = None,
     cut_rounds: int = 0,
+    weights: torch.Tensor | None = None,
 ) -> PIMLog:
     """One constrained trust-region step of the actor's parameters (problem (47), dual (55)/(58)).
 
     Args:
         actor: the policy u_i; updated in place to u_{i+1} (eq. 52) if the line search accepts a step.
         states: x ~ theta_x, the states of the distance D (eq. 26), (B, n).
+        weights: the probabilities of the states in D, (B,) summing to 1; None: uniform. The objective is the
+            caller's and should weight the states the same way.
         objective, constraint: see the module docstring; the line search checks the actual c <= 0.
         delta: trust-region size of D(u, u_i) <= delta (eq. 27).
         damping: added to H so that it is positive definite.
@@ -129,12 +132,16 @@ def improve_policy(
         order = torch.argsort(values, descending=True)[:pieces]
         index = order[values[order] >= c - window]
     J = _output_jacobian(actor, states)  # (N m, P): d u(x_j) / d theta at theta0
-    n_states = states.shape[0]
+    # J's rows are state-major: (N m,) weights, or the uniform 1 / N as a scalar
+    row_w = 1.0 / states.shape[0] if weights is None else weights.repeat_interleave(u_old.shape[-1])
 
     def hvp(V: torch.Tensor) -> torch.Tensor:  # eq. (51): H V with H the Hessian of D (eq. 26) at theta0
-        # D = mean_j ||u(x_j) - u_i(x_j)||^2 vanishes at theta0 with its residuals, so its Hessian there is the
-        # Gauss-Newton matrix (2 / N) J'J: products J'(J V), never H itself
-        return (2.0 / n_states) * (J.T @ (J @ V)) + damping * V
+        # D = sum_j p_j ||u(x_j) - u_i(x_j)||^2 vanishes at theta0 with its residuals, so its Hessian there is
+        # the Gauss-Newton matrix 2 J' diag(p) J: products J'(p J V), never H itself
+        if weights is None:
+            return (2.0 * row_w) * (J.T @ (J @ V)) + damping * V
+        JV = J @ V  # (N m,) or (N m, K)
+        return 2.0 * (J.T @ (JV * (row_w if JV.dim() == 1 else row_w[:, None]))) + damping * V
 
     Hinv_g = conjugate_gradient(hvp, g, cg_iters)
 
@@ -178,7 +185,8 @@ def improve_policy(
     def evaluate(step: torch.Tensor) -> tuple[float, float, float]:
         set_flat_params(actor, theta0 + step)
         with torch.no_grad():
-            d = float(((actor(states) - u_old) ** 2).sum(-1).mean())  # actual D, not 1/2 D'HD
+            sq = ((actor(states) - u_old) ** 2).sum(-1)
+            d = float(sq.mean() if weights is None else sq @ weights)  # actual D (26), not 1/2 D'HD
             values = constraint(actor, None)
             return float(objective(actor)), float(values.max()) if values.numel() else -1.0, d
 
