@@ -32,7 +32,6 @@ eval_steps: 300
 
 training:
   select: model_cost       # return the iterate with the lowest predicted cost from x0 (the iterates oscillate)
-  pi_iterations: 60        # still improving at 40 (the selected iterates of three seeds: 55-57 of 60)
   initial_q_scale: 100     # a harder initial brake than the default 30: robustly safe on 96.6 % of the kernel
   constraint_pool: 16384   # buffer states tried as constraint states: dense enough to pin the policy near the
                            # edge of the viability kernel, where the learned J_c is least accurate

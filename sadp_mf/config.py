@@ -230,6 +230,10 @@ class ConstraintConfig(_Section):
     ratchet_slack: Annotated[float, Field(ge=0)] = 0.0
     """How much a state held by the ratchet may rise in one PIM (h units): room for the second-order rise of a
     step along many pinned states at once. It can accumulate over iterations (at most pi_iterations times)."""
+    ratchet_ceiling: Annotated[float, Field(ge=0)] | None = None
+    """If set, the slack stops where a state's J_c would pass its J_c under the initial policy (by rollouts, at
+    admission; at least the tolerance) plus this: the slack no longer accumulates without limit. A state already
+    above its ceiling is held where it is (never pushed down). None: no ceiling."""
     lr: PositiveFloat = 2e-3
     """Adam learning rate alpha_s of the constraint-cost network."""
 

@@ -200,3 +200,35 @@ def test_selected_policy_is_the_cheapest_admissible_iterate_by_the_learners_pred
     best = min(costs, key=costs.get)
     assert sadp.select_policy() == best
     assert all(torch.equal(p, q) for p, q in zip(sadp.actor.parameters(), actors[best], strict=True))
+
+
+def test_ratchet_ceiling_stops_the_slack_at_the_initial_safe_cost_and_never_pushes_down(monkeypatch):
+    """constraint.ratchet_ceiling: a state above the tolerance may rise by the slack, but not past its initial J_c
+    (at least the tolerance) plus the ceiling; one already above it is held where it is."""
+    from sadp_mf.sadp import algorithm
+
+    sadp = smoke_learner(
+        ["constraint.tolerance=-0.02", "constraint.admission=0.02", "constraint.ratchet_slack=0.002"]
+        + ["constraint.ratchet_ceiling=0.0"]
+    )
+    seen = {}
+    real = algorithm.improve_policy
+
+    def spy(actor, states, **kw):
+        with torch.no_grad():  # J_c at u_i after this iteration's fit of the J_c network
+            seen["jc_now"] = sadp._safe_cost_now(sadp.cstates, actor)
+        seen["pieces_now"] = kw["constraint_now"]
+        return real(actor, states, **kw)
+
+    monkeypatch.setattr(algorithm, "improve_policy", spy)
+    sadp.step()
+    jc_now = seen["jc_now"]
+    slack = -seen["pieces_now"]  # bound - J_c now
+    above = jc_now > -0.02
+    ceiling = sadp.c_init.clamp(min=-0.02)
+    assert int(above.sum()) > 0
+    expect = torch.minimum(torch.full_like(jc_now, 0.002), (ceiling - jc_now).clamp(min=0.0))
+    assert torch.allclose(slack[above], expect[above], atol=1e-12, rtol=0)
+    assert bool((expect[above] < 0.002).any())  # the ceiling binds somewhere
+    assert bool((slack[above] >= 0).all()) and bool((slack[above] <= 0.002 + 1e-12).all())
+    assert torch.allclose(slack[~above], -0.02 - jc_now[~above], atol=1e-12, rtol=0)  # the tolerance below it

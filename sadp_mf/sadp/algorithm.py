@@ -139,7 +139,9 @@ class SADP:
             _, jc = self._constraint_targets(pool, self.actor(pool))
         admission = cfg.constraint.tolerance if cfg.constraint.admission is None else cfg.constraint.admission
         # also reported (not used) by the unconstrained ADHDP
-        self.cstates = pool[self._robust(jc, pool.shape[0]) <= admission]
+        jc_pool = self._robust(jc, pool.shape[0])
+        self.cstates = pool[jc_pool <= admission]
+        self.c_init = jc_pool[jc_pool <= admission]  # the initial policy's J_c there (rollouts), for the ceiling
         if cfg.mode == "model_free" and cfg.pim.method == "trust_region" and self.cstates.shape[0]:
             self._fit_jc(self.rb.sample()["x"].to(DTYPE), cfg.constraint.warmup_steps)  # before the first PIM
         self._consider(0, *self.predicted_cost(), feasible=True)
@@ -390,7 +392,11 @@ class SADP:
             bound, pieces_now = tol, None
             if cfg.constraint.ratchet and cstates.shape[0]:
                 jc_now = self._safe_cost_now(cstates, self.actor)
-                bound = torch.where(jc_now > tol, jc_now + cfg.constraint.ratchet_slack, torch.full_like(jc_now, tol))
+                slack = torch.full_like(jc_now, cfg.constraint.ratchet_slack)
+                if cfg.constraint.ratchet_ceiling is not None:  # the rise stops at the ceiling
+                    ceiling = self.c_init.clamp(min=tol) + cfg.constraint.ratchet_ceiling
+                    slack = torch.minimum(slack, (ceiling - jc_now).clamp(min=0.0))
+                bound = torch.where(jc_now > tol, jc_now + slack, torch.full_like(jc_now, tol))
                 pieces_now = jc_now - bound  # the constraint at u_i, reused by the PIM
 
         def objective(actor: nn.Module) -> torch.Tensor:
@@ -490,6 +496,7 @@ class SADP:
             "infeasible_run": self.infeasible_run,
             "log": self.log,
             "cstates": self.cstates,
+            "c_init": self.c_init,
             "monitor": self.monitor,
             "init_info": getattr(self, "init_info", {}),
             "best": self.best,
@@ -508,6 +515,7 @@ class SADP:
         self.infeasible_run = int(state["infeasible_run"])
         self.log = list(state["log"])
         self.cstates = state["cstates"]
+        self.c_init = state["c_init"]
         self.monitor = state["monitor"]
         self.init_info = dict(state["init_info"])
         self.best = state.get("best")
