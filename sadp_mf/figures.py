@@ -117,6 +117,18 @@ def iterates(run_dir: Path) -> tuple[list[DeployedPolicy], list[int], bool]:
     return [load_policy(run_dir)], [-1], False
 
 
+def returned_index(run_dir: Path, its: list[int]) -> int:
+    """Index in ``its`` of the iterate the run returned (metrics.json's selected_iteration; the last one for
+    runs without it)."""
+    import json
+
+    try:
+        selected = json.loads((run_dir / "metrics.json").read_text()).get("selected_iteration")
+    except (OSError, ValueError):
+        selected = None
+    return its.index(selected) if selected in its else len(its) - 1
+
+
 def _save(fig, path: Path) -> Path:
     """Lay out, write and close a figure."""
     fig.tight_layout()
@@ -141,6 +153,7 @@ def fig3(rows: list[Row], out: Path) -> Path | None:
         t = np.arange(traj.states.shape[1]) * dt
         box = _bounds(row.cfg)
         norm = Normalize(vmin=0, vmax=max(its[-1], 1))
+        ret = returned_index(row.run_dir, its)
         panels = (
             (traj.states[..., 0], "heading psi [rad]", box.get(0), t),
             (traj.states[..., 1], "yaw rate r [rad/s]", box.get(1), t),
@@ -148,10 +161,11 @@ def fig3(rows: list[Row], out: Path) -> Path | None:
         )
         for j, (y, ylabel, bound, tt) in enumerate(panels):
             ax = axes[i, j]
-            for k in range(len(pols) - 1):
-                ax.plot(tt, y[k], color=cmap(norm(its[k])), lw=0.8, alpha=0.85)
-            final = "final policy" if not has else f"final iterate (i = {its[-1]})"
-            ax.plot(tt, y[-1], color="black", lw=2.4, label=final)
+            for k in range(len(pols)):
+                if k != ret:
+                    ax.plot(tt, y[k], color=cmap(norm(its[k])), lw=0.8, alpha=0.85)
+            final = "final policy" if not has else f"returned policy (iterate i = {its[ret]} of {its[-1]})"
+            ax.plot(tt, y[ret], color="black", lw=2.4, label=final)
             _hbounds(ax, bound, f"bound +-{bound:g}" if bound is not None else None)
             ax.set_xlabel("time t [s]")
             ax.set_ylabel(ylabel)
@@ -160,16 +174,16 @@ def fig3(rows: list[Row], out: Path) -> Path | None:
             lo = min(y.min(), -(bound or 0)) * 1.15
             hi = max(y.max(), bound or 0) * 1.15
             ax.set_ylim(lo, hi)
-        final_x = traj.states[-1, 1:]
+        final_x = traj.states[ret, 1:]
         n_viol = int(sum(int((np.abs(final_x[:, idx]) > b + 1e-9).sum()) for idx, b in box.items()))
-        extreme = float(np.abs(traj.states[-1, :, 0]).max())
+        extreme = float(np.abs(traj.states[ret, :, 0]).max())
         note = (
             f"{len(pols)} PI iterates (0 = initial policy)"
             if has
             else "final policy only: this run has no iterates/ (made before they were saved)"
         )
         axes[i, 0].set_title(
-            f"({'ab'[i]}) {_label(row)}: {note}, {row.cfg.eval_steps} steps\nfinal: max |psi| = {extreme:.3f} rad"
+            f"({'ab'[i]}) {_label(row)}: {note}, {row.cfg.eval_steps} steps\nreturned: max |psi| = {extreme:.3f} rad"
             f"{', leaves the box' if n_viol else ', inside the box'}",
             fontsize=10,
             loc="left",
