@@ -103,3 +103,15 @@ def test_mpc_rule():
     assert is_mpc(load_config(root / "auv_mpc.yaml"), root / "auv_mpc.yaml")
     assert not is_mpc(load_config(SMOKE), SMOKE)
     assert not is_mpc(load_config(root / "auv_adhdp.yaml"), root / "auv_adhdp.yaml")
+
+
+def test_fig3_highlights_the_returned_iterate(tmp_path):
+    """fig3's black curve is the iterate the run returned (metrics.json selected_iteration), else the last."""
+    from sadp_mf.figures import returned_index
+
+    its = [0, 1, 2, 3]
+    assert returned_index(tmp_path, its) == 3  # no metrics.json
+    (tmp_path / "metrics.json").write_text(json.dumps({"selected_iteration": 2}))
+    assert returned_index(tmp_path, its) == 2
+    (tmp_path / "metrics.json").write_text(json.dumps({"selected_iteration": 7}))  # not among the saved iterates
+    assert returned_index(tmp_path, its) == 3
