@@ -244,6 +244,8 @@ class ConstraintConfig(_Section):
                 raise ValueError(f"admission {self.admission} must be >= tolerance {self.tolerance}")
             if self.admission > self.tolerance and not self.ratchet:
                 raise ValueError("admission above the tolerance needs ratchet: true (the run would start infeasible)")
+        if self.ratchet_ceiling is not None and not self.ratchet:
+            raise ValueError("ratchet_ceiling needs ratchet: true (it caps the ratchet's slack)")
         return self
 
     steps: PositiveInt = 300
@@ -298,7 +300,7 @@ class PIMConfig(_Section):
     on-policy trajectory from problem.x0 (through the mode's source, under the disturbance policy), step t with
     weight gamma^t: the discounted state distribution of the cost from x0, for which the objective's gradient is
     the deterministic policy gradient of that cost. The rest is uniform over the buffer and rollout states. 0:
-    those only."""
+    those only. The disturbance update (61) sees the same states, unweighted."""
     initial_horizon: Annotated[int, Field(ge=2)] = 100
     """Steps of that trajectory (gamma^100 = 0.006 at gamma 0.95)."""
 

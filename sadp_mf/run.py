@@ -206,6 +206,8 @@ def train(cfg: Config, data, plant, *, out: Path | None = None, resume: bool = F
         sadp.train(on_iteration)
     bar.close()
     selected = sadp.select_policy()
+    if selected is None:  # select: last, or no admissible iterate
+        selected = sadp.iteration
     info = {
         "train_seconds": before + time.perf_counter() - t0,
         "initial_policy": sadp.init_info,

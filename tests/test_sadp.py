@@ -136,7 +136,9 @@ def test_pim_state_distribution_puts_its_share_on_the_discounted_trajectory_from
     real = algorithm.improve_policy
 
     def spy(actor, states, **kw):
-        seen.update(states=states, weights=kw["weights"], objective=kw["objective"](actor))
+        with torch.no_grad():
+            seen.update(states=states, weights=kw["weights"], objective=kw["objective"](actor))
+            seen.update(actor_u=actor(states), w=sadp.disturbance(states))
         return real(actor, states, **kw)
 
     monkeypatch.setattr(algorithm, "improve_policy", spy)
@@ -148,58 +150,81 @@ def test_pim_state_distribution_puts_its_share_on_the_discounted_trajectory_from
     assert torch.allclose(w[n:], 0.3 * p / p.sum(), rtol=1e-12)
     assert torch.allclose(w[:n], torch.full((n,), 0.7 / n, dtype=w.dtype))
     assert abs(float(w.sum()) - 1) < 1e-12
+    # the objective is the weighted mean of V_i(x, u(x), w_i(x)) over those states (the actor is still u_i here)
+    with torch.no_grad():
+        v = sadp.critic(states, seen["actor_u"], seen["w"])
+    assert abs(float(seen["objective"]) - float(v @ w)) < 1e-12
 
 
-def test_weighted_trust_region_is_the_uniform_one_with_equal_weights():
-    """improve_policy with weights 1/N takes the same step as without weights (D and H weighted alike)."""
+def test_weighted_trust_region_equals_the_uniform_one_over_duplicated_states():
+    """improve_policy with integer weights k_j / sum k takes the same step as without weights over the states with
+    state j repeated k_j times (objective, D and H weighted alike), in the bundle (P, K) path too."""
     import copy
 
     from sadp_mf.sadp.improvement import improve_policy
 
     sadp = smoke_learner([])
-    states = sadp.inside_states[:300]
+    base = sadp.inside_states[:100]
+    k = torch.arange(100) % 3 + 1  # 1, 2, 3, 1, 2, 3, ...
+    dup = base.repeat_interleave(k, dim=0)
+    p = k.double() / k.sum()
     target = torch.tensor([0.1], dtype=torch.float64)
-    kw = dict(
-        objective=lambda a: ((a(states) - target) ** 2).mean(),
-        constraint=lambda a, idx: a(states[:5]).sum(-1) - 0.5 if idx is None else a(states[idx]).sum(-1) - 0.5,
-        delta=1e-3,
-        damping=1e-2,
-        cg_iters=20,
-        backtracks=10,
-        backtrack_ratio=0.7,
-        pieces=3,
-        window=1.0,
-    )
+
+    def kw(states, weights):
+        err = lambda a: ((a(states) - target) ** 2).sum(-1)  # noqa: E731
+        return dict(
+            objective=(lambda a: err(a).mean()) if weights is None else (lambda a: err(a) @ weights),
+            constraint=lambda a, idx: a(base[:5]).sum(-1) - 0.5 if idx is None else a(base[idx]).sum(-1) - 0.5,
+            delta=1e-3,
+            damping=1e-2,
+            cg_iters=40,
+            backtracks=10,
+            backtrack_ratio=0.7,
+            pieces=3,
+            window=1.0,
+        )
+
     a1, a2 = copy.deepcopy(sadp.actor), copy.deepcopy(sadp.actor)
-    log1 = improve_policy(a1, states, **kw)
-    log2 = improve_policy(a2, states, weights=torch.full((300,), 1 / 300, dtype=torch.float64), **kw)
-    assert log1.accepted and log1.distance > 0
-    assert abs(log1.distance - log2.distance) < 1e-12 and abs(log1.step_size - log2.step_size) < 1e-12
-    assert all(torch.allclose(p, q, atol=1e-10, rtol=0) for p, q in zip(a1.parameters(), a2.parameters(), strict=True))
+    log1 = improve_policy(a1, dup, **kw(dup, None))
+    log2 = improve_policy(a2, base, weights=p, **kw(base, p))
+    assert log1.accepted and log1.distance > 0 and log1.pieces > 1
+    assert abs(log1.distance - log2.distance) < 1e-9 and abs(log1.step_size - log2.step_size) < 1e-9
+    assert all(torch.allclose(x, y, atol=1e-7, rtol=0) for x, y in zip(a1.parameters(), a2.parameters(), strict=True))
 
 
-def test_selected_policy_is_the_cheapest_admissible_iterate_by_the_learners_prediction():
+def test_selected_policy_is_the_cheapest_admissible_iterate_by_the_learners_prediction(monkeypatch):
     """training.select: model_cost keeps the iterate with the lowest predicted cost from x0 among the admissible
-    ones (the initial policy included) and loads it at the end; the prediction is a plain rollout of the model."""
-    sadp = smoke_learner(["training.select=model_cost", "pim.delta=0.05"])
+    ones (the initial policy included) and loads it with its disturbance player at the end; the prediction is a
+    plain rollout of the model."""
+    from sadp_mf.sadp import algorithm
+
+    sadp = smoke_learner(["training.select=model_cost"])
     cfg = sadp.cfg
     with torch.no_grad():  # the prediction, by hand: eval_steps through the learned model with w = 0
         x, cost, zero = torch.tensor([cfg.problem.x0], dtype=torch.float64), 0.0, torch.zeros(1, 1, dtype=torch.float64)
+        max_h = -1.0
         for t in range(cfg.eval_steps):
             u = sadp.actor(x)
             cost += cfg.problem.gamma**t * float(sadp.utility(x, u, zero))
             x = sadp.dynamics(x, u, zero)
-    assert abs(sadp.predicted_cost()[0] - cost) < 1e-9
-    costs = {0: sadp.best["cost"]}
-    actors = {0: [p.detach().clone() for p in sadp.actor.parameters()]}
-    for _ in range(4):
+            max_h = max(max_h, float(sadp.box.h(x)))
+    assert abs(sadp.predicted_cost()[0] - cost) < 1e-9 and abs(sadp.predicted_cost()[1] - max_h) < 1e-12
+    # scripted predictions for iterations 1..5: 2 is the cheapest but leaves the box, 4 the cheapest admissible
+    script = iter([(3.0, -0.1), (1.0, 0.01), (2.5, -0.1), (2.0, -0.1), (2.2, -0.1)])
+    monkeypatch.setattr(algorithm.SADP, "predicted_cost", lambda self: next(script))
+
+    def params():
+        return [*sadp.actor.parameters(), *sadp.disturbance.parameters()]
+
+    nets = {}
+    for _ in range(5):
         row = sadp.step()
-        if row["x0_predicted_max_h"] <= 0 and row["pim_constraint_after"] <= 0:
-            costs[row["iteration"]] = row["x0_predicted_cost"]
-        actors[row["iteration"]] = [p.detach().clone() for p in sadp.actor.parameters()]
-    best = min(costs, key=costs.get)
-    assert sadp.select_policy() == best
-    assert all(torch.equal(p, q) for p, q in zip(sadp.actor.parameters(), actors[best], strict=True))
+        assert row["pim_constraint_after"] <= 0  # every PIM of this run ends feasible
+        nets[row["iteration"]] = [p.detach().clone() for p in params()]
+    assert sadp.select_policy() == 4
+    now = params()
+    assert all(torch.equal(p, q) for p, q in zip(now, nets[4], strict=True))
+    assert not all(torch.equal(p, q) for p, q in zip(now, nets[5], strict=True))
 
 
 def test_ratchet_ceiling_stops_the_slack_at_the_initial_safe_cost_and_never_pushes_down(monkeypatch):

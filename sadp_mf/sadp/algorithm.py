@@ -278,24 +278,29 @@ class SADP:
         x0 = torch.tensor([cfg.problem.x0], dtype=DTYPE)
         calm = ConstantDisturbance(torch.zeros(1, self.w_bound.numel(), dtype=DTYPE))
         x1 = self.source.first(x0, self.actor(x0), calm(x0))
-        xs = torch.cat([x0, self.source.rollout(x1, cfg.eval_steps - 1, self.actor, calm)[0]])  # (T, n)
-        U = self.utility(xs, self.actor(xs), calm(xs))
-        cost = float(U @ cfg.problem.gamma ** torch.arange(xs.shape[0], dtype=DTYPE))
-        return cost, float(self.box.h(xs).max())
+        xs = torch.cat([x0, self.source.rollout(x1, cfg.eval_steps, self.actor, calm)[0]])  # x_0 .. x_T, (T + 1, n)
+        U = self.utility(xs[:-1], self.actor(xs[:-1]), calm(xs[:-1]))  # U_0 .. U_{T-1}, as the evaluation sums
+        cost = float(U @ cfg.problem.gamma ** torch.arange(U.shape[0], dtype=DTYPE))
+        return cost, float(self.box.h(xs[1:]).max())  # x_1 .. x_T, the states the evaluation checks
 
     def _consider(self, iteration: int, cost: float, max_h: float, *, feasible: bool) -> None:
         """Keep the actor as the selected iterate if it is admissible and the cheapest so far."""
         if self.cfg.training.select != "model_cost" or not (feasible and max_h <= 0 and math.isfinite(cost)):
             return
         if self.best is None or cost < self.best["cost"]:
-            actor = {k: v.clone() for k, v in self.actor.state_dict().items()}
-            self.best = {"iteration": iteration, "cost": cost, "actor": actor}
+            copy = lambda net: {k: v.clone() for k, v in net.state_dict().items()}  # noqa: E731
+            # the disturbance player of the same iteration (updated against this actor), for the worst-case runs
+            self.best = {"iteration": iteration, "cost": cost, "actor": copy(self.actor)}
+            self.best["disturbance"] = copy(self.disturbance)
 
-    def select_policy(self) -> int:
-        """Load the selected iterate into the actor (training.select: model_cost); returns its iteration."""
+    def select_policy(self) -> int | None:
+        """Load the selected iterate (actor and its disturbance player) into the learner (training.select:
+        model_cost); returns its iteration, or None if there is none (select: last, or no admissible iterate: the
+        last iterate stays)."""
         if self.best is None:
-            return self.iteration
+            return None
         self.actor.load_state_dict(self.best["actor"])
+        self.disturbance.load_state_dict(self.best["disturbance"])
         return int(self.best["iteration"])
 
     def _start_tuples(self):
@@ -371,7 +376,8 @@ class SADP:
         if pev.residual > cfg.pev.max_residual:
             raise DivergenceError(f"PI iteration {i}: PEV residual {pev.residual:.3g} exceeds {cfg.pev.max_residual}")
 
-        # step 6: PIM on states inside the box (buffer starts and on-policy rollout states)
+        # step 6: PIM on states inside the box (buffer starts and on-policy rollout states) and, with
+        # pim.initial_share, the trajectory from x0 (not filtered: it is the policy's own path)
         visited = roll.visited[self.box.h(roll.visited) <= 0]
         visited = visited[torch.randperm(visited.shape[0], generator=self.gen)[: x0.shape[0]]]
         states = torch.cat([x0[self.box.h(x0) <= 0], visited])
@@ -387,8 +393,8 @@ class SADP:
             w_states = self.disturbance(states)
             # each state's bound: the tolerance, or its current J_c where that is higher (the ratchet: a state
             # the current J_c (model or network) puts above the tolerance may not get worse than + ratchet_slack).
-            # The slack can accumulate over iterations (no ceiling: capping it at the admission level stalled the
-            # model-free run at cost 5.1, measured); the closed-loop result is checked by `sadp-mf verify`.
+            # The slack can accumulate over iterations unless constraint.ratchet_ceiling caps it (capping it at
+            # the admission level stalled the model-free run at cost 5.1, measured); `sadp-mf verify` checks.
             bound, pieces_now = tol, None
             if cfg.constraint.ratchet and cstates.shape[0]:
                 jc_now = self._safe_cost_now(cstates, self.actor)

@@ -16,7 +16,7 @@ from sadp_mf.atomic import atomic_write
 from sadp_mf.errors import UserError
 
 CHECKPOINT = "checkpoint.pt"
-FORMAT = "sadp-mf-checkpoint-1"
+FORMAT = "sadp-mf-checkpoint-2"  # 2: the selected iterate and the initial J_c
 
 
 def save_checkpoint(directory: Path, state: dict) -> Path:
