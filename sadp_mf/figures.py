@@ -120,11 +120,12 @@ def iterates(run_dir: Path) -> tuple[list[DeployedPolicy], list[int], bool]:
 def returned_index(run_dir: Path, its: list[int]) -> int:
     """Index in ``its`` of the iterate the run returned (metrics.json's selected_iteration; the last one for
     runs without it)."""
-    import json
+    from sadp_mf.errors import UserError
+    from sadp_mf.policy import read_metrics
 
     try:
-        selected = json.loads((run_dir / "metrics.json").read_text()).get("selected_iteration")
-    except (OSError, ValueError):
+        selected = read_metrics(run_dir).get("selected_iteration")
+    except (UserError, OSError, ValueError):
         selected = None
     return its.index(selected) if selected in its else len(its) - 1
 

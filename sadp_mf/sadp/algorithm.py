@@ -259,13 +259,16 @@ class SADP:
         return torch.stack([self.jc_net(x, u, adversary(x)) for adversary in self._adversaries(actor)]).amax(0)
 
     @torch.no_grad()
+    def _from_x0(self, steps: int, disturbance: nn.Module) -> torch.Tensor:
+        """x_0 .. x_steps from problem.x0 under (u_i, disturbance) through the mode's source: (steps + 1, n)."""
+        x0 = torch.tensor([self.cfg.problem.x0], dtype=DTYPE)
+        x1 = self.source.first(x0, self.actor(x0), disturbance(x0))
+        return torch.cat([x0, self.source.rollout(x1, steps, self.actor, disturbance)[0]])
+
     def _initial_states(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The on-policy trajectory x_0..x_{T-1} from problem.x0 (the mode's source, under (u_i, w_i)), T =
         pim.initial_horizon, and its discounted state distribution gamma^t / sum_s gamma^s: (T, n), (T,)."""
-        x0 = torch.tensor([self.cfg.problem.x0], dtype=DTYPE)
-        x1 = self.source.first(x0, self.actor(x0), self.disturbance(x0))
-        tail = self.source.rollout(x1, self.cfg.pim.initial_horizon - 1, self.actor, self.disturbance)[0]
-        traj = torch.cat([x0, tail])
+        traj = self._from_x0(self.cfg.pim.initial_horizon - 1, self.disturbance)
         p = self.cfg.problem.gamma ** torch.arange(traj.shape[0], dtype=DTYPE)
         return traj, p / p.sum()
 
@@ -275,10 +278,8 @@ class SADP:
         and the max of h along that trajectory, both as the learner's source predicts them (eq. (67), the learned
         model, or the plant with monte_carlo targets)."""
         cfg = self.cfg
-        x0 = torch.tensor([cfg.problem.x0], dtype=DTYPE)
         calm = ConstantDisturbance(torch.zeros(1, self.w_bound.numel(), dtype=DTYPE))
-        x1 = self.source.first(x0, self.actor(x0), calm(x0))
-        xs = torch.cat([x0, self.source.rollout(x1, cfg.eval_steps, self.actor, calm)[0]])  # x_0 .. x_T, (T + 1, n)
+        xs = self._from_x0(cfg.eval_steps, calm)  # x_0 .. x_T, (T + 1, n)
         U = self.utility(xs[:-1], self.actor(xs[:-1]), calm(xs[:-1]))  # U_0 .. U_{T-1}, as the evaluation sums
         cost = float(U @ cfg.problem.gamma ** torch.arange(U.shape[0], dtype=DTYPE))
         return cost, float(self.box.h(xs[1:]).max())  # x_1 .. x_T, the states the evaluation checks
