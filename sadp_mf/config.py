@@ -158,6 +158,11 @@ class NetworksConfig(_Section):
     """Hidden widths of each member of the learned dynamics ensemble (model-free, learned_dynamics)."""
     dynamics_members: PositiveInt = 3
     """Members of the learned dynamics ensemble."""
+    constraint_dtype: Literal["float32", "float64"] = "float32"
+    """Precision of the constraint-cost network (model-free; its inputs and outputs stay float64): its fit is
+    compute-bound, about 2x faster in float32, and its error (~0.01) is far above float32's resolution."""
+    dynamics_dtype: Literal["float32", "float64"] = "float32"
+    """Precision of the learned dynamics ensemble (model-free; it predicts the float64 state's change)."""
 
 
 class DynamicsFitConfig(_Section):
@@ -236,6 +241,11 @@ class ConstraintConfig(_Section):
     above its ceiling is held where it is (never pushed down). None: no ceiling."""
     lr: PositiveFloat = 2e-3
     """Adam learning rate alpha_s of the constraint-cost network."""
+    expectile: Annotated[float, Field(ge=0.5, lt=1)] = 0.5
+    """Expectile tau of the constraint-cost network's fit (model-free): its squared error weighs tau where the
+    network is below its rollout target (under-estimates J_c: the unsafe side) and 1 - tau above. 0.5: least
+    squares. Above it the network errs high where it cannot fit the targets, and the PIM cannot exploit those
+    errors to cut the braking at the edge of the viable set."""
 
     @model_validator(mode="after")
     def _admission_above_tolerance(self):

@@ -52,7 +52,7 @@ class Critic(_Scaled):
 
     def features(self, x, u, w):
         """The hidden layer's input: scaled (x, u, w) and, with quadratic features, their products. (B, F)."""
-        z = torch.cat([x, u, w], -1) / self.scale
+        z = torch.cat([x, u, w], -1).to(self.scale.dtype) / self.scale  # in the network's precision
         return quadratic_features(z) if self.quadratic else z
 
     def head(self, z):
@@ -60,7 +60,7 @@ class Critic(_Scaled):
         return self.net(z).squeeze(-1)
 
     def forward(self, x, u, w):
-        return self.head(self.features(x, u, w))  # eq. (41)
+        return self.head(self.features(x, u, w)).to(x.dtype)  # eq. (41)
 
 
 class ConstraintCost(Critic):
@@ -119,7 +119,7 @@ class DynamicsEnsemble(nn.Module):
     def members_delta(self, x, u, w) -> torch.Tensor:
         """Scaled state change predicted by every member: (B, .) inputs, or (E, B, .) with one batch per member,
         -> (E, B, n)."""
-        return self.members_delta_scaled(torch.cat([x, u, w], -1) / self.in_scale)
+        return self.members_delta_scaled(torch.cat([x, u, w], -1).to(self.in_scale.dtype) / self.in_scale)
 
     def members_delta_scaled(self, z: torch.Tensor) -> torch.Tensor:
         """Members' outputs on scaled inputs z (B, d) or (E, B, d) -> (E, B, n): all members in one batched
@@ -146,7 +146,7 @@ class DynamicsEnsemble(nn.Module):
 
     def forward(self, x, u, w):
         """x: (B, n), u: (B, m), w: (B, k) -> x_next: (B, n)."""
-        return x + self.members_delta(x, u, w).mean(0) * self.dx_scale
+        return x + (self.members_delta(x, u, w).mean(0) * self.dx_scale).to(x.dtype)
 
 
 def flat_params(module: nn.Module) -> torch.Tensor:

@@ -149,7 +149,8 @@ def make_dynamics(cfg: Config, data, gen: torch.Generator, *, fit: bool = True):
 
         n, m, k = data["x"].shape[1], data["u"].shape[1], data["w"].shape[1]
         net = cfg.networks
-        return DynamicsEnsemble(torch.ones(n + m + k), torch.ones(n), net.dynamics, net.dynamics_members).double(), None
+        model = DynamicsEnsemble(torch.ones(n + m + k), torch.ones(n), net.dynamics, net.dynamics_members)
+        return model.to(getattr(torch, net.dynamics_dtype)), None
     model, report = fit_dynamics(data, cfg, gen)
     return model, report
 

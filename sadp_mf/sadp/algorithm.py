@@ -83,7 +83,8 @@ class SADP:
             self.actor = Actor(x_scale, self.u_bound, net.actor, net.actor_activation).to(DTYPE)
             self.disturbance = Disturbance(x_scale, self.w_bound, net.disturbance, "tanh").to(DTYPE)
             self.critic = Critic(in_scale, net.critic, net.critic_activation, net.critic_features).to(DTYPE)
-            self.jc_net = ConstraintCost(in_scale, net.constraint, "tanh", net.constraint_features).to(DTYPE)
+            jc_dtype = getattr(torch, net.constraint_dtype)
+            self.jc_net = ConstraintCost(in_scale, net.constraint, "tanh", net.constraint_features).to(jc_dtype)
             with torch.no_grad():  # start the disturbance player near w = 0
                 self.disturbance.net[-1].weight.mul_(0.01)
                 self.disturbance.net[-1].bias.zero_()
@@ -235,7 +236,14 @@ class SADP:
             uc = uc.clamp(-self.u_bound, self.u_bound)
         croll, target = self._constraint_targets(xc, uc)
         mae = fit_constraint_cost(
-            self.jc_net, self.jc_opt, croll, target, steps=steps, minibatch=cfg.pev.minibatch, gen=self.gen
+            self.jc_net,
+            self.jc_opt,
+            croll,
+            target,
+            steps=steps,
+            minibatch=cfg.pev.minibatch,
+            gen=self.gen,
+            expectile=cfg.constraint.expectile,
         )
         return mae, float(target.max())
 

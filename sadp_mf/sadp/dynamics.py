@@ -37,7 +37,9 @@ def fit_dynamics(data: TensorDict, cfg: Config, gen: torch.Generator) -> tuple[D
     dx_scale = dx[train].std(0).clamp_min(1e-9)
     with torch.random.fork_rng():  # initial weights from the run's generator, global RNG untouched
         torch.manual_seed(int(torch.randint(2**31 - 1, (1,), generator=gen)))
-        model = DynamicsEnsemble(in_scale, dx_scale, cfg.networks.dynamics, cfg.networks.dynamics_members).double()
+        model = DynamicsEnsemble(in_scale, dx_scale, cfg.networks.dynamics, cfg.networks.dynamics_members)
+        model = model.to(getattr(torch, cfg.networks.dynamics_dtype))
+    dx_scaled = (dx / dx_scale).to(model.dx_scale.dtype)  # the regression target in the model's precision
     opt = torch.optim.Adam(model.parameters(), lr=cfg.dynamics.lr, fused=True)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.dynamics.steps)
     E = cfg.networks.dynamics_members
@@ -45,7 +47,7 @@ def fit_dynamics(data: TensorDict, cfg: Config, gen: torch.Generator) -> tuple[D
         idx = train[torch.randint(train.numel(), (E, min(cfg.dynamics.batch, train.numel())), generator=gen)]
         # every member sees its own minibatch (bootstrap-like diversity)
         pred = model.members_delta(x[idx], u[idx], w[idx])  # (E, batch, n)
-        loss = ((pred - dx[idx] / model.dx_scale) ** 2).mean()
+        loss = ((pred - dx_scaled[idx]) ** 2).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

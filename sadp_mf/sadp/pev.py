@@ -21,14 +21,21 @@ class PEVResult:
     loss: float  # final mean squared evaluation error, eq. (42)
 
 
-def _regress(net, opt, features, target, steps, minibatch, gen) -> float:
-    """Adam on 1/2 (net.head(features) - target)^2 over random minibatches; features (N, F) are fixed inputs."""
+def _regress(net, opt, features, target, steps, minibatch, gen, expectile: float = 0.5) -> float:
+    """Adam on 1/2 (net.head(features) - target)^2 over random minibatches; features (N, F) are fixed inputs.
+
+    With expectile tau != 1/2 the squared error is weighted tau where the net is below its target and 1 - tau
+    where above (expectile regression): tau > 1/2 fits an upper expectile, a net that errs on the high side."""
     n = target.shape[0]
     loss = torch.tensor(0.0)
     for _ in range(steps):
         idx = torch.randint(n, (min(minibatch, n),), generator=gen)
         pred = net.head(features[idx])
-        loss = 0.5 * ((pred - target[idx]) ** 2).mean()  # eqs. (42), (63): E = 1/2 e^2
+        if expectile == 0.5:
+            loss = 0.5 * ((pred - target[idx]) ** 2).mean()  # eqs. (42), (63): E = 1/2 e^2
+        else:  # eq. (63) with asymmetric weights
+            e = pred - target[idx]
+            loss = (torch.where(e < 0, expectile, 1.0 - expectile) * e**2).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()  # Adam on eq. (45) / (65)
@@ -81,13 +88,16 @@ def fit_constraint_cost(
     steps: int,
     minibatch: int,
     gen: torch.Generator,
+    expectile: float = 0.5,
 ) -> float:
-    """Algorithm 1, step 4: regress J_c(x, u, w) on the rollout targets (eq. 64, in the form of constraint.py).
+    """Algorithm 1, step 4: regress J_c(x, u, w) on the rollout targets (eq. 64, in the form of constraint.py);
+    expectile > 1/2 fits an upper expectile (see _regress).
 
     Returns the mean absolute error after the fit.
     """
     with torch.no_grad():
         features = net.features(roll.x0, roll.u0, roll.w0)
-    _regress(net, opt, features, target, steps, minibatch, gen)
+        target = target.to(features.dtype)  # the network's precision
+    _regress(net, opt, features, target, steps, minibatch, gen, expectile)
     with torch.no_grad():
         return float((net.head(features) - target).abs().mean())

@@ -1,0 +1,57 @@
+"""The approximators' precision: the model-free networks may run in float32 while the learner stays float64."""
+
+import copy
+from types import SimpleNamespace
+
+import torch
+
+from sadp_mf.nets import Actor, ConstraintCost, DynamicsEnsemble
+from sadp_mf.sadp.pev import fit_constraint_cost
+
+
+def _tuples(n: int, gen: torch.Generator):
+    x = (torch.rand(n, 2, generator=gen, dtype=torch.float64) * 2 - 1) * 0.348
+    u = (torch.rand(n, 1, generator=gen, dtype=torch.float64) * 2 - 1) * 0.79
+    w = (torch.rand(n, 1, generator=gen, dtype=torch.float64) * 2 - 1) * 0.05
+    return x, u, w
+
+
+def test_float32_constraint_cost_keeps_float64_interfaces_and_fits_like_float64():
+    torch.manual_seed(0)
+    scale = torch.tensor([0.348, 0.348, 0.79, 0.05])
+    net64 = ConstraintCost(scale, [32, 32], "tanh").double()
+    net32 = copy.deepcopy(net64).float()
+    gen = torch.Generator().manual_seed(1)
+    x, u, w = _tuples(2048, gen)
+    target = (x[:, 0] / 0.348) ** 2 + 0.3 * u[:, 0] * x[:, 1] - 0.5 + w[:, 0]  # a smooth J_c-like surface
+    roll = SimpleNamespace(x0=x, u0=u, w0=w)  # the start tuples are all the fit reads
+
+    errors = {}
+    for name, net in (("64", net64), ("32", net32)):
+        opt = torch.optim.Adam(net.parameters(), lr=5e-3)
+        errors[name] = fit_constraint_cost(
+            net, opt, roll, target, steps=300, minibatch=256, gen=torch.Generator().manual_seed(2)
+        )
+    assert errors["32"] < 0.02  # it learns the surface (0.009 measured)
+    assert abs(errors["32"] - errors["64"]) < 1e-5  # and as well as float64 from the same start and minibatches
+
+    actor = Actor(torch.tensor([0.348, 0.348]), torch.tensor([0.79]), [16]).double()
+    jc = net32(x[:8], actor(x[:8]), w[:8])
+    assert jc.dtype == torch.float64 and jc.shape == (8,)
+    jc.sum().backward()  # the PIM's gradient b flows through the float32 network into the float64 actor
+    grads = [p.grad for p in actor.parameters()]
+    assert all(g is not None and g.dtype == torch.float64 for g in grads)
+    assert sum(float(g.abs().sum()) for g in grads) > 0
+
+
+def test_float32_dynamics_ensemble_predicts_the_float64_next_state():
+    torch.manual_seed(0)
+    model64 = DynamicsEnsemble(torch.tensor([0.348, 0.348, 0.79, 0.05]), torch.tensor([0.01, 0.02]), [32], 3)
+    model64 = model64.double()
+    model32 = copy.deepcopy(model64).float()
+    x, u, w = _tuples(512, torch.Generator().manual_seed(3))
+    x64, x32 = model64(x, u, w), model32(x, u, w)
+    assert x32.dtype == torch.float64
+    step = (x64 - x).abs().max()
+    assert step > 1e-3  # the model moves the state
+    assert float((x32 - x64).abs().max()) < 1e-6 * float(step) * 10  # float32 resolution of the change only
