@@ -241,6 +241,10 @@ class ConstraintConfig(_Section):
     above its ceiling is held where it is (never pushed down). None: no ceiling."""
     lr: PositiveFloat = 2e-3
     """Adam learning rate alpha_s of the constraint-cost network."""
+    fit_active_share: Annotated[float, Field(ge=0, le=1)] = 0.0
+    """Share of the constraint states in the J_c network's training tuples taken as those nearest their bound
+    (largest J_c - bound) at the last PIM, the rest drawn uniformly (model-free): the pieces that decide the
+    PIM constraint, where the network's error is exploited. 0: uniform."""
     expectile: Annotated[float, Field(ge=0.5, lt=1)] = 0.5
     """Expectile tau of the constraint-cost network's fit (model-free): its squared error weighs tau where the
     network is below its rollout target (under-estimates J_c: the unsafe side) and 1 - tau above. 0.5: least
@@ -328,6 +332,12 @@ class TrainingConfig(_Section):
     (eq. (67) model-based, the learned model or the plant rollouts of the model-free targets), among those whose
     predicted trajectory stays in the box and whose PIM ended feasible. The iterates oscillate by several per
     cent late in a run; this is early stopping on the learner's own prediction of the objective."""
+    select_screen_steps: PositiveInt | None = None
+    """With select: model_cost, an iterate is selected only if, by the learner's own source (eq. (67), the
+    learned model, or the plant with monte_carlo targets), its closed loop under w = +omega_m and under
+    w = -omega_m held for this many steps stays in the box from every constraint state from which the initial
+    policy's does: a robust-safety screen of the returned policy (run only for an iterate cheaper than the
+    selected one). None: no screen."""
     threads: PositiveInt = 1
     """Torch threads of the learner (and of the whole run's torch work). Its tensors are small (batches of a few
     thousand rows through 16-64-unit layers), where a second thread costs more in synchronisation than it saves:
@@ -351,6 +361,12 @@ class TrainingConfig(_Section):
     """Width (h units) of the boundary layer of pool_edge_fraction."""
     initial_fit_steps: PositiveInt = 800
     """Adam steps fitting the actor to the initial policy."""
+
+    @model_validator(mode="after")
+    def _screen_needs_selection(self):
+        if self.select_screen_steps is not None and self.select != "model_cost":
+            raise ValueError("select_screen_steps needs select: model_cost (it screens the selected iterate)")
+        return self
 
 
 class MPCConfig(_Section):

@@ -214,6 +214,7 @@ def train(cfg: Config, data, plant, *, out: Path | None = None, resume: bool = F
         "initial_policy": sadp.init_info,
         "dynamics": dyn_info,
         "selected_iteration": selected,
+        "selection_screen": sadp.screened,  # training.select_screen_steps: the iterates screened, cheapest first
     }
     return sadp, info
 
@@ -276,6 +277,7 @@ def run_experiment(
         **{k: ev["nominal"][k] for k in METRIC_KEYS if k in ev["nominal"]},  # the evaluation's own figures
         "pi_iterations": len(sadp.log),
         "selected_iteration": info["selected_iteration"],
+        "selection_screen": info["selection_screen"],
         "seconds_per_pi_iteration": statistics.median(per_iter),
         "train_seconds": info["train_seconds"],
         "worst_case_disturbance": ev["worst"],

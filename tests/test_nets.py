@@ -55,3 +55,22 @@ def test_float32_dynamics_ensemble_predicts_the_float64_next_state():
     step = (x64 - x).abs().max()
     assert step > 1e-3  # the model moves the state
     assert float((x32 - x64).abs().max()) < 1e-6 * float(step) * 10  # float32 resolution of the change only
+
+
+def test_expectile_fit_of_the_constraint_cost_converges_to_the_analytic_expectile():
+    """Targets 0 or 1 with probability 1/2 whatever the input: the tau-expectile m solves
+    tau (1 - m) = (1 - tau) m, i.e. m = tau; least squares (tau = 1/2) gives the mean."""
+    gen = torch.Generator().manual_seed(0)
+    x, u, w = _tuples(4096, gen)
+    target = (torch.rand(4096, generator=gen) < 0.5).double()
+    roll = SimpleNamespace(x0=x, u0=u, w0=w)
+    for tau in (0.5, 0.8):
+        torch.manual_seed(0)
+        net = ConstraintCost(torch.tensor([0.348, 0.348, 0.79, 0.05]), [16], "tanh").float()
+        opt = torch.optim.Adam(net.parameters(), lr=5e-3)
+        fit_constraint_cost(
+            net, opt, roll, target, steps=600, minibatch=1024, gen=torch.Generator().manual_seed(1), expectile=tau
+        )
+        with torch.no_grad():
+            pred = net(x, u, w)
+        assert abs(float(pred.mean()) - tau) < 0.03, (tau, float(pred.mean()))

@@ -257,3 +257,40 @@ def test_ratchet_ceiling_stops_the_slack_at_the_initial_safe_cost_and_never_push
     assert bool((expect[above] < 0.002).any())  # the ceiling binds somewhere
     assert bool((slack[above] >= 0).all()) and bool((slack[above] <= 0.002 + 1e-12).all())
     assert torch.allclose(slack[~above], -0.02 - jc_now[~above], atol=1e-12, rtol=0)  # the tolerance below it
+
+
+def test_selection_screen_rejects_an_iterate_that_loses_a_state_the_initial_policy_keeps(monkeypatch):
+    """training.select_screen_steps: the screening states are the constraint states whose closed loop (through
+    the learner's model, w = +-omega_m held for T steps) stays in the box under the initial policy; a cheaper
+    iterate that loses one of them is not selected, one that keeps them all is."""
+    from sadp_mf.sadp import algorithm
+
+    T = 30
+    sadp = smoke_learner(["training.select=model_cost", f"training.select_screen_steps={T}"])
+    kept = sadp.screen_states
+    assert 0 < kept.shape[0] <= sadp.cstates.shape[0]
+
+    def hand_max_h(x):  # the closed loop by hand, both held extremes
+        worst = torch.full((x.shape[0],), -float("inf"), dtype=torch.float64)
+        with torch.no_grad():
+            for w in (0.05, -0.05):
+                z, W = x.clone(), torch.full((x.shape[0], 1), w, dtype=torch.float64)
+                for _ in range(T):
+                    z = sadp.dynamics(z, sadp.actor(z), W)
+                    worst = torch.maximum(worst, sadp.box.h(z))
+        return worst
+
+    assert torch.allclose(sadp._screen_max_h(sadp.cstates), hand_max_h(sadp.cstates), atol=1e-12)
+    assert bool((hand_max_h(kept) <= 0).all())
+    # iteration 1 keeps the initial actor; iteration 2 is a do-nothing actor that lets the state drift out of the
+    # box: the cheapest by the scripted predictions, rejected by the screen
+    initial = {k: v.clone() for k, v in sadp.actor.state_dict().items()}
+    sadp._consider(1, 1.0, -0.1, feasible=True)
+    with torch.no_grad():
+        sadp.actor.net[-1].weight.zero_()  # u(x) = 0 everywhere (the actor is centred)
+    lost = int((hand_max_h(kept) > 0).sum())
+    assert lost > 0
+    sadp._consider(2, 0.5, -0.1, feasible=True)
+    assert sadp.select_policy() == 1  # not 0: the initial policy's predicted cost is above 1.0
+    assert [(s["iteration"], s["lost"]) for s in sadp.screened] == [(2, lost), (1, 0)]
+    assert all(torch.equal(sadp.actor.state_dict()[k], v) for k, v in initial.items())

@@ -117,7 +117,10 @@ class SADP:
         self.v_prev = math.inf
         self.infeasible_run = 0
         self.log: list[dict] = []
-        self.best: dict | None = None  # the selected iterate (training.select: model_cost)
+        self.candidates: list[dict] = []  # the admissible iterates (training.select: model_cost)
+        self.screened: list[dict] = []  # the selection screen's record (select_policy)
+        self.screen_states: torch.Tensor | None = None  # training.select_screen_steps
+        self.active_margin: torch.Tensor | None = None  # J_c - bound per constraint state at the last PIM
 
     # -- Algorithm 1, initialisation ---------------------------------------------------------------------------
     def initialise(self) -> dict:
@@ -143,8 +146,12 @@ class SADP:
         jc_pool = self._robust(jc, pool.shape[0])
         self.cstates = pool[jc_pool <= admission]
         self.c_init = jc_pool[jc_pool <= admission]  # the initial policy's J_c there (rollouts), for the ceiling
+        self.active_margin = None
         if cfg.mode == "model_free" and cfg.pim.method == "trust_region" and self.cstates.shape[0]:
             self._fit_jc(self.rb.sample()["x"].to(DTYPE), cfg.constraint.warmup_steps)  # before the first PIM
+        self.screen_states = None
+        if cfg.training.select_screen_steps is not None:  # the states the initial policy keeps by the source
+            self.screen_states = self.cstates[self._screen_max_h(self.cstates) <= 0]
         self._consider(0, *self.predicted_cost(), feasible=True)
         self.init_info = {
             "initial_gain": K.tolist(),
@@ -226,7 +233,11 @@ class SADP:
         cfg = self.cfg
         n = x0.shape[0] // 2
         if self.cstates.shape[0]:
-            pool = self.cstates[torch.randint(self.cstates.shape[0], (n,), generator=self.gen)]
+            pick = torch.randint(self.cstates.shape[0], (n,), generator=self.gen)
+            k = min(int(cfg.constraint.fit_active_share * n), self.cstates.shape[0])
+            if k and self.active_margin is not None:  # the states nearest their bound at the last PIM
+                pick[:k] = torch.topk(self.active_margin, k).indices
+            pool = self.cstates[pick]
             xc = torch.cat([x0[:n], pool])
         else:
             xc = x0
@@ -292,25 +303,49 @@ class SADP:
         cost = float(U @ cfg.problem.gamma ** torch.arange(U.shape[0], dtype=DTYPE))
         return cost, float(self.box.h(xs[1:]).max())  # x_1 .. x_T, the states the evaluation checks
 
+    @torch.no_grad()
+    def _screen_max_h(self, x: torch.Tensor) -> torch.Tensor:
+        """max_t h(x_t) over t = 1..T of the current actor's closed loop from each state through the mode's
+        source, under each extreme disturbance w = +-omega_m held for T = training.select_screen_steps steps; the
+        max over both. (B, n) -> (B,)."""
+        T, worst = self.cfg.training.select_screen_steps, None
+        for w in (self.w_bound, -self.w_bound):
+            held = ConstantDisturbance(w.unsqueeze(0))
+            xs = self.source.rollout(self.source.first(x, self.actor(x), held(x)), T, self.actor, held)
+            m = self.box.h(xs).amax(1)
+            worst = m if worst is None else torch.maximum(worst, m)
+        return worst
+
     def _consider(self, iteration: int, cost: float, max_h: float, *, feasible: bool) -> None:
-        """Keep the actor as the selected iterate if it is admissible and the cheapest so far."""
+        """Keep the actor (and its disturbance player) as a candidate for the selection if it is admissible."""
         if self.cfg.training.select != "model_cost" or not (feasible and max_h <= 0 and math.isfinite(cost)):
             return
-        if self.best is None or cost < self.best["cost"]:
-            copy = lambda net: {k: v.clone() for k, v in net.state_dict().items()}  # noqa: E731
-            # the disturbance player of the same iteration (updated against this actor), for the worst-case runs
-            self.best = {"iteration": iteration, "cost": cost, "actor": copy(self.actor)}
-            self.best["disturbance"] = copy(self.disturbance)
+        copy = lambda net: {k: v.clone() for k, v in net.state_dict().items()}  # noqa: E731
+        # the disturbance player of the same iteration (updated against this actor), for the worst-case runs
+        self.candidates.append(
+            {"iteration": iteration, "cost": cost, "actor": copy(self.actor), "disturbance": copy(self.disturbance)}
+        )
 
     def select_policy(self) -> int | None:
         """Load the selected iterate (actor and its disturbance player) into the learner (training.select:
-        model_cost); returns its iteration, or None if there is none (select: last, or no admissible iterate: the
-        last iterate stays)."""
-        if self.best is None:
-            return None
-        self.actor.load_state_dict(self.best["actor"])
-        self.disturbance.load_state_dict(self.best["disturbance"])
-        return int(self.best["iteration"])
+        model_cost): the admissible iterate with the lowest predicted cost from x0, and with
+        training.select_screen_steps the cheapest that also keeps every screening state (``_screen_max_h``; the
+        iterates are screened cheapest first, each screen recorded in ``self.screened``; the initial policy keeps
+        them by construction). Returns its iteration, or None if there is none (select: last, or no admissible
+        iterate: the last iterate stays)."""
+        self.screened = []
+        for cand in sorted(self.candidates, key=lambda c: (c["cost"], c["iteration"])):
+            self.actor.load_state_dict(cand["actor"])
+            self.disturbance.load_state_dict(cand["disturbance"])
+            if self.screen_states is not None:
+                lost = int((self._screen_max_h(self.screen_states) > 0).sum())
+                self.screened.append({"iteration": cand["iteration"], "predicted_cost": cand["cost"], "lost": lost})
+                if lost:
+                    continue
+            return int(cand["iteration"])
+        if self.candidates:  # unreachable: the initial policy is a candidate and keeps its own screening states
+            raise RuntimeError("no candidate passed the selection screen, not even the initial policy")
+        return None
 
     def _start_tuples(self):
         batch = self.rb.sample()
@@ -413,6 +448,7 @@ class SADP:
                     slack = torch.minimum(slack, (ceiling - jc_now).clamp(min=0.0))
                 bound = torch.where(jc_now > tol, jc_now + slack, torch.full_like(jc_now, tol))
                 pieces_now = jc_now - bound  # the constraint at u_i, reused by the PIM
+                self.active_margin = pieces_now  # J_c - bound per constraint state, for the next J_c fit
 
         def objective(actor: nn.Module) -> torch.Tensor:
             v = self.critic(states, actor(states), w_states)  # V_i(x, u(x), w_i(x)), eq. (24), its expectation
@@ -512,9 +548,11 @@ class SADP:
             "log": self.log,
             "cstates": self.cstates,
             "c_init": self.c_init,
+            "active_margin": self.active_margin,
             "monitor": self.monitor,
             "init_info": getattr(self, "init_info", {}),
-            "best": self.best,
+            "candidates": self.candidates,
+            "screen_states": self.screen_states,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -531,9 +569,11 @@ class SADP:
         self.log = list(state["log"])
         self.cstates = state["cstates"]
         self.c_init = state["c_init"]
+        self.active_margin = state["active_margin"]
+        self.screen_states = state["screen_states"]
         self.monitor = state["monitor"]
         self.init_info = dict(state["init_info"])
-        self.best = state.get("best")
+        self.candidates = state["candidates"]
 
     def converged(self) -> bool:
         """Step 7's test: |V_{i+1} - V_i| < DeltaV_eps after the minimum number of iterations."""

@@ -16,7 +16,7 @@ from sadp_mf.atomic import atomic_write
 from sadp_mf.errors import UserError
 
 CHECKPOINT = "checkpoint.pt"
-FORMAT = "sadp-mf-checkpoint-2"  # 2: the selected iterate and the initial J_c
+FORMAT = "sadp-mf-checkpoint-3"  # 2: the selected iterate and the initial J_c; 3: all candidates, the screen
 
 
 def save_checkpoint(directory: Path, state: dict) -> Path:
