@@ -259,12 +259,10 @@ def test_ratchet_ceiling_stops_the_slack_at_the_initial_safe_cost_and_never_push
     assert torch.allclose(slack[~above], -0.02 - jc_now[~above], atol=1e-12, rtol=0)  # the tolerance below it
 
 
-def test_selection_screen_rejects_an_iterate_that_loses_a_state_the_initial_policy_keeps(monkeypatch):
+def test_selection_screen_rejects_an_iterate_that_loses_a_state_the_initial_policy_keeps():
     """training.select_screen_steps: the screening states are the constraint states whose closed loop (through
     the learner's model, w = +-omega_m held for T steps) stays in the box under the initial policy; a cheaper
     iterate that loses one of them is not selected, one that keeps them all is."""
-    from sadp_mf.sadp import algorithm
-
     T = 30
     sadp = smoke_learner(["training.select=model_cost", f"training.select_screen_steps={T}"])
     kept = sadp.screen_states
