@@ -239,6 +239,11 @@ class ConstraintConfig(_Section):
     """If set, the slack stops where a state's J_c would pass its J_c under the initial policy (by rollouts, at
     admission; at least the tolerance) plus this: the slack no longer accumulates without limit. A state already
     above its ceiling is held where it is (never pushed down). None: no ceiling."""
+    ceiling_by: Literal["network", "rollouts"] = "network"
+    """How the ceiling is checked: the J_c network's value at the current policy (a state above it is held), or
+    N_c-step rollouts of the current policy through the mode's source (the learned model model-free) from every
+    constraint state each PI iteration, a state above it getting a bound up to ratchet_slack below its current
+    J_c (pushed back): the network's refit error can then not walk the bound up."""
     lr: PositiveFloat = 2e-3
     """Adam learning rate alpha_s of the constraint-cost network."""
     fit_active_share: Annotated[float, Field(ge=0, le=1)] = 0.0
@@ -260,6 +265,8 @@ class ConstraintConfig(_Section):
                 raise ValueError("admission above the tolerance needs ratchet: true (the run would start infeasible)")
         if self.ratchet_ceiling is not None and not self.ratchet:
             raise ValueError("ratchet_ceiling needs ratchet: true (it caps the ratchet's slack)")
+        if self.ceiling_by == "rollouts" and self.ratchet_ceiling is None:
+            raise ValueError("ceiling_by: rollouts needs a ratchet_ceiling (it measures that ceiling)")
         return self
 
     steps: PositiveInt = 300

@@ -259,6 +259,41 @@ def test_ratchet_ceiling_stops_the_slack_at_the_initial_safe_cost_and_never_push
     assert torch.allclose(slack[~above], -0.02 - jc_now[~above], atol=1e-12, rtol=0)  # the tolerance below it
 
 
+def test_ratchet_ceiling_by_rollouts_pushes_back_the_states_the_rollouts_put_above_it(monkeypatch):
+    """constraint.ceiling_by: rollouts: the ceiling is checked on N_c-step rollouts of u_i through the source; a
+    state above it by the rollouts gets a bound up to the slack below its current J_c (network), whatever the
+    network says; one below it may rise by the slack, but not past the ceiling by the rollouts."""
+    from sadp_mf.sadp import algorithm
+
+    sadp = smoke_learner(
+        ["constraint.tolerance=-0.02", "constraint.admission=0.02", "constraint.ratchet_slack=0.002"]
+        + ["constraint.ratchet_ceiling=0.0", "constraint.ceiling_by=rollouts"]
+    )
+    sadp.c_init[::2] -= 0.05  # half the states: a ceiling below where the policy (still near the initial) is
+    seen = {}
+    real = algorithm.improve_policy
+
+    def spy(actor, states, **kw):
+        with torch.no_grad():
+            seen["jc_now"] = sadp._safe_cost_now(sadp.cstates, actor)
+            _, jc = sadp._constraint_targets(sadp.cstates, actor(sadp.cstates))  # the rollouts, by hand
+            seen["jc_roll"] = jc.reshape(-1, sadp.cstates.shape[0]).amax(0)
+        seen["pieces_now"] = kw["constraint_now"]
+        return real(actor, states, **kw)
+
+    monkeypatch.setattr(algorithm, "improve_policy", spy)
+    sadp.step()
+    jc_now, room = seen["jc_now"], sadp.c_init.clamp(min=-0.02) - seen["jc_roll"]
+    bound = jc_now + seen["pieces_now"] * -1  # pieces_now = J_c now - bound
+    usual = torch.where(jc_now > -0.02, jc_now + torch.clamp(room, 0.0, 0.002), torch.full_like(jc_now, -0.02))
+    over = room < 0
+    assert int(over.sum()) > 0 and int((~over).sum()) > 0
+    assert torch.allclose(bound[~over], usual[~over], atol=1e-12, rtol=0)
+    pushed = torch.minimum(usual, jc_now + room.clamp(min=-0.002))
+    assert torch.allclose(bound[over], pushed[over], atol=1e-12, rtol=0)
+    assert bool((bound[over] < jc_now[over]).all())  # every state above its ceiling must come down
+
+
 def test_selection_screen_rejects_an_iterate_that_loses_a_state_the_initial_policy_keeps():
     """training.select_screen_steps: the screening states are the constraint states whose closed loop (through
     the learner's model, w = +-omega_m held for T steps) stays in the box under the initial policy; a cheaper

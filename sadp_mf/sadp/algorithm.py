@@ -443,10 +443,19 @@ class SADP:
             if cfg.constraint.ratchet and cstates.shape[0]:
                 jc_now = self._safe_cost_now(cstates, self.actor)
                 slack = torch.full_like(jc_now, cfg.constraint.ratchet_slack)
+                room = None
                 if cfg.constraint.ratchet_ceiling is not None:  # the rise stops at the ceiling
                     ceiling = self.c_init.clamp(min=tol) + cfg.constraint.ratchet_ceiling
-                    slack = torch.minimum(slack, (ceiling - jc_now).clamp(min=0.0))
+                    if cfg.constraint.ceiling_by == "rollouts":  # the ceiling measured by rollouts of u_i
+                        _, jc_roll = self._constraint_targets(cstates, self.actor(cstates))
+                        room = ceiling - self._robust(jc_roll, cstates.shape[0])
+                        slack = torch.minimum(slack, room.clamp(min=0.0))
+                    else:
+                        slack = torch.minimum(slack, (ceiling - jc_now).clamp(min=0.0))
                 bound = torch.where(jc_now > tol, jc_now + slack, torch.full_like(jc_now, tol))
+                if room is not None:  # above its ceiling by the rollouts, whatever the network says: pushed back
+                    push = room.clamp(min=-cfg.constraint.ratchet_slack)  # by at most the slack per PIM
+                    bound = torch.where(room < 0, torch.minimum(bound, jc_now + push), bound)
                 pieces_now = jc_now - bound  # the constraint at u_i, reused by the PIM
                 self.active_margin = pieces_now  # J_c - bound per constraint state, for the next J_c fit
 
