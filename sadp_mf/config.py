@@ -160,7 +160,7 @@ class NetworksConfig(_Section):
     """Members of the learned dynamics ensemble."""
     constraint_dtype: Literal["float32", "float64"] = "float32"
     """Precision of the constraint-cost network (model-free; its inputs and outputs stay float64): its fit is
-    compute-bound, about 2x faster in float32, and its error (~0.01) is far above float32's resolution."""
+    compute-bound, 1.4-2x faster per step in float32, and its error (~0.01) is far above float32's resolution."""
     dynamics_dtype: Literal["float32", "float64"] = "float32"
     """Precision of the learned dynamics ensemble (model-free; it predicts the float64 state's change)."""
 
@@ -238,7 +238,8 @@ class ConstraintConfig(_Section):
     ratchet_ceiling: Annotated[float, Field(ge=0)] | None = None
     """If set, the slack stops where a state's J_c would pass its J_c under the initial policy (by rollouts, at
     admission; at least the tolerance) plus this: the slack no longer accumulates without limit. A state already
-    above its ceiling is held where it is (never pushed down). None: no ceiling."""
+    above its ceiling is held where it is (never pushed down) with ceiling_by: network, pushed back with
+    ceiling_by: rollouts. None: no ceiling."""
     ceiling_by: Literal["network", "rollouts"] = "network"
     """How the ceiling is checked: the J_c network's value at the current policy (a state above it is held), or
     N_c-step rollouts of the current policy through the mode's source (the learned model model-free) from every
@@ -249,7 +250,8 @@ class ConstraintConfig(_Section):
     fit_active_share: Annotated[float, Field(ge=0, le=1)] = 0.0
     """Share of the constraint states in the J_c network's training tuples taken as those nearest their bound
     (largest J_c - bound) at the last PIM, the rest drawn uniformly (model-free): the pieces that decide the
-    PIM constraint, where the network's error is exploited. 0: uniform."""
+    PIM constraint, where the network's error is exploited. 0: uniform. Only the model-free mode fits the
+    network; model-based, this and expectile have no effect."""
     expectile: Annotated[float, Field(ge=0.5, lt=1)] = 0.5
     """Expectile tau of the constraint-cost network's fit (model-free): its squared error weighs tau where the
     network is below its rollout target (under-estimates J_c: the unsafe side) and 1 - tau above. 0.5: least
@@ -265,6 +267,8 @@ class ConstraintConfig(_Section):
                 raise ValueError("admission above the tolerance needs ratchet: true (the run would start infeasible)")
         if self.ratchet_ceiling is not None and not self.ratchet:
             raise ValueError("ratchet_ceiling needs ratchet: true (it caps the ratchet's slack)")
+        if self.fit_active_share > 0 and not self.ratchet:
+            raise ValueError("fit_active_share needs ratchet: true (the states' distance to their bound comes from it)")
         if self.ceiling_by == "rollouts" and self.ratchet_ceiling is None:
             raise ValueError("ceiling_by: rollouts needs a ratchet_ceiling (it measures that ceiling)")
         return self
@@ -343,8 +347,9 @@ class TrainingConfig(_Section):
     """With select: model_cost, an iterate is selected only if, by the learner's own source (eq. (67), the
     learned model, or the plant with monte_carlo targets), its closed loop under w = +omega_m and under
     w = -omega_m held for this many steps stays in the box from every constraint state from which the initial
-    policy's does: a robust-safety screen of the returned policy (run only for an iterate cheaper than the
-    selected one). None: no screen."""
+    policy's does: a robust-safety screen of the returned policy. The candidates are screened at the end of the
+    run, cheapest first, until one passes (the initial policy passes by construction); if none does, the one
+    that loses the fewest states is returned and metrics.json's selection_screen says so. None: no screen."""
     threads: PositiveInt = 1
     """Torch threads of the learner (and of the whole run's torch work). Its tensors are small (batches of a few
     thousand rows through 16-64-unit layers), where a second thread costs more in synchronisation than it saves:

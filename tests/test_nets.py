@@ -55,6 +55,8 @@ def test_float32_dynamics_ensemble_predicts_the_float64_next_state():
     step = (x64 - x).abs().max()
     assert step > 1e-3  # the model moves the state
     assert float((x32 - x64).abs().max()) < 1e-6 * float(step) * 10  # float32 resolution of the change only
+    # the state itself is not rounded to float32 on the way (1e-12 is far below float32's resolution of x)
+    assert torch.allclose(model32(x + 1e-12, u, w) - x32, torch.full_like(x, 1e-12), atol=1e-15, rtol=0)
 
 
 def test_expectile_fit_of_the_constraint_cost_converges_to_the_analytic_expectile():

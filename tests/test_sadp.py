@@ -327,3 +327,6 @@ def test_selection_screen_rejects_an_iterate_that_loses_a_state_the_initial_poli
     assert sadp.select_policy() == 1  # not 0: the initial policy's predicted cost is above 1.0
     assert [(s["iteration"], s["lost"]) for s in sadp.screened] == [(2, lost), (1, 0)]
     assert all(torch.equal(sadp.actor.state_dict()[k], v) for k, v in initial.items())
+    # if no candidate passes, the one that loses the fewest is returned, and the record says so
+    sadp.candidates = [c for c in sadp.candidates if c["iteration"] == 2]
+    assert sadp.select_policy() == 2 and sadp.screened[-1]["fallback"]

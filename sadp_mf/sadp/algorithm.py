@@ -151,7 +151,8 @@ class SADP:
             self._fit_jc(self.rb.sample()["x"].to(DTYPE), cfg.constraint.warmup_steps)  # before the first PIM
         self.screen_states = None
         if cfg.training.select_screen_steps is not None:  # the states the initial policy keeps by the source
-            self.screen_states = self.cstates[self._screen_max_h(self.cstates) <= 0]
+            # a hair inside the box, so that no state flips on a different batch's float rounding
+            self.screen_states = self.cstates[self._screen_max_h(self.cstates) <= -1e-6]
         self._consider(0, *self.predicted_cost(), feasible=True)
         self.init_info = {
             "initial_gain": K.tolist(),
@@ -305,9 +306,10 @@ class SADP:
 
     @torch.no_grad()
     def _screen_max_h(self, x: torch.Tensor) -> torch.Tensor:
-        """max_t h(x_t) over t = 1..T of the current actor's closed loop from each state through the mode's
-        source, under each extreme disturbance w = +-omega_m held for T = training.select_screen_steps steps; the
-        max over both. (B, n) -> (B,)."""
+        """max_t h(x_t) (the box as one inequality, eq. (12)) over t = 1..T of the current actor's closed loop
+        from each state through the mode's source (eq. (67), the learned model or the plant), under each extreme
+        disturbance w = +-omega_m held for T = training.select_screen_steps steps; the max over both.
+        (B, n) -> (B,)."""
         T, worst = self.cfg.training.select_screen_steps, None
         for w in (self.w_bound, -self.w_bound):
             held = ConstantDisturbance(w.unsqueeze(0))
@@ -343,9 +345,16 @@ class SADP:
                 if lost:
                     continue
             return int(cand["iteration"])
-        if self.candidates:  # unreachable: the initial policy is a candidate and keeps its own screening states
-            raise RuntimeError("no candidate passed the selection screen, not even the initial policy")
-        return None
+        if not self.candidates:
+            return None
+        # none passed (the initial policy keeps its screening states, but it is a candidate only if its predicted
+        # path from x0 stays in the box): the one that loses the fewest, the cheaper on ties, said in the record
+        pick = min(self.screened, key=lambda r: (r["lost"], r["predicted_cost"]))
+        cand = next(c for c in self.candidates if c["iteration"] == pick["iteration"])
+        self.actor.load_state_dict(cand["actor"])
+        self.disturbance.load_state_dict(cand["disturbance"])
+        self.screened.append({"iteration": pick["iteration"], "fallback": "no candidate kept every screening state"})
+        return int(pick["iteration"])
 
     def _start_tuples(self):
         batch = self.rb.sample()
@@ -453,7 +462,8 @@ class SADP:
                     else:
                         slack = torch.minimum(slack, (ceiling - jc_now).clamp(min=0.0))
                 bound = torch.where(jc_now > tol, jc_now + slack, torch.full_like(jc_now, tol))
-                if room is not None:  # above its ceiling by the rollouts, whatever the network says: pushed back
+                if room is not None:  # above its ceiling by the rollouts, whatever the network says: pushed back,
+                    # even below the tolerance (the network under-estimates there)
                     push = room.clamp(min=-cfg.constraint.ratchet_slack)  # by at most the slack per PIM
                     bound = torch.where(room < 0, torch.minimum(bound, jc_now + push), bound)
                 pieces_now = jc_now - bound  # the constraint at u_i, reused by the PIM
