@@ -39,7 +39,9 @@ def fit_dynamics(data: TensorDict, cfg: Config, gen: torch.Generator) -> tuple[D
         torch.manual_seed(int(torch.randint(2**31 - 1, (1,), generator=gen)))
         model = DynamicsEnsemble(in_scale, dx_scale, cfg.networks.dynamics, cfg.networks.dynamics_members)
         model = model.to(getattr(torch, cfg.networks.dynamics_dtype))
-    dx_scaled = (dx / model.dx_scale.to(dx.dtype)).to(model.dx_scale.dtype)  # the target, in the model's precision
+    # the target in the model's precision (scaled by the float64 dx_scale: a float32 model's own copy is 1e-8
+    # relatively off, far below the fit's error; float64 is bit-identical to the model's buffer)
+    dx_scaled = (dx / dx_scale).to(model.dx_scale.dtype)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.dynamics.lr, fused=True)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.dynamics.steps)
     E = cfg.networks.dynamics_members
