@@ -27,6 +27,20 @@ def _forbid_analytic_model(monkeypatch):
     monkeypatch.setattr(auv_model, "linearisation", boom)
 
 
+def _spy_on_pim(monkeypatch, record):
+    """Call record(actor, states, kw) (no grad) whenever the learner calls improve_policy, then the real one."""
+    from sadp_mf.sadp import algorithm
+
+    real = algorithm.improve_policy
+
+    def spy(actor, states, **kw):
+        with torch.no_grad():
+            record(actor, states, kw)
+        return real(actor, states, **kw)
+
+    monkeypatch.setattr(algorithm, "improve_policy", spy)
+
+
 @pytest.mark.parametrize("targets", ["learned_dynamics", "monte_carlo"])
 def test_model_free_never_calls_the_analytic_model(monkeypatch, tmp_path, targets):
     _forbid_analytic_model(monkeypatch)
@@ -121,7 +135,6 @@ def test_adhdp_baseline_runs_unconstrained(tmp_path):
 def test_pim_state_distribution_puts_its_share_on_the_discounted_trajectory_from_x0(monkeypatch):
     """pim.initial_share: the PIM's objective and distance weight the on-policy trajectory from x0 by gamma^t, with
     that share of the mass; the rest is uniform over the buffer and rollout states."""
-    from sadp_mf.sadp import algorithm
 
     sadp = smoke_learner(["pim.initial_share=0.3", "pim.initial_horizon=20"])
     cfg = sadp.cfg
@@ -133,15 +146,12 @@ def test_pim_state_distribution_puts_its_share_on_the_discounted_trajectory_from
             traj.append(x)
         traj = torch.cat(traj)
     seen = {}
-    real = algorithm.improve_policy
 
-    def spy(actor, states, **kw):
-        with torch.no_grad():
-            seen.update(states=states, weights=kw["weights"], objective=kw["objective"](actor))
-            seen.update(actor_u=actor(states), w=sadp.disturbance(states))
-        return real(actor, states, **kw)
+    def record(actor, states, kw):
+        seen.update(states=states, weights=kw["weights"], objective=kw["objective"](actor))
+        seen.update(actor_u=actor(states), w=sadp.disturbance(states))
 
-    monkeypatch.setattr(algorithm, "improve_policy", spy)
+    _spy_on_pim(monkeypatch, record)
     sadp.step()
     states, w = seen["states"], seen["weights"]
     n = states.shape[0] - 20
@@ -230,22 +240,17 @@ def test_selected_policy_is_the_cheapest_admissible_iterate_by_the_learners_pred
 def test_ratchet_ceiling_stops_the_slack_at_the_initial_safe_cost_and_never_pushes_down(monkeypatch):
     """constraint.ratchet_ceiling: a state above the tolerance may rise by the slack, but not past its initial J_c
     (at least the tolerance) plus the ceiling; one already above it is held where it is."""
-    from sadp_mf.sadp import algorithm
 
     sadp = smoke_learner(
         ["constraint.tolerance=-0.02", "constraint.admission=0.02", "constraint.ratchet_slack=0.002"]
         + ["constraint.ratchet_ceiling=0.0"]
     )
     seen = {}
-    real = algorithm.improve_policy
 
-    def spy(actor, states, **kw):
-        with torch.no_grad():  # J_c at u_i after this iteration's fit of the J_c network
-            seen["jc_now"] = sadp._safe_cost_now(sadp.cstates, actor)
-        seen["pieces_now"] = kw["constraint_now"]
-        return real(actor, states, **kw)
+    def record(actor, states, kw):  # J_c at u_i after this iteration's fit of the J_c network
+        seen.update(jc_now=sadp._safe_cost_now(sadp.cstates, actor), pieces_now=kw["constraint_now"])
 
-    monkeypatch.setattr(algorithm, "improve_policy", spy)
+    _spy_on_pim(monkeypatch, record)
     sadp.step()
     jc_now = seen["jc_now"]
     slack = -seen["pieces_now"]  # bound - J_c now
@@ -263,7 +268,6 @@ def test_ratchet_ceiling_by_rollouts_pushes_back_the_states_the_rollouts_put_abo
     """constraint.ceiling_by: rollouts: the ceiling is checked on N_c-step rollouts of u_i through the source; a
     state above it by the rollouts gets a bound up to the slack below its current J_c (network), whatever the
     network says; one below it may rise by the slack, but not past the ceiling by the rollouts."""
-    from sadp_mf.sadp import algorithm
 
     sadp = smoke_learner(
         ["constraint.tolerance=-0.02", "constraint.admission=0.02", "constraint.ratchet_slack=0.002"]
@@ -271,20 +275,16 @@ def test_ratchet_ceiling_by_rollouts_pushes_back_the_states_the_rollouts_put_abo
     )
     sadp.c_init[::2] -= 0.05  # half the states: a ceiling below where the policy (still near the initial) is
     seen = {}
-    real = algorithm.improve_policy
 
-    def spy(actor, states, **kw):
-        with torch.no_grad():
-            seen["jc_now"] = sadp._safe_cost_now(sadp.cstates, actor)
-            _, jc = sadp._constraint_targets(sadp.cstates, actor(sadp.cstates))  # the rollouts, by hand
-            seen["jc_roll"] = jc.reshape(-1, sadp.cstates.shape[0]).amax(0)
-        seen["pieces_now"] = kw["constraint_now"]
-        return real(actor, states, **kw)
+    def record(actor, states, kw):
+        seen.update(jc_now=sadp._safe_cost_now(sadp.cstates, actor), pieces_now=kw["constraint_now"])
+        _, jc = sadp._constraint_targets(sadp.cstates, actor(sadp.cstates))  # the rollouts, by hand
+        seen["jc_roll"] = jc.reshape(-1, sadp.cstates.shape[0]).amax(0)
 
-    monkeypatch.setattr(algorithm, "improve_policy", spy)
+    _spy_on_pim(monkeypatch, record)
     sadp.step()
     jc_now, room = seen["jc_now"], sadp.c_init.clamp(min=-0.02) - seen["jc_roll"]
-    bound = jc_now + seen["pieces_now"] * -1  # pieces_now = J_c now - bound
+    bound = jc_now - seen["pieces_now"]  # pieces_now = J_c now - bound
     usual = torch.where(jc_now > -0.02, jc_now + torch.clamp(room, 0.0, 0.002), torch.full_like(jc_now, -0.02))
     over = room < 0
     assert int(over.sum()) > 0 and int((~over).sum()) > 0

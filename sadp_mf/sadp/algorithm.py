@@ -189,10 +189,14 @@ class SADP:
         """
         mode = self.cfg.constraint.adversary
         if mode == "extremes":
-            return [ConstantDisturbance(self.w_bound), ConstantDisturbance(-self.w_bound)]
+            return self._extremes()
         if mode == "opposing":
             return [_Detached(lambda x: -self.w_bound * torch.sign(actor(x)))]
         return [_Detached(self.disturbance)]
+
+    def _extremes(self) -> list[nn.Module]:
+        """The disturbance held at +omega_m and at -omega_m."""
+        return [ConstantDisturbance(self.w_bound), ConstantDisturbance(-self.w_bound)]
 
     @torch.no_grad()
     def _constraint_targets(self, x0: torch.Tensor, u0: torch.Tensor):
@@ -311,8 +315,7 @@ class SADP:
         disturbance w = +-omega_m held for T = training.select_screen_steps steps; the max over both.
         (B, n) -> (B,)."""
         T, worst = self.cfg.training.select_screen_steps, None
-        for w in (self.w_bound, -self.w_bound):
-            held = ConstantDisturbance(w.unsqueeze(0))
+        for held in self._extremes():
             xs = self.source.rollout(self.source.first(x, self.actor(x), held(x)), T, self.actor, held)
             m = self.box.h(xs).amax(1)
             worst = m if worst is None else torch.maximum(worst, m)
@@ -335,10 +338,15 @@ class SADP:
         iterates are screened cheapest first, each screen recorded in ``self.screened``; the initial policy keeps
         them by construction). Returns its iteration, or None if there is none (select: last, or no admissible
         iterate: the last iterate stays)."""
-        self.screened = []
-        for cand in sorted(self.candidates, key=lambda c: (c["cost"], c["iteration"])):
+
+        def load(cand: dict) -> int:
             self.actor.load_state_dict(cand["actor"])
             self.disturbance.load_state_dict(cand["disturbance"])
+            return int(cand["iteration"])
+
+        self.screened = []
+        for cand in sorted(self.candidates, key=lambda c: (c["cost"], c["iteration"])):
+            load(cand)
             if self.screen_states is not None:
                 lost = int((self._screen_max_h(self.screen_states) > 0).sum())
                 self.screened.append({"iteration": cand["iteration"], "predicted_cost": cand["cost"], "lost": lost})
@@ -350,11 +358,8 @@ class SADP:
         # none passed (the initial policy keeps its screening states, but it is a candidate only if its predicted
         # path from x0 stays in the box): the one that loses the fewest, the cheaper on ties, said in the record
         pick = min(self.screened, key=lambda r: (r["lost"], r["predicted_cost"]))
-        cand = next(c for c in self.candidates if c["iteration"] == pick["iteration"])
-        self.actor.load_state_dict(cand["actor"])
-        self.disturbance.load_state_dict(cand["disturbance"])
         self.screened.append({"iteration": pick["iteration"], "fallback": "no candidate kept every screening state"})
-        return int(pick["iteration"])
+        return load(next(c for c in self.candidates if c["iteration"] == pick["iteration"]))
 
     def _start_tuples(self):
         batch = self.rb.sample()
