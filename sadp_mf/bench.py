@@ -95,8 +95,16 @@ def bench_latency(cfg: Config, calls: int = 20000, mpc_steps: int = 100) -> dict
     }
 
 
-def bench_pi_iteration(iterations: int = 5) -> dict:
-    """Median seconds per PI iteration of the paper experiment, model-based and model-free, on the same D_M."""
+def bench_pi_iteration(iterations: int = 8, repeats: int = 2) -> dict:
+    """Median seconds per PI iteration (iterations 2..``iterations`` after the initialisation, every repeat) of
+    model-based and model-free SADP on the same D_M, the cases interleaved in each repeat (a noisy machine then
+    slows them alike).
+
+    Cases: ``same_settings``: the model-free experiment with only the mode switched (the controlled comparison
+    of the paper's Table 2), model-free also with its J_c fit in a worker process (training.constraint_worker);
+    ``experiments``: each mode's own experiment file (model-based: a smaller constraint pool and no cutting
+    planes, tuned for its exact J_c).
+    """
     import torch
 
     from sadp_mf.data.collect import collect
@@ -105,20 +113,36 @@ def bench_pi_iteration(iterations: int = 5) -> dict:
     from sadp_mf.sadp.algorithm import SADP
 
     root = Path(str(resources.files("sadp_mf.experiments")))  # experiments/ (see pyproject.toml)
-    out = {}
-    data = None
-    for name in ("auv_model_based", "auv_model_free"):
-        cfg = load_config(root / f"{name}.yaml", [f"training.pi_iterations={iterations}"])
-        if data is None:
-            plant = make_plant(cfg)
-            data = collect(plant, cfg, np.random.default_rng(cfg.seed))
-            plant.close()
-        torch.set_num_threads(cfg.training.threads)  # as in ``sadp-mf run``
-        dyn, _ = make_dynamics(cfg, data, torch.Generator().manual_seed(1))
-        sadp = SADP(cfg, data, dynamics=dyn)
-        sadp.initialise()
-        times = [sadp.step()["seconds"] for _ in range(iterations)]
-        out[cfg.mode] = round(statistics.median(times), 3)
+    n = [f"training.pi_iterations={iterations}"]
+    cases = {
+        "same_settings/model_based": ("auv_model_free", [*n, "mode=model_based"]),
+        "same_settings/model_free": ("auv_model_free", n),  # the experiment: the J_c fit in the learner's process
+        "same_settings/model_free_worker": ("auv_model_free", [*n, "training.constraint_worker=true"]),
+        "experiments/model_based": ("auv_model_based", n),
+    }
+    cfgs = {k: load_config(root / f"{name}.yaml", sets) for k, (name, sets) in cases.items()}
+    first = cfgs["same_settings/model_free"]
+    plant = make_plant(first)
+    data = collect(plant, first, np.random.default_rng(first.seed))
+    plant.close()
+    torch.set_num_threads(first.training.threads)  # as in ``sadp-mf run``
+    learned, _ = make_dynamics(first, data, torch.Generator().manual_seed(1))  # fitted once, for both model-free
+    times: dict[str, list[float]] = {k: [] for k in cases}
+    for _ in range(repeats):
+        for key, cfg in cfgs.items():
+            dyn = learned if cfg.mode == "model_free" else make_dynamics(cfg, data, torch.Generator())[0]
+            sadp = SADP(cfg, data, dynamics=dyn)
+            try:
+                sadp.initialise()
+                times[key] += [sadp.step()["seconds"] for _ in range(iterations)][1:]  # the first: warm-up
+            finally:
+                sadp.close()
+    out = {k: round(statistics.median(v), 3) for k, v in times.items()}
+    out["iterations_timed"] = {k: len(v) for k, v in times.items()}
     out["torch_threads"] = torch.get_num_threads()
-    out["ratio_model_based_over_model_free"] = round(out["model_based"] / out["model_free"], 2)
+    out["ratio_model_based_over_model_free"] = {
+        "same_settings": round(out["same_settings/model_based"] / out["same_settings/model_free"], 2),
+        "same_settings_worker": round(out["same_settings/model_based"] / out["same_settings/model_free_worker"], 2),
+        "experiments": round(out["experiments/model_based"] / out["same_settings/model_free"], 2),
+    }
     return out

@@ -355,6 +355,15 @@ class TrainingConfig(_Section):
     thousand rows through 16-64-unit layers), where a second thread costs more in synchronisation than it saves:
     model-free 1.47-1.56 s per PI iteration at 1 thread vs 1.67-1.70 s at 2 (measured; model-based the same
     within noise). The MuJoCo rollout pool has its own, ``data.threads``."""
+    constraint_worker: bool = False
+    """Model-free: fit the J_c network (its rollout targets through the learned model and its Adam steps) in a
+    worker process while PEV runs, on a second core: the fit reads the policy, not the critic. The run is bit
+    for bit the same as without the worker (every random number is drawn by the learner). Needs targets:
+    learned_dynamics; no effect model-based or with pim.method: gradient (no J_c network is fitted). Off in the
+    experiments: on the README's 2-vCPU machine it gains nothing (1.29 s per PI iteration with it, 1.20 s
+    without, medians of 24 interleaved; two fits at once take 0.68 s against 0.80 s one after the other, so its
+    two vCPUs give ~1.2 times one's throughput on this work). Where two cores give twice the throughput it
+    hides the fit (0.4-0.5 s of the iteration); ``sadp-mf bench --only pi_iteration`` measures both."""
     min_pi_iterations: Annotated[int, Field(ge=0)] = 5
     """Iterations run before the convergence test may stop the loop."""
     delta_v_eps: PositiveFloat = 1e-6
@@ -378,6 +387,8 @@ class TrainingConfig(_Section):
     def _screen_needs_selection(self):
         if self.select_screen_steps is not None and self.select != "model_cost":
             raise ValueError("select_screen_steps needs select: model_cost (it screens the selected iterate)")
+        if self.constraint_worker and self.targets != "learned_dynamics":
+            raise ValueError("constraint_worker needs targets: learned_dynamics (the worker has no plant to roll out)")
         return self
 
 

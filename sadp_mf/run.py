@@ -171,12 +171,16 @@ def train(cfg: Config, data, plant, *, out: Path | None = None, resume: bool = F
     dynamics, report = make_dynamics(cfg, data, torch.Generator().manual_seed(cfg.seed + 1), fit=state is None)
     sadp = SADP(cfg, data, dynamics=dynamics, plant=plant)
     before = 0.0
-    if state is None:
-        sadp.initialise()
-        dyn_info = None if report is None else report.__dict__
-    else:
-        sadp.load_state_dict(state)
-        before, dyn_info = float(state["train_seconds"]), state["dynamics_report"]
+    try:
+        if state is None:
+            sadp.initialise()
+            dyn_info = None if report is None else report.__dict__
+        else:
+            sadp.load_state_dict(state)
+            before, dyn_info = float(state["train_seconds"]), state["dynamics_report"]
+    except BaseException:
+        sadp.close()
+        raise
     bar = tqdm(total=cfg.training.pi_iterations, initial=sadp.iteration, desc="SADP", unit="PI", disable=not progress)
 
     def checkpoint() -> None:
@@ -203,9 +207,12 @@ def train(cfg: Config, data, plant, *, out: Path | None = None, resume: bool = F
         if out is not None:
             (out / "iterates").mkdir(exist_ok=True)
             save_module(sadp.actor, out / "iterates" / "policy_000.safetensors", "actor")
-    if not (sadp.log and sadp.converged()):
-        sadp.train(on_iteration)
-    bar.close()
+    try:
+        if not (sadp.log and sadp.converged()):
+            sadp.train(on_iteration)
+    finally:
+        sadp.close()  # the J_c worker process (training.constraint_worker), also on a divergence or Ctrl-C
+        bar.close()
     selected = sadp.select_policy()
     if selected is None:  # select: last, or no admissible iterate
         selected = sadp.iteration

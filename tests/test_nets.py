@@ -6,7 +6,7 @@ from types import SimpleNamespace
 import torch
 
 from sadp_mf.nets import Actor, ConstraintCost, DynamicsEnsemble
-from sadp_mf.sadp.pev import fit_constraint_cost
+from sadp_mf.sadp.pev import fit_constraint_cost, minibatches
 
 
 def _tuples(n: int, gen: torch.Generator):
@@ -29,9 +29,8 @@ def test_float32_constraint_cost_keeps_float64_interfaces_and_fits_like_float64(
     errors = {}
     for name, net in (("64", net64), ("32", net32)):
         opt = torch.optim.Adam(net.parameters(), lr=5e-3)
-        errors[name] = fit_constraint_cost(
-            net, opt, roll, target, steps=300, minibatch=256, gen=torch.Generator().manual_seed(2)
-        )
+        batches = minibatches(2048, 300, 256, torch.Generator().manual_seed(2))
+        errors[name] = fit_constraint_cost(net, opt, roll, target, batches=batches)
     assert errors["32"] < 0.02  # it learns the surface (0.009 measured)
     assert abs(errors["32"] - errors["64"]) < 1e-5  # and as well as float64 from the same start and minibatches
 
@@ -70,9 +69,8 @@ def test_expectile_fit_of_the_constraint_cost_converges_to_the_analytic_expectil
         torch.manual_seed(0)
         net = ConstraintCost(torch.tensor([0.348, 0.348, 0.79, 0.05]), [16], "tanh").float()
         opt = torch.optim.Adam(net.parameters(), lr=5e-3)
-        fit_constraint_cost(
-            net, opt, roll, target, steps=600, minibatch=1024, gen=torch.Generator().manual_seed(1), expectile=tau
-        )
+        batches = minibatches(4096, 600, 1024, torch.Generator().manual_seed(1))
+        fit_constraint_cost(net, opt, roll, target, batches=batches, expectile=tau)
         with torch.no_grad():
             pred = net(x, u, w)
         assert abs(float(pred.mean()) - tau) < 0.03, (tau, float(pred.mean()))

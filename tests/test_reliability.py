@@ -44,9 +44,11 @@ def test_runs_are_deterministic(reference, tmp_path):
 
 
 def test_resume_after_kill_9_gives_the_same_policy(reference, tmp_path):
+    # killed and resumed with the J_c fit in its worker process: the same policy as the reference without it
+    sets = [*SETS, "--set", "training.constraint_worker=true"]
     out = tmp_path / "killed"
     proc = subprocess.Popen(
-        _cli("run", SMOKE, "--out", out, *SETS), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        _cli("run", SMOKE, "--out", out, *sets), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
     deadline = time.time() + 300
     while time.time() < deadline:  # kill it in the middle of training, after at least two PI iterations
@@ -61,7 +63,7 @@ def test_resume_after_kill_9_gives_the_same_policy(reference, tmp_path):
     it = load_checkpoint(out)["iteration"]
     assert 2 <= it < 8 and not (out / "metrics.json").exists()  # killed in the middle of training
     res = subprocess.run(
-        _cli("run", SMOKE, "--out", out, "--resume", *SETS), capture_output=True, text=True, timeout=600
+        _cli("run", SMOKE, "--out", out, "--resume", *sets), capture_output=True, text=True, timeout=600
     )
     assert res.returncode == 0, res.stderr
     assert _same_policy(reference, out)

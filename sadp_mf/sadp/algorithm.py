@@ -23,36 +23,15 @@ from sadp_mf.errors import DivergenceError
 from sadp_mf.nets import Actor, ConstraintCost, Critic, Disturbance
 from sadp_mf.plants.base import Plant
 from sadp_mf.problem import make_box, make_utility
+from sadp_mf.sadp.adversary import ConstantDisturbance, adversaries, extremes
 from sadp_mf.sadp.constraint import safe_cost
+from sadp_mf.sadp.constraint_fit import ConstraintFit, ConstraintFitWorker, constraint_targets
 from sadp_mf.sadp.improvement import gradient_step, improve_policy, update_disturbance
 from sadp_mf.sadp.initial import fit_initial_actor, initial_gain
-from sadp_mf.sadp.pev import evaluate_policy, fit_constraint_cost
-from sadp_mf.sadp.rollout import ModelSource, PlantSource, concat_rollouts, mc_horizon, rollout_targets
+from sadp_mf.sadp.pev import evaluate_policy, minibatches
+from sadp_mf.sadp.rollout import ModelSource, PlantSource, mc_horizon, rollout_targets
 
 DTYPE = torch.float64
-
-
-class ConstantDisturbance(nn.Module):
-    """w(x) = w for every state: a disturbance held at one value. (B, n) -> (B, k)."""
-
-    def __init__(self, w: torch.Tensor):
-        super().__init__()
-        self.register_buffer("w", w)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.w.expand(x.shape[0], -1)
-
-
-class _Detached(nn.Module):
-    """A disturbance policy evaluated without gradient."""
-
-    def __init__(self, fn):
-        super().__init__()
-        self.fn = fn
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():
-            return self.fn(x)
 
 
 class SADP:
@@ -121,6 +100,19 @@ class SADP:
         self.screened: list[dict] = []  # the selection screen's record (select_policy)
         self.screen_states: torch.Tensor | None = None  # training.select_screen_steps
         self.active_margin: torch.Tensor | None = None  # J_c - bound per constraint state at the last PIM
+        self.jc_fitted = cfg.mode == "model_free" and cfg.pim.method == "trust_region"  # the J_c network is used
+        self.jc_fit = ConstraintFit(
+            cfg,
+            self.source,
+            self.utility,
+            self.box,
+            self.w_bound,
+            self.actor,
+            self.disturbance,
+            self.jc_net,
+            self.jc_opt,
+        )
+        self.worker: ConstraintFitWorker | None = None  # training.constraint_worker
 
     # -- Algorithm 1, initialisation ---------------------------------------------------------------------------
     def initialise(self) -> dict:
@@ -133,6 +125,7 @@ class SADP:
         it); none is ever dropped.
         """
         cfg = self.cfg
+        self._start_worker()  # it boots while the initial policy is fitted
         K = initial_gain(cfg, self.data, self.box)
         rms = fit_initial_actor(
             self.actor, K, self.inside_states, self.u_bound, cfg.training.initial_fit_steps, self.gen
@@ -147,7 +140,7 @@ class SADP:
         self.cstates = pool[jc_pool <= admission]
         self.c_init = jc_pool[jc_pool <= admission]  # the initial policy's J_c there (rollouts), for the ceiling
         self.active_margin = None
-        if cfg.mode == "model_free" and cfg.pim.method == "trust_region" and self.cstates.shape[0]:
+        if self.jc_fitted and self.cstates.shape[0]:
             self._fit_jc(self.rb.sample()["x"].to(DTYPE), cfg.constraint.warmup_steps)  # before the first PIM
         self.screen_states = None
         if cfg.training.select_screen_steps is not None:  # the states the initial policy keeps by the source
@@ -178,63 +171,37 @@ class SADP:
         return torch.cat(parts)
 
     def _adversaries(self, actor: nn.Module) -> list[nn.Module]:
-        """The disturbance policies of the J_c rollouts; J_c is the max over them (the disturbance maximises).
-
-        ``constraint.adversary``: ``extremes`` (default) rolls out twice, with w = +omega_m and w = -omega_m held for
-        the whole horizon: the disturbances that push the state furthest to either side of the box for a fixed
-        input sequence (the plant is cooperative in w). With the policy in the loop this is a heuristic, not a
-        bound: a sign-switching disturbance could do worse (``sadp-mf verify`` measures the result);
-        ``opposing``: w = -omega_m sign(u(x)), fighting the rudder; ``learned``: the disturbance policy (eq. 60).
-        The outputs are detached.
-        """
-        mode = self.cfg.constraint.adversary
-        if mode == "extremes":
-            return self._extremes()
-        if mode == "opposing":
-            return [_Detached(lambda x: -self.w_bound * torch.sign(actor(x)))]
-        return [_Detached(self.disturbance)]
+        """The disturbance policies of the J_c rollouts (``constraint.adversary``, see sadp/adversary.py)."""
+        return adversaries(self.cfg.constraint.adversary, actor, self.disturbance, self.w_bound)
 
     def _extremes(self) -> list[nn.Module]:
         """The disturbance held at +omega_m and at -omega_m."""
-        return [ConstantDisturbance(self.w_bound), ConstantDisturbance(-self.w_bound)]
+        return extremes(self.w_bound)
 
-    @torch.no_grad()
     def _constraint_targets(self, x0: torch.Tensor, u0: torch.Tensor):
-        """N_c-step rollouts from (x0, u0, w) under (u_i, w) for each adversary w: the J_c targets.
-
-        Returns (rollouts, J_c) with the S adversaries' tuples stacked, S * B rows (adversary-major), and J_c (S * B,).
-        """
-        cfg = self.cfg
-        rolls = []
-        for adversary in self._adversaries(self.actor):
-            rolls.append(
-                rollout_targets(
-                    self.source,
-                    x0,
-                    u0,
-                    adversary(x0),
-                    None,
-                    actor=self.actor,
-                    disturbance=adversary,
-                    utility=self.utility,
-                    box=self.box,
-                    gamma=cfg.problem.gamma,
-                    n_p=1,
-                    n_c=cfg.constraint.n_c,
-                    monte_carlo=True,
-                )
-            )
-        roll = concat_rollouts(rolls)
-        c = cfg.constraint
-        return roll, safe_cost(roll.h0, roll.h_seq, c.gamma_c, c.temperature, c.tolerance)
+        """The J_c targets of (x0, u0) under the current policy (``constraint_fit.constraint_targets``): the
+        adversaries' rollouts stacked, S * B rows (adversary-major), and J_c, (S * B,)."""
+        return constraint_targets(
+            self.source,
+            x0,
+            u0,
+            actor=self.actor,
+            disturbance=self.disturbance,
+            w_bound=self.w_bound,
+            utility=self.utility,
+            box=self.box,
+            cfg=self.cfg,
+        )
 
     def _robust(self, jc: torch.Tensor, n: int) -> torch.Tensor:
         """Per-state max over the adversaries of J_c given adversary-major, (S * n,) -> (n,)."""
         return jc.reshape(-1, n).amax(0)
 
-    def _fit_jc(self, x0: torch.Tensor, steps: int) -> tuple[float, float]:
-        """Fit the J_c network where the constraint is queried: half the start states, half constraint states,
-        with the policy's action plus a little noise. Returns (mean abs error after the fit, max target)."""
+    def _jc_inputs(self, x0: torch.Tensor, steps: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The J_c network's training tuples, where the constraint is queried: half the start states, half
+        constraint states, with the policy's action plus a little noise; and the fit's minibatches. Every random
+        number of the fit is drawn here, so the fit itself can run anywhere. Returns x (N, n), u (N, m), batches
+        (steps, b) of indices into the S * N target rows (S adversaries)."""
         cfg = self.cfg
         n = x0.shape[0] // 2
         if self.cstates.shape[0]:
@@ -250,18 +217,23 @@ class SADP:
             uc = self.actor(xc)
             uc = uc + cfg.constraint.action_noise * torch.randn(uc.shape, generator=self.gen, dtype=DTYPE)
             uc = uc.clamp(-self.u_bound, self.u_bound)
-        croll, target = self._constraint_targets(xc, uc)
-        mae = fit_constraint_cost(
-            self.jc_net,
-            self.jc_opt,
-            croll,
-            target,
-            steps=steps,
-            minibatch=cfg.pev.minibatch,
-            gen=self.gen,
-            expectile=cfg.constraint.expectile,
-        )
-        return mae, float(target.max())
+        rows = len(self._adversaries(self.actor)) * xc.shape[0]
+        return xc, uc, minibatches(rows, steps, cfg.pev.minibatch, self.gen)
+
+    def _fit_jc(self, x0: torch.Tensor, steps: int) -> tuple[float, float]:
+        """Fit the J_c network here (``_jc_inputs``). Returns (mean abs error after the fit, max target)."""
+        return self.jc_fit(*self._jc_inputs(x0, steps))
+
+    def _start_worker(self) -> None:
+        """The J_c fit's worker process (training.constraint_worker), started once (it boots in the background)."""
+        if self.worker is None and self.cfg.training.constraint_worker and self.jc_fitted:
+            self.worker = ConstraintFitWorker(self.jc_fit, self.cfg.training.threads)
+
+    def close(self) -> None:
+        """Stop the J_c worker process, if any (a finished or abandoned learner; also at interpreter exit)."""
+        if self.worker is not None:
+            self.worker.close()
+            self.worker = None
 
     def _model_safe_cost(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:
         """J_c(x), the max over the adversaries of N_c-step rollouts through the model, differentiable in the actor
@@ -396,6 +368,15 @@ class SADP:
         i = self.iteration + 1
         t0 = time.perf_counter()
         x0, u0, w0, x1 = self._start_tuples()  # step 2
+        jc_mae, jc_max = float("nan"), float("nan")
+        constrained = cfg.pim.method == "trust_region"
+        if self.jc_fitted:  # steps 3-4, eqs. (62)-(65): J_c's targets and fit, beside PEV with the worker
+            jc_inputs = self._jc_inputs(x0, cfg.constraint.steps)
+            self._start_worker()
+            if self.worker is not None:
+                self.worker.submit(self.jc_fit.job(*jc_inputs))
+            else:
+                jc_mae, jc_max = self.jc_fit(*jc_inputs)
         roll = rollout_targets(
             self.source,
             x0,
@@ -411,11 +392,6 @@ class SADP:
             n_c=cfg.constraint.n_c,
             monte_carlo=self.mc_returns,
         )  # step 3
-        jc_mae, jc_max = float("nan"), float("nan")
-        constrained = cfg.pim.method == "trust_region"
-        if cfg.mode == "model_free" and constrained:  # steps 3-4, eqs. (62)-(65)
-            jc_mae, jc_max = self._fit_jc(x0, cfg.constraint.steps)
-            self._check("J_c fit error", jc_mae, i)
         pev = evaluate_policy(
             self.critic,
             self.critic_opt,
@@ -431,6 +407,10 @@ class SADP:
             gen=self.gen,
         )  # step 5
         self._check("PEV loss", pev.loss, i)
+        if self.worker is not None and self.jc_fitted:
+            jc_mae, jc_max = self.jc_fit.load(self.worker.result())
+        if self.jc_fitted:
+            self._check("J_c fit error", jc_mae, i)
         if pev.residual > cfg.pev.max_residual:
             raise DivergenceError(f"PI iteration {i}: PEV residual {pev.residual:.3g} exceeds {cfg.pev.max_residual}")
 

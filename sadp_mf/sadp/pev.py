@@ -21,15 +21,21 @@ class PEVResult:
     loss: float  # final mean squared evaluation error, eq. (42)
 
 
-def _regress(net, opt, features, target, steps, minibatch, gen, expectile: float = 0.5) -> float:
-    """Adam on 1/2 (net.head(features) - target)^2 over random minibatches; features (N, F) are fixed inputs.
+def minibatches(n: int, steps: int, minibatch: int, gen: torch.Generator) -> torch.Tensor:
+    """The row indices of `steps` random minibatches of min(minibatch, n) rows out of n: (steps, b). Drawn
+    before the regression, so that it can run elsewhere (a worker process) on the same random numbers."""
+    b = min(minibatch, n)
+    return torch.stack([torch.randint(n, (b,), generator=gen) for _ in range(steps)])
+
+
+def _regress(net, opt, features, target, batches: torch.Tensor, expectile: float = 0.5) -> float:
+    """Adam on 1/2 (net.head(features) - target)^2, one step per row of `batches` (minibatch row indices,
+    (steps, b)); features (N, F) are fixed inputs.
 
     With expectile tau != 1/2 the squared error is weighted tau where the net is below its target and 1 - tau
     where above (expectile regression): tau > 1/2 fits an upper expectile, a net that errs on the high side."""
-    n = target.shape[0]
     loss = torch.tensor(0.0)
-    for _ in range(steps):
-        idx = torch.randint(n, (min(minibatch, n),), generator=gen)
+    for idx in batches:
         pred = net.head(features[idx])
         if expectile == 0.5:
             loss = 0.5 * ((pred - target[idx]) ** 2).mean()  # eqs. (42), (63): E = 1/2 e^2
@@ -69,7 +75,8 @@ def evaluate_policy(
             target = roll.ret.clone()  # Monte Carlo: no bootstrap
             if roll.x_boot is not None:
                 target += gamma**n_p * critic.head(boot)  # eq. (44), V_{i,j-1} at x_{t+N_p}
-        loss = _regress(critic, opt, features, target, steps_per_iter, minibatch, gen)  # eqs. (43), (45)
+        batches = minibatches(target.shape[0], steps_per_iter, minibatch, gen)
+        loss = _regress(critic, opt, features, target, batches)  # eqs. (43), (45)
         with torch.no_grad():
             v = critic.head(features)
             residual = float((v - v_prev).abs().mean())
@@ -85,19 +92,17 @@ def fit_constraint_cost(
     roll: Rollouts,
     target: torch.Tensor,
     *,
-    steps: int,
-    minibatch: int,
-    gen: torch.Generator,
+    batches: torch.Tensor,
     expectile: float = 0.5,
 ) -> float:
-    """Algorithm 1, step 4: regress J_c(x, u, w) on the rollout targets (eq. 64, in the form of constraint.py);
-    expectile > 1/2 fits an upper expectile (see _regress).
+    """Algorithm 1, step 4: regress J_c(x, u, w) on the rollout targets (eq. 64, in the form of constraint.py),
+    one Adam step per row of `batches` (``minibatches``); expectile > 1/2 fits an upper expectile (see _regress).
 
     Returns the mean absolute error after the fit.
     """
     with torch.no_grad():
         features = net.features(roll.x0, roll.u0, roll.w0)
         target = target.to(features.dtype)  # the network's precision
-    _regress(net, opt, features, target, steps, minibatch, gen, expectile)
+    _regress(net, opt, features, target, batches, expectile)
     with torch.no_grad():
         return float((net.head(features) - target).abs().mean())

@@ -1,0 +1,209 @@
+"""The fit of the constraint-cost network J_c(x, u, w) (Algorithm 1, steps 3-4, eqs. (62)-(65)), model-free: its
+N_c-step rollout targets under the current policy and the constraint adversaries, and the regression on them.
+
+The fit reads the policy u_i and the learner's source (the learned model), not the critic, so it can run beside
+PEV: with ``training.constraint_worker`` a worker process on the second core (``ConstraintFitWorker``) fits while
+the learner evaluates the policy. The learner draws every random number of the fit (states, action noise,
+minibatches) before it hands it over, so a run is bit for bit the same with the worker as without it.
+
+Why a process of our own and not a library's pool: the job is stateful in a small way (the network's and Adam's
+state go out and come back each PI iteration) and must fail loudly; a thread does not help (the fit is many
+small torch calls, so the GIL serialises it with PEV: 1.8 s together against 1.1 s in sequence, measured).
+"""
+
+from __future__ import annotations
+
+import io
+import multiprocessing
+import traceback
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from sadp_mf.config import Config
+from sadp_mf.plants.base import StateBox
+from sadp_mf.problem import Utility
+from sadp_mf.sadp.adversary import adversaries
+from sadp_mf.sadp.constraint import safe_cost
+from sadp_mf.sadp.pev import fit_constraint_cost
+from sadp_mf.sadp.rollout import Rollouts, concat_rollouts, rollout_targets
+
+
+@torch.no_grad()
+def constraint_targets(
+    source,
+    x0: torch.Tensor,
+    u0: torch.Tensor,
+    *,
+    actor: nn.Module,
+    disturbance: nn.Module,
+    w_bound: torch.Tensor,
+    utility: Utility,
+    box: StateBox,
+    cfg: Config,
+) -> tuple[Rollouts, torch.Tensor]:
+    """N_c-step rollouts from (x0, u0, w) under (u_i, w) for each adversary w (``adversary.adversaries``): the J_c
+    targets of eq. (64) in the form of constraint.py.
+
+    Args:
+        source: the learner's source of next states (sadp/rollout.py).
+        x0, u0: the tuples' states and actions, (B, n), (B, m).
+        actor, disturbance: the policy pair u_i, w_i (w_i only for ``constraint.adversary: learned``).
+        w_bound: omega_m, (k,).
+
+    Returns:
+        (rollouts, J_c): the S adversaries' tuples stacked, S * B rows (adversary-major), and J_c, (S * B,).
+    """
+    rolls = []
+    for adversary in adversaries(cfg.constraint.adversary, actor, disturbance, w_bound):
+        rolls.append(
+            rollout_targets(
+                source,
+                x0,
+                u0,
+                adversary(x0),
+                None,
+                actor=actor,
+                disturbance=adversary,
+                utility=utility,
+                box=box,
+                gamma=cfg.problem.gamma,
+                n_p=1,
+                n_c=cfg.constraint.n_c,
+                monte_carlo=True,
+            )
+        )
+    roll = concat_rollouts(rolls)
+    c = cfg.constraint
+    return roll, safe_cost(roll.h0, roll.h_seq, c.gamma_c, c.temperature, c.tolerance)
+
+
+@dataclass
+class ConstraintFit:
+    """What one fit reads and writes: the policy pair, the J_c network and its optimiser (in the learner: its
+    own modules; in the worker: copies, loaded from each job)."""
+
+    cfg: Config
+    source: object
+    utility: Utility
+    box: StateBox
+    w_bound: torch.Tensor
+    actor: nn.Module
+    disturbance: nn.Module
+    net: nn.Module
+    opt: torch.optim.Optimizer
+
+    def __call__(self, x: torch.Tensor, u: torch.Tensor, batches: torch.Tensor) -> tuple[float, float]:
+        """Fit the network to the J_c targets of (x, u) ((N, n), (N, m)) under the policy, one Adam step per row of
+        `batches` ((steps, b) indices into the S * N target rows). Returns (mean abs error after the fit, max
+        target)."""
+        croll, target = constraint_targets(
+            self.source,
+            x,
+            u,
+            actor=self.actor,
+            disturbance=self.disturbance,
+            w_bound=self.w_bound,
+            utility=self.utility,
+            box=self.box,
+            cfg=self.cfg,
+        )  # eq. (64)
+        mae = fit_constraint_cost(
+            self.net, self.opt, croll, target, batches=batches, expectile=self.cfg.constraint.expectile
+        )  # eqs. (63), (65)
+        return mae, float(target.max())
+
+    def job(self, x: torch.Tensor, u: torch.Tensor, batches: torch.Tensor) -> dict:
+        """The fit as a message: the inputs and the state it starts from."""
+        return {
+            "x": x, "u": u, "batches": batches,
+            "actor": self.actor.state_dict(), "disturbance": self.disturbance.state_dict(),
+            "net": self.net.state_dict(), "opt": self.opt.state_dict(),
+        }  # fmt: skip
+
+    def run(self, job: dict) -> dict:
+        """Load a job's state, fit, and return the state it ends with (the worker's side)."""
+        self.actor.load_state_dict(job["actor"])
+        self.disturbance.load_state_dict(job["disturbance"])
+        self.net.load_state_dict(job["net"])
+        self.opt.load_state_dict(job["opt"])
+        mae, target_max = self(job["x"], job["u"], job["batches"])
+        return {"net": self.net.state_dict(), "opt": self.opt.state_dict(), "mae": mae, "target_max": target_max}
+
+    def load(self, result: dict) -> tuple[float, float]:
+        """Take a fit's result into this side's network and optimiser. Returns (mean abs error, max target)."""
+        self.net.load_state_dict(result["net"])
+        self.opt.load_state_dict(result["opt"])
+        return result["mae"], result["target_max"]
+
+
+def _dumps(obj) -> bytes:
+    """Plain copies of the tensors (torch.save into memory): no storage is shared between the processes."""
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return buf.getvalue()
+
+
+def _loads(data: bytes):
+    return torch.load(io.BytesIO(data), weights_only=False)  # our own messages between our own processes
+
+
+def _serve(conn, fit_bytes: bytes, threads: int) -> None:
+    """The worker's loop: a job in, its result (or the traceback of its failure) out, until None."""
+    torch.set_num_threads(threads)
+    fit: ConstraintFit = _loads(fit_bytes)
+    while True:
+        try:
+            data = conn.recv_bytes()
+        except EOFError:  # the learner is gone
+            return
+        job = _loads(data)
+        if job is None:
+            return
+        try:
+            conn.send_bytes(_dumps(("ok", fit.run(job))))
+        except Exception:
+            conn.send_bytes(_dumps(("error", traceback.format_exc())))
+
+
+class ConstraintFitWorker:
+    """A ConstraintFit in a worker process (spawned, so no torch state is inherited): ``submit`` a job, do other
+    work, ``result`` waits for it. One job at a time."""
+
+    def __init__(self, fit: ConstraintFit, threads: int):
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(child, _dumps(fit), threads), daemon=True, name="sadp-mf J_c")
+        self._proc.start()
+        child.close()
+        self._pending = False
+
+    def submit(self, job: dict) -> None:
+        if self._pending:
+            raise RuntimeError("the J_c worker has a job already")
+        self._conn.send_bytes(_dumps(job))
+        self._pending = True
+
+    def result(self) -> dict:
+        if not self._pending:
+            raise RuntimeError("no J_c fit was submitted")
+        self._pending = False
+        try:
+            status, payload = _loads(self._conn.recv_bytes())
+        except EOFError:
+            raise RuntimeError(f"the J_c worker process died (exit code {self._proc.exitcode})") from None
+        if status != "ok":
+            raise RuntimeError(f"the J_c fit failed in the worker process:\n{payload}")
+        return payload
+
+    def close(self) -> None:
+        if self._proc.is_alive():
+            try:
+                self._conn.send_bytes(_dumps(None))
+            except (BrokenPipeError, OSError):
+                pass
+            self._proc.join(timeout=5)
+            if self._proc.is_alive():
+                self._proc.terminate()
+        self._conn.close()

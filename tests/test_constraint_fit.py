@@ -1,0 +1,47 @@
+"""The J_c fit in a worker process (training.constraint_worker): the same run bit for bit, failures reported."""
+
+import pytest
+import torch
+
+from .conftest import smoke_learner
+
+WORKER_SETS = ["mode=model_free", "training.batch=256", "constraint.steps=40"]
+
+
+def _state(sadp):
+    nets = {k: {n: t.clone() for n, t in getattr(sadp, k).state_dict().items()} for k in ("actor", "jc_net")}
+    rows = [{k: v for k, v in r.items() if k != "seconds"} for r in sadp.log]
+    return nets, rows
+
+
+def test_the_worker_gives_the_same_run_bit_for_bit():
+    runs = {}
+    for worker in (False, True):
+        sadp = smoke_learner([*WORKER_SETS, f"training.constraint_worker={str(worker).lower()}"])
+        try:
+            for _ in range(2):
+                sadp.step()
+            assert (sadp.worker is not None) == worker
+        finally:
+            sadp.close()
+        runs[worker] = _state(sadp)
+    (nets_a, rows_a), (nets_b, rows_b) = runs[False], runs[True]
+    assert rows_a == rows_b  # J_c fit error, PIM case, c, predicted cost: every logged figure
+    assert all(rows_a[i]["jc_fit_mae"] > 0 for i in range(2))  # a fit happened, in the worker for run b
+    for k in nets_a:
+        assert all(torch.equal(nets_a[k][n], nets_b[k][n]) for n in nets_a[k]), k
+
+
+def test_a_failing_fit_in_the_worker_is_reported_with_its_cause():
+    sadp = smoke_learner([*WORKER_SETS, "training.constraint_worker=true"])
+    try:
+        x, u, batches = sadp._jc_inputs(sadp.rb.sample()["x"].double(), 3)
+        sadp.worker.submit(sadp.jc_fit.job(x, u, batches + 10**9))  # indices past the targets' rows
+        with pytest.raises(RuntimeError, match="J_c fit failed in the worker process(.|\n)*IndexError"):
+            sadp.worker.result()
+        sadp.worker.submit(sadp.jc_fit.job(x, u, batches))  # the worker goes on serving
+        mae, _ = sadp.jc_fit.load(sadp.worker.result())
+        assert mae > 0
+    finally:
+        sadp.close()
+    assert sadp.worker is None
