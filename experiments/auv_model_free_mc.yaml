@@ -35,6 +35,8 @@ training:
   targets: monte_carlo     # rollouts on the plant itself, started at buffer states
   batch: 256               # plant rollouts cost 40 MuJoCo substeps per step: a small batch per PI iteration
   initial_q_scale: 100     # as in auv_model_free.yaml
+  select: model_cost       # as in auv_model_free.yaml; the prediction from x0 is a rollout on the plant here
+  constraint_pool: 16384   # as in auv_model_free.yaml
 pev:
   n_p: null                # Monte-Carlo returns (Remark 8): rollouts until gamma^T < 1e-4 (180 steps), no bootstrap
 constraint:
@@ -42,5 +44,6 @@ constraint:
   admission: 0.02
   ratchet_slack: 0.002
 pim:
+  initial_share: 0.5       # as in auv_model_free.yaml
   max_infeasible: 20
   cut_rounds: 2             # pieces that rise above their bound outside the bundle join it (the pool is large)
