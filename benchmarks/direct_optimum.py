@@ -11,7 +11,7 @@ the MuJoCo plant. If this reaches the target while the run does not, the constra
 and the limit is the policy iteration (its objective over the state distribution, the critic, the trust region),
 not the constraint set. The penalty leaves a few constraint states slightly above the tolerance (printed).
 
-    python benchmarks/direct_optimum.py runs/final_model_based [--hidden 64,64] [--steps 1000]
+    python benchmarks/direct_optimum.py runs/final_model_based [--hidden 64,64] [--steps 1000] [--path-only]
 """
 
 from __future__ import annotations
@@ -71,6 +71,12 @@ def main() -> None:
     ap.add_argument("--penalty", type=float, default=1e4)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--horizon", type=int, default=150, help="steps of the model rollout from x0 (gamma^150 ~ 5e-4)")
+    ap.add_argument(
+        "--path-only",
+        action="store_true",
+        help="penalise h(x_t) > 0 along the nominal trajectory from x0 instead of J_c at the constraint states: "
+        "what the actor can reach on the nominal problem alone, without robustness",
+    )
     args = ap.parse_args()
 
     cfg, s = load_learner(args.run)
@@ -82,18 +88,23 @@ def main() -> None:
     w0 = torch.zeros(1, 1, dtype=DTYPE)
     tol = cfg.constraint.tolerance
 
-    def cost_from_x0() -> torch.Tensor:
-        x, total = x0, torch.zeros((), dtype=DTYPE)
+    def cost_from_x0() -> tuple[torch.Tensor, torch.Tensor]:
+        """The discounted cost from x0 through the model and h(x_1..x_T) along the way."""
+        x, total, hs = x0, torch.zeros((), dtype=DTYPE), []
         for t in range(args.horizon):
             u = actor(x)
             total = total + cfg.problem.gamma**t * s.utility(x, u, w0).sum()  # eq. (3), discounted
             x = s.dynamics(x, u, w0)
-        return total
+            hs.append(s.box.h(x))
+        return total, torch.cat(hs)
 
     opt = torch.optim.Adam(actor.parameters(), lr=args.lr)
     for k in range(args.steps + 1):
-        f = cost_from_x0()
-        jc = s._safe_cost_now(s.cstates, actor)  # the learner's J_c at its constraint states
+        f, h_path = cost_from_x0()
+        if args.path_only:  # the nominal path in the box, h <= 0 (eq. 12), nothing else
+            jc, tol = h_path, 0.0
+        else:
+            jc = s.safe_cost_now(s.cstates, actor)  # the learner's J_c at its constraint states
         loss = f + args.penalty * (torch.relu(jc - tol) ** 2).sum()
         opt.zero_grad()
         loss.backward()

@@ -248,7 +248,7 @@ def test_ratchet_ceiling_stops_the_slack_at_the_initial_safe_cost_and_never_push
     seen = {}
 
     def record(actor, states, kw):  # J_c at u_i after this iteration's fit of the J_c network
-        seen.update(jc_now=sadp._safe_cost_now(sadp.cstates, actor), pieces_now=kw["constraint_now"])
+        seen.update(jc_now=sadp.safe_cost_now(sadp.cstates, actor), pieces_now=kw["constraint_now"])
 
     _spy_on_pim(monkeypatch, record)
     sadp.step()
@@ -277,7 +277,7 @@ def test_ratchet_ceiling_by_rollouts_pushes_back_the_states_the_rollouts_put_abo
     seen = {}
 
     def record(actor, states, kw):
-        seen.update(jc_now=sadp._safe_cost_now(sadp.cstates, actor), pieces_now=kw["constraint_now"])
+        seen.update(jc_now=sadp.safe_cost_now(sadp.cstates, actor), pieces_now=kw["constraint_now"])
         _, jc = sadp._constraint_targets(sadp.cstates, actor(sadp.cstates))  # the rollouts, by hand
         seen["jc_roll"] = jc.reshape(-1, sadp.cstates.shape[0]).amax(0)
 

@@ -246,7 +246,7 @@ class SADP:
             per_adversary.append(safe_cost(h0, hs, c.gamma_c, c.temperature, c.tolerance))
         return torch.stack(per_adversary).amax(0)
 
-    def _safe_cost_now(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:
+    def safe_cost_now(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:
         """J_c(x) of the policy `actor`: through the model (model-based) or the J_c network (model-free), max over
         the adversaries. (B,)."""
         if self.cfg.mode == "model_based":
@@ -435,7 +435,7 @@ class SADP:
             # the admission level stalled the model-free run at cost 5.1, measured); `sadp-mf verify` checks.
             bound, pieces_now = tol, None
             if cfg.constraint.ratchet and cstates.shape[0]:
-                jc_now = self._safe_cost_now(cstates, self.actor)
+                jc_now = self.safe_cost_now(cstates, self.actor)
                 slack = torch.full_like(jc_now, cfg.constraint.ratchet_slack)
                 room = None
                 if cfg.constraint.ratchet_ceiling is not None:  # the rise stops at the ceiling
@@ -462,8 +462,8 @@ class SADP:
             # eq. (12) as ONE inequality for all constraint states: c = max_x (J_c(x) - bound(x)) <= 0; the PIM
             # linearises the max by its nearly active pieces (see solve_bundle).
             if index is None:
-                return self._safe_cost_now(cstates, actor) - bound
-            return self._safe_cost_now(cstates[index], actor) - (bound[index] if cfg.constraint.ratchet else bound)
+                return self.safe_cost_now(cstates, actor) - bound
+            return self.safe_cost_now(cstates[index], actor) - (bound[index] if cfg.constraint.ratchet else bound)
 
         if not constrained:  # ADHDP: plain gradient descent on the critic, no state constraint
             pim = gradient_step(self.actor, self.actor_opt, objective, cfg.pim.actor_steps)
@@ -534,7 +534,7 @@ class SADP:
         xn = torch.as_tensor(nominal_states, dtype=DTYPE)
         xw = torch.as_tensor(worst_states, dtype=DTYPE)
         return {
-            "nominal_jc": self._safe_cost_now(xn, self.actor).numpy(),
+            "nominal_jc": self.safe_cost_now(xn, self.actor).numpy(),
             "worst_learned_value": self.critic(xw, self.actor(xw), self.disturbance(xw)).numpy(),
         }
 
