@@ -275,6 +275,8 @@ class ConstraintConfig(_Section):
 
     steps: PositiveInt = 300
     """Adam steps of the constraint-cost fit per PI iteration."""
+    minibatch: PositiveInt | None = None
+    """Rows per Adam step of the constraint-cost fit (model-free). None: pev.minibatch."""
     warmup_steps: PositiveInt = 3000
     """Adam steps of the first constraint-cost fit, on the initial policy, before the first PIM (model-free)."""
 

@@ -45,3 +45,11 @@ def test_a_failing_fit_in_the_worker_is_reported_with_its_cause():
     finally:
         sadp.close()
     assert sadp.worker is None
+
+
+def test_the_fits_minibatch_is_its_own_or_the_pevs():
+    for sets, rows in ((["constraint.minibatch=64"], 64), ([], None)):
+        sadp = smoke_learner([*WORKER_SETS, *sets])
+        _, _, batches = sadp._jc_inputs(sadp.rb.sample()["x"].double(), 7)
+        want = rows or min(sadp.cfg.pev.minibatch, 2 * sadp.cfg.training.batch)  # 2 adversaries x the tuples
+        assert batches.shape == (7, want)

@@ -218,7 +218,8 @@ class SADP:
             uc = uc + cfg.constraint.action_noise * torch.randn(uc.shape, generator=self.gen, dtype=DTYPE)
             uc = uc.clamp(-self.u_bound, self.u_bound)
         rows = len(self._adversaries(self.actor)) * xc.shape[0]
-        return xc, uc, minibatches(rows, steps, cfg.pev.minibatch, self.gen)
+        size = cfg.pev.minibatch if cfg.constraint.minibatch is None else cfg.constraint.minibatch
+        return xc, uc, minibatches(rows, steps, size, self.gen)
 
     def _fit_jc(self, x0: torch.Tensor, steps: int) -> tuple[float, float]:
         """Fit the J_c network here (``_jc_inputs``). Returns (mean abs error after the fit, max target)."""
