@@ -111,9 +111,11 @@ def main() -> None:
         opt.step()
         if k % 200 == 0:
             above = int((jc > tol).sum())
+            what = "h on the path" if args.path_only else "J_c - tol"
+            where = "path steps" if args.path_only else "constraint states"
             print(
-                f"step {k:5d}: model cost from x0 {f.item():.4f}, max J_c - tol {jc.max().item() - tol:+.4f}, "
-                f"states above {above} of {jc.shape[0]}",
+                f"step {k:5d}: model cost from x0 {f.item():.4f}, max {what} {jc.max().item() - tol:+.4f}, "
+                f"{where} above {above} of {jc.shape[0]}",
                 flush=True,
             )
 

@@ -112,6 +112,8 @@ def bench_pi_iteration(iterations: int = 8, repeats: int = 2) -> dict:
     from sadp_mf.run import make_dynamics
     from sadp_mf.sadp.algorithm import SADP
 
+    if iterations < 2:
+        raise ValueError(f"iterations {iterations}: at least 2 (the first is a warm-up, not timed)")
     root = Path(str(resources.files("sadp_mf.experiments")))  # experiments/ (see pyproject.toml)
     n = [f"training.pi_iterations={iterations}"]
     cases = {

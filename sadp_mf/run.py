@@ -171,48 +171,48 @@ def train(cfg: Config, data, plant, *, out: Path | None = None, resume: bool = F
     dynamics, report = make_dynamics(cfg, data, torch.Generator().manual_seed(cfg.seed + 1), fit=state is None)
     sadp = SADP(cfg, data, dynamics=dynamics, plant=plant)
     before = 0.0
-    try:
+    bar = None
+    try:  # the J_c worker process (training.constraint_worker) is closed however this ends: divergence, Ctrl-C
         if state is None:
             sadp.initialise()
             dyn_info = None if report is None else report.__dict__
         else:
             sadp.load_state_dict(state)
             before, dyn_info = float(state["train_seconds"]), state["dynamics_report"]
-    except BaseException:
-        sadp.close()
-        raise
-    bar = tqdm(total=cfg.training.pi_iterations, initial=sadp.iteration, desc="SADP", unit="PI", disable=not progress)
-
-    def checkpoint() -> None:
-        if out is not None:
-            elapsed = before + time.perf_counter() - t0
-            save_checkpoint(out, {**sadp.state_dict(), "train_seconds": elapsed, "dynamics_report": dyn_info})
-
-    def on_iteration(row: dict) -> None:
-        if out is not None:  # the actor of every PI iteration, for figures of the iterates (paper Fig. 3)
-            (out / "iterates").mkdir(exist_ok=True)
-            save_module(sadp.actor, out / "iterates" / f"policy_{row['iteration']:03d}.safetensors", "actor")
-        checkpoint()
-        bar.update(1)
-        bar.set_postfix(
-            i=row["iteration"],
-            pev=f"{row['pev_residual']:.1e}",
-            Jc=f"{row['pim_c']:+.4f}",
-            case=row["pim_case"],
-            V=f"{row['v_monitor']:.3f}",
+        bar = tqdm(
+            total=cfg.training.pi_iterations, initial=sadp.iteration, desc="SADP", unit="PI", disable=not progress
         )
 
-    if state is None:
-        checkpoint()  # iteration 0: resumable right after the initial policy
-        if out is not None:
-            (out / "iterates").mkdir(exist_ok=True)
-            save_module(sadp.actor, out / "iterates" / "policy_000.safetensors", "actor")
-    try:
+        def checkpoint() -> None:
+            if out is not None:
+                elapsed = before + time.perf_counter() - t0
+                save_checkpoint(out, {**sadp.state_dict(), "train_seconds": elapsed, "dynamics_report": dyn_info})
+
+        def on_iteration(row: dict) -> None:
+            if out is not None:  # the actor of every PI iteration, for figures of the iterates (paper Fig. 3)
+                (out / "iterates").mkdir(exist_ok=True)
+                save_module(sadp.actor, out / "iterates" / f"policy_{row['iteration']:03d}.safetensors", "actor")
+            checkpoint()
+            bar.update(1)
+            bar.set_postfix(
+                i=row["iteration"],
+                pev=f"{row['pev_residual']:.1e}",
+                Jc=f"{row['pim_c']:+.4f}",
+                case=row["pim_case"],
+                V=f"{row['v_monitor']:.3f}",
+            )
+
+        if state is None:
+            checkpoint()  # iteration 0: resumable right after the initial policy
+            if out is not None:
+                (out / "iterates").mkdir(exist_ok=True)
+                save_module(sadp.actor, out / "iterates" / "policy_000.safetensors", "actor")
         if not (sadp.log and sadp.converged()):
             sadp.train(on_iteration)
     finally:
-        sadp.close()  # the J_c worker process (training.constraint_worker), also on a divergence or Ctrl-C
-        bar.close()
+        sadp.close()
+        if bar is not None:
+            bar.close()
     selected = sadp.select_policy()
     if selected is None:  # select: last, or no admissible iterate
         selected = sadp.iteration

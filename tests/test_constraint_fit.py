@@ -22,8 +22,10 @@ def test_the_worker_gives_the_same_run_bit_for_bit():
             for _ in range(2):
                 sadp.step()
             assert (sadp.worker is not None) == worker
+            proc = sadp.worker._proc if worker else None
         finally:
             sadp.close()
+        assert proc is None or not proc.is_alive()  # the worker process has exited
         runs[worker] = _state(sadp)
     (nets_a, rows_a), (nets_b, rows_b) = runs[False], runs[True]
     assert rows_a == rows_b  # J_c fit error, PIM case, c, predicted cost: every logged figure
@@ -42,14 +44,18 @@ def test_a_failing_fit_in_the_worker_is_reported_with_its_cause():
         sadp.worker.submit(sadp.jc_fit.job(x, u, batches))  # the worker goes on serving
         mae, _ = sadp.jc_fit.load(sadp.worker.result())
         assert mae > 0
+        with pytest.raises(RuntimeError, match="no J_c fit was submitted"):
+            sadp.worker.result()
+        worker = sadp.worker
     finally:
         sadp.close()
     assert sadp.worker is None
+    with pytest.raises(RuntimeError, match="J_c worker process is gone"):  # a closed worker says so
+        worker.submit(sadp.jc_fit.job(x, u, batches))
 
 
 def test_the_fits_minibatch_is_its_own_or_the_pevs():
-    for sets, rows in ((["constraint.minibatch=64"], 64), ([], None)):
+    for sets, rows in ((["constraint.minibatch=64", "pev.minibatch=32"], 64), (["pev.minibatch=32"], 32)):
         sadp = smoke_learner([*WORKER_SETS, *sets])
         _, _, batches = sadp._jc_inputs(sadp.rb.sample()["x"].double(), 7)
-        want = rows or min(sadp.cfg.pev.minibatch, 2 * sadp.cfg.training.batch)  # 2 adversaries x the tuples
-        assert batches.shape == (7, want)
+        assert batches.shape == (7, rows)

@@ -25,7 +25,7 @@ from sadp_mf.plants.base import Plant
 from sadp_mf.problem import make_box, make_utility
 from sadp_mf.sadp.adversary import ConstantDisturbance, adversaries, extremes
 from sadp_mf.sadp.constraint import safe_cost
-from sadp_mf.sadp.constraint_fit import ConstraintFit, ConstraintFitWorker, constraint_targets
+from sadp_mf.sadp.constraint_fit import ConstraintFit, ConstraintFitWorker
 from sadp_mf.sadp.improvement import gradient_step, improve_policy, update_disturbance
 from sadp_mf.sadp.initial import fit_initial_actor, initial_gain
 from sadp_mf.sadp.pev import evaluate_policy, minibatches
@@ -181,17 +181,7 @@ class SADP:
     def _constraint_targets(self, x0: torch.Tensor, u0: torch.Tensor):
         """The J_c targets of (x0, u0) under the current policy (``constraint_fit.constraint_targets``): the
         adversaries' rollouts stacked, S * B rows (adversary-major), and J_c, (S * B,)."""
-        return constraint_targets(
-            self.source,
-            x0,
-            u0,
-            actor=self.actor,
-            disturbance=self.disturbance,
-            w_bound=self.w_bound,
-            utility=self.utility,
-            box=self.box,
-            cfg=self.cfg,
-        )
+        return self.jc_fit.targets(x0, u0)
 
     def _robust(self, jc: torch.Tensor, n: int) -> torch.Tensor:
         """Per-state max over the adversaries of J_c given adversary-major, (S * n,) -> (n,)."""
@@ -231,7 +221,8 @@ class SADP:
             self.worker = ConstraintFitWorker(self.jc_fit, self.cfg.training.threads)
 
     def close(self) -> None:
-        """Stop the J_c worker process, if any (a finished or abandoned learner; also at interpreter exit)."""
+        """Stop the J_c worker process, if any (a finished or abandoned learner; a worker never closed stops at
+        interpreter exit). The next step starts a new one if the config asks for it."""
         if self.worker is not None:
             self.worker.close()
             self.worker = None
@@ -378,6 +369,7 @@ class SADP:
                 self.worker.submit(self.jc_fit.job(*jc_inputs))
             else:
                 jc_mae, jc_max = self.jc_fit(*jc_inputs)
+                self._check("J_c fit error", jc_mae, i)
         roll = rollout_targets(
             self.source,
             x0,
@@ -410,7 +402,6 @@ class SADP:
         self._check("PEV loss", pev.loss, i)
         if self.worker is not None and self.jc_fitted:
             jc_mae, jc_max = self.jc_fit.load(self.worker.result())
-        if self.jc_fitted:
             self._check("J_c fit error", jc_mae, i)
         if pev.residual > cfg.pev.max_residual:
             raise DivergenceError(f"PI iteration {i}: PEV residual {pev.residual:.3g} exceeds {cfg.pev.max_residual}")
@@ -561,6 +552,7 @@ class SADP:
         }
 
     def load_state_dict(self, state: dict) -> None:
+        self.close()  # a J_c worker holds a copy of the learned model: it restarts with the loaded one
         for k, sd in state["nets"].items():
             getattr(self, k).load_state_dict(sd)
         for k, sd in state["optims"].items():

@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import io
 import multiprocessing
+import signal
 import traceback
+import weakref
 from dataclasses import dataclass
 
 import torch
@@ -94,11 +96,9 @@ class ConstraintFit:
     net: nn.Module
     opt: torch.optim.Optimizer
 
-    def __call__(self, x: torch.Tensor, u: torch.Tensor, batches: torch.Tensor) -> tuple[float, float]:
-        """Fit the network to the J_c targets of (x, u) ((N, n), (N, m)) under the policy, one Adam step per row of
-        `batches` ((steps, b) indices into the S * N target rows). Returns (mean abs error after the fit, max
-        target)."""
-        croll, target = constraint_targets(
+    def targets(self, x: torch.Tensor, u: torch.Tensor) -> tuple[Rollouts, torch.Tensor]:
+        """The J_c targets of (x, u) under the policy (``constraint_targets``)."""
+        return constraint_targets(
             self.source,
             x,
             u,
@@ -108,7 +108,13 @@ class ConstraintFit:
             utility=self.utility,
             box=self.box,
             cfg=self.cfg,
-        )  # eq. (64)
+        )
+
+    def __call__(self, x: torch.Tensor, u: torch.Tensor, batches: torch.Tensor) -> tuple[float, float]:
+        """Fit the network to the J_c targets of (x, u) ((N, n), (N, m)) under the policy, one Adam step per row of
+        `batches` ((steps, b) indices into the S * N target rows). Returns (mean abs error after the fit, max
+        target)."""
+        croll, target = self.targets(x, u)  # eq. (64)
         mae = fit_constraint_cost(
             self.net, self.opt, croll, target, batches=batches, expectile=self.cfg.constraint.expectile
         )  # eqs. (63), (65)
@@ -150,7 +156,8 @@ def _loads(data: bytes):
 
 
 def _serve(conn, fit_bytes: bytes, threads: int) -> None:
-    """The worker's loop: a job in, its result (or the traceback of its failure) out, until None."""
+    """The worker's loop: a job in, its result (or the traceback of its failure) out, until None or EOF."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the learner's to handle; it closes the worker
     torch.set_num_threads(threads)
     fit: ConstraintFit = _loads(fit_bytes)
     while True:
@@ -169,7 +176,10 @@ def _serve(conn, fit_bytes: bytes, threads: int) -> None:
 
 class ConstraintFitWorker:
     """A ConstraintFit in a worker process (spawned, so no torch state is inherited): ``submit`` a job, do other
-    work, ``result`` waits for it. One job at a time."""
+    work, ``result`` waits for it. One job at a time. The worker holds a copy of the fit's static part (config,
+    source, learned model) from its start: a learner whose model changes must close it (``SADP.load_state_dict``
+    does). Any failure of the exchange (a dead worker, an interrupt while waiting) closes it for good: a later
+    call raises instead of reading a stale reply."""
 
     def __init__(self, fit: ConstraintFit, threads: int):
         ctx = multiprocessing.get_context("spawn")
@@ -178,32 +188,57 @@ class ConstraintFitWorker:
         self._proc.start()
         child.close()
         self._pending = False
+        self._finalizer = weakref.finalize(self, _shutdown, self._proc, self._conn)  # also if never closed
+
+    @property
+    def alive(self) -> bool:
+        return self._finalizer.alive and self._proc.is_alive()
 
     def submit(self, job: dict) -> None:
+        if not self.alive:
+            raise RuntimeError(f"the J_c worker process is gone (exit code {self._proc.exitcode})")
         if self._pending:
             raise RuntimeError("the J_c worker has a job already")
-        self._conn.send_bytes(_dumps(job))
+        try:
+            self._conn.send_bytes(_dumps(job))
+        except BaseException:
+            self.close()
+            raise
         self._pending = True
 
     def result(self) -> dict:
         if not self._pending:
             raise RuntimeError("no J_c fit was submitted")
-        self._pending = False
         try:
+            while not self._conn.poll(1.0):  # wait, but notice a worker that died without a word
+                if not self._proc.is_alive():
+                    raise EOFError
             status, payload = _loads(self._conn.recv_bytes())
         except EOFError:
+            self.close()
             raise RuntimeError(f"the J_c worker process died (exit code {self._proc.exitcode})") from None
+        except BaseException:  # e.g. Ctrl-C while waiting: the reply would be out of step with the next job
+            self.close()
+            raise
+        self._pending = False
         if status != "ok":
             raise RuntimeError(f"the J_c fit failed in the worker process:\n{payload}")
         return payload
 
     def close(self) -> None:
-        if self._proc.is_alive():
-            try:
-                self._conn.send_bytes(_dumps(None))
-            except (BrokenPipeError, OSError):
-                pass
-            self._proc.join(timeout=5)
-            if self._proc.is_alive():
-                self._proc.terminate()
-        self._conn.close()
+        """Stop the worker (it finishes its job first, for at most 5 s). Idempotent."""
+        self._pending = False
+        self._finalizer()
+
+
+def _shutdown(proc, conn) -> None:
+    if proc.is_alive():
+        try:
+            conn.send_bytes(_dumps(None))
+        except (BrokenPipeError, OSError):
+            pass
+        proc.join(timeout=5)
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(timeout=5)
+    conn.close()
