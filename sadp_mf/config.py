@@ -365,7 +365,8 @@ class TrainingConfig(_Section):
     experiments: on the README's 2-vCPU machine it gains nothing (1.29 s per PI iteration with it, 1.20 s
     without, medians of 24 interleaved; two fits at once take 0.68 s against 0.80 s one after the other, so its
     two vCPUs give ~1.2 times one's throughput on this work). Where two cores give twice the throughput it
-    hides the fit (0.4-0.5 s of the iteration); ``sadp-mf bench --only pi_iteration`` measures both."""
+    hides the fit (0.4-0.5 s of the iteration); ``sadp-mf bench --only pi_iteration`` measures both. Left out
+    of the config digest (RESULT_NEUTRAL): a run can be resumed, or reused by compare, with it switched."""
     min_pi_iterations: Annotated[int, Field(ge=0)] = 5
     """Iterations run before the convergence test may stop the loop."""
     delta_v_eps: PositiveFloat = 1e-6
@@ -555,9 +556,17 @@ def config_to_dict(cfg: Config) -> dict:
     return cfg.model_dump(mode="json")
 
 
+# Keys that cannot change a result (tested bit for bit), left out of the digest: a run can be resumed, or reused
+# by compare, with them switched.
+RESULT_NEUTRAL = (("training", "constraint_worker"),)
+
+
 def config_digest(cfg: Config) -> str:
-    """SHA-256 of the resolved config's canonical JSON."""
-    return hashlib.sha256(json.dumps(config_to_dict(cfg), sort_keys=True).encode()).hexdigest()
+    """SHA-256 of the resolved config's canonical JSON, without the RESULT_NEUTRAL keys."""
+    d = config_to_dict(cfg)
+    for section, key in RESULT_NEUTRAL:
+        d[section].pop(key, None)
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
 
 def write_resolved(cfg: Config, directory: str | Path, name: str = "config.yaml") -> Path:

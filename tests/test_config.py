@@ -6,7 +6,7 @@ from pydantic import ValidationError
 from sadp_mf.config import Config, load_config
 from sadp_mf.errors import UserError
 
-from .conftest import ROOT
+from .conftest import ROOT, SMOKE
 
 
 def _write(tmp_path, text):
@@ -79,3 +79,12 @@ def test_config_is_frozen():
     cfg = Config()
     with pytest.raises(ValidationError):
         cfg.seed = 3
+
+
+def test_digest_ignores_only_the_result_neutral_keys():
+    from sadp_mf.config import config_digest
+
+    base = config_digest(load_config(SMOKE))
+    assert config_digest(load_config(SMOKE, ["training.constraint_worker=true"])) == base  # bit-identical runs
+    assert config_digest(load_config(SMOKE, ["training.threads=2"])) != base
+    assert config_digest(load_config(SMOKE, ["constraint.minibatch=64"])) != base

@@ -44,7 +44,8 @@ def test_runs_are_deterministic(reference, tmp_path):
 
 
 def test_resume_after_kill_9_gives_the_same_policy(reference, tmp_path):
-    # killed and resumed with the J_c fit in its worker process: the same policy as the reference without it
+    # killed with the J_c fit in its worker process, resumed without it (a result-neutral key, left out of the
+    # config digest): the same policy as the reference, which never had it
     sets = [*SETS, "--set", "training.constraint_worker=true"]
     out = tmp_path / "killed"
     proc = subprocess.Popen(
@@ -63,7 +64,7 @@ def test_resume_after_kill_9_gives_the_same_policy(reference, tmp_path):
     it = load_checkpoint(out)["iteration"]
     assert 2 <= it < 8 and not (out / "metrics.json").exists()  # killed in the middle of training
     res = subprocess.run(
-        _cli("run", SMOKE, "--out", out, "--resume", *sets), capture_output=True, text=True, timeout=600
+        _cli("run", SMOKE, "--out", out, "--resume", *SETS), capture_output=True, text=True, timeout=600
     )
     assert res.returncode == 0, res.stderr
     assert _same_policy(reference, out)
