@@ -174,10 +174,6 @@ class SADP:
         """The disturbance policies of the J_c rollouts (``constraint.adversary``, see sadp/adversary.py)."""
         return adversaries(self.cfg.constraint.adversary, actor, self.disturbance, self.w_bound)
 
-    def _extremes(self) -> list[nn.Module]:
-        """The disturbance held at +omega_m and at -omega_m."""
-        return extremes(self.w_bound)
-
     def _constraint_targets(self, x0: torch.Tensor, u0: torch.Tensor):
         """The J_c targets of (x0, u0) under the current policy (``constraint_fit.constraint_targets``): the
         adversaries' rollouts stacked, S * B rows (adversary-major), and J_c, (S * B,)."""
@@ -279,7 +275,7 @@ class SADP:
         disturbance w = +-omega_m held for T = training.select_screen_steps steps; the max over both.
         (B, n) -> (B,)."""
         T, worst = self.cfg.training.select_screen_steps, None
-        for held in self._extremes():
+        for held in extremes(self.w_bound):
             xs = self.source.rollout(self.source.first(x, self.actor(x), held(x)), T, self.actor, held)
             m = self.box.h(xs).amax(1)
             worst = m if worst is None else torch.maximum(worst, m)
@@ -400,7 +396,7 @@ class SADP:
             gen=self.gen,
         )  # step 5
         self._check("PEV loss", pev.loss, i)
-        if self.worker is not None and self.jc_fitted:
+        if self.worker is not None:  # it exists only where the J_c network is fitted
             jc_mae, jc_max = self.jc_fit.load(self.worker.result())
             self._check("J_c fit error", jc_mae, i)
         if pev.residual > cfg.pev.max_residual:
