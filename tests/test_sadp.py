@@ -27,6 +27,14 @@ def _forbid_analytic_model(monkeypatch):
     monkeypatch.setattr(auv_model, "linearisation", boom)
 
 
+def _block_analytic_import(monkeypatch):
+    """Make any import of the analytic model module fail (ImportError), even one done earlier in this process."""
+    import sadp_mf.plants
+
+    monkeypatch.setitem(sys.modules, "sadp_mf.plants.auv_model", None)
+    monkeypatch.delattr(sadp_mf.plants, "auv_model", raising=False)
+
+
 def _spy_on_pim(monkeypatch, record):
     """Call record(actor, states, kw) (no grad) whenever the learner calls improve_policy, then the real one."""
     from sadp_mf.sadp import algorithm
@@ -43,7 +51,8 @@ def _spy_on_pim(monkeypatch, record):
 
 @pytest.mark.parametrize("targets", ["learned_dynamics", "monte_carlo"])
 def test_model_free_never_calls_the_analytic_model(monkeypatch, tmp_path, targets):
-    _forbid_analytic_model(monkeypatch)
+    _forbid_analytic_model(monkeypatch)  # a call of eq. (67) fails the run ...
+    _block_analytic_import(monkeypatch)  # ... and so does an import of its module
     cfg = load_config(
         SMOKE,
         [
@@ -63,6 +72,9 @@ def test_model_based_uses_the_analytic_model(monkeypatch, tmp_path):
     cfg = load_config(SMOKE, ["mode=model_based", "training.pi_iterations=1"])
     with pytest.raises(AssertionError, match="eq. \\(67\\)"):
         run_experiment(cfg, tmp_path / "run")
+    _block_analytic_import(monkeypatch)  # the guard above is one that can fail
+    with pytest.raises(ImportError, match="auv_model"):
+        run_experiment(cfg, tmp_path / "run2")
 
 
 def test_run_directory_metrics_and_policy(tmp_path):
