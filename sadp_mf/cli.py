@@ -153,11 +153,14 @@ def verify(
     disturbance: Annotated[str, typer.Option(help="none | uniform:A | gauss:VAR | worst")] = "uniform:0.05",
     steps: Annotated[int, typer.Option(help="closed-loop control steps T")] = 300,
     seed: Annotated[int, typer.Option(help="seed of the initial states and the disturbance samples")] = 0,
+    kernel: Annotated[
+        str, typer.Option(help="plant | model: the plant's kernel, or (model-based) its intersection with eq. (67)'s")
+    ] = "plant",
 ) -> None:
     """Monte-Carlo safety check of a run: N closed loops on the MuJoCo plant from the viability kernel; JSON."""
     from sadp_mf.verify import verify_run
 
-    typer.echo(json.dumps(verify_run(directory, states, disturbance, steps, seed), indent=2))
+    typer.echo(json.dumps(verify_run(directory, states, disturbance, steps, seed, kernel=kernel), indent=2))
 
 
 @app.command()

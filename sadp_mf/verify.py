@@ -9,6 +9,11 @@ plant for T steps under the chosen disturbance; a run fails if any state leaves 
 Disturbances and the kernel they are checked against: ``none`` -> A = 0; ``uniform:A`` -> A; ``worst`` (the run's
 learned disturbance policy, |w| <= omega_max) -> A = problem.omega_max; ``gauss:VAR`` -> A = 3 standard deviations
 (a Gaussian is unbounded: samples beyond 3 sd, 0.27 % of the steps, exceed what the kernel is robust to).
+
+Which states can be kept (``kernel``): ``plant`` (default), the kernel of the MuJoCo plant, the truth; ``model``
+(model-based runs), the states that can be kept both on the plant and by the learner's own model, eq. (67): from
+the others its model says that no input keeps the box, so a failure there is its model's error, not its
+learning's (on the paper plant 2.5 % of the plant's kernel).
 """
 
 from __future__ import annotations
@@ -89,6 +94,7 @@ def verify_run(
     grid: int = 1201,
     threads: int = 2,
     cache: bool = True,
+    kernel: str = "plant",
 ) -> dict:
     """Closed-loop Monte-Carlo safety check of a run directory; returns the report as a dict (no printing).
 
@@ -102,6 +108,7 @@ def verify_run(
         grid: r nodes of the viability kernel.
         threads: threads of the MuJoCo rollout pool.
         cache: keep the kernel in DIR/viability-<key>.npz and reuse it.
+        kernel: plant | model (see the module docstring; model only for a model-based run).
 
     Returns:
         dict with ``states``, ``violations`` (runs with any violation), ``violation_rate``,
@@ -111,7 +118,7 @@ def verify_run(
         Omega), ``kernel`` (one line).
 
     Raises:
-        UserError: states < 1, steps < 1, seed < 0, a bad spec, a missing or invalid run directory.
+        UserError: states < 1, steps < 1, seed < 0, a bad spec, a bad kernel, a missing or invalid run directory.
     """
     if states < 1:
         raise UserError(f"--states {states}: must be >= 1")
@@ -119,11 +126,15 @@ def verify_run(
         raise UserError(f"--steps {steps}: must be >= 1")
     if seed < 0:
         raise UserError(f"--seed {seed}: must be >= 0")
+    if kernel not in ("plant", "model"):
+        raise UserError(f"--kernel {kernel!r}: expected plant or model")
     spec = parse_spec(disturbance_spec)
     directory = Path(directory)
     if not directory.is_dir():
         raise UserError(f"{directory}: run directory not found")
     cfg = load_run_config(directory)
+    if kernel == "model" and cfg.mode != "model_based":
+        raise UserError(f"--kernel model: only for a model-based run (its model is eq. (67)); {directory}: {cfg.mode}")
     # imported after the checks above, so that a user mistake is reported without loading torch and MuJoCo
     from sadp_mf.evaluate import closed_loop, violations
     from sadp_mf.plants.auv import make_plant
@@ -134,9 +145,12 @@ def verify_run(
     worst = load_disturbance(directory) if spec.kind == "policy" else None
     amplitude, note = kernel_amplitude(spec, cfg)
 
-    kernel = viable_kernel(cfg, amplitude, grid, cache_dir=directory if cache else None, threads=threads)
+    cache_dir = directory if cache else None
+    viable = viable_kernel(cfg, amplitude, grid, cache_dir=cache_dir, threads=threads)
+    if kernel == "model":
+        viable = viable.intersect(viable_kernel(cfg, amplitude, grid, dynamics="eq67", cache_dir=cache_dir))
     rng = np.random.default_rng(seed)
-    x0 = kernel.sample(states, rng)
+    x0 = viable.sample(states, rng)
     plant = make_plant(cfg, threads=threads)
     try:
         traj = closed_loop(plant, policy, x0, steps, cfg=cfg, disturbance=make_process(spec, worst), rng=rng)
@@ -156,6 +170,6 @@ def verify_run(
         "disturbance": spec_text(spec),
         "steps": steps,
         "seed": seed,
-        "viable_fraction": kernel.viable_fraction,
-        "kernel": f"{kernel.describe()}; {note}",
+        "viable_fraction": viable.viable_fraction,
+        "kernel": f"{viable.describe()}; {note}",
     }

@@ -61,6 +61,7 @@ _FORMAT = "sadp-mf-viability-2"
 _CHUNK = 50_000  # transitions per batched plant call
 
 Dynamics = Literal["plant", "eq67"]
+_SOURCES = {"plant": "MuJoCo plant", "eq67": "eq. (67)", "plant+eq67": "MuJoCo plant and eq. (67) (both)"}
 
 
 @dataclass
@@ -78,7 +79,7 @@ class Kernel:
         input_bound: u_bar.
         n_inputs: inputs tried per node.
         omega_low, omega_high: (2,) the box Omega the viable fraction refers to.
-        dynamics: "plant" (MuJoCo next-state table) or "eq67" (the paper's model).
+        dynamics: "plant" (MuJoCo next-state table), "eq67" (the paper's model), or "plant+eq67" (``intersect``).
         iterations: iterations of the viability recursion until it stopped changing.
         seconds: time to compute it (table + iterations; from the run that wrote the cache if cached).
         key: SHA-256 of everything the kernel depends on (the cache key).
@@ -160,9 +161,37 @@ class Kernel:
         d_r = np.clip(np.minimum(self.r_nodes[1:], oh[1]) - np.maximum(self.r_nodes[:-1], ol[1]), 0.0, None)
         return float((d_psi * d_r).sum() / np.prod(oh - ol))
 
+    def intersect(self, other: Kernel) -> Kernel:
+        """The states viable for both kernels' dynamics (same box, grid, amplitude and inputs): per r node the
+        intersection of the psi intervals, exact for the cell rule (its max and min commute with the nodes')."""
+        same = (
+            np.array_equal(self.bounds, other.bounds)
+            and np.array_equal(self.r_nodes, other.r_nodes)
+            and (self.amplitude, self.input_bound) == (other.amplitude, other.input_bound)
+            and self.n_inputs == other.n_inputs
+        )
+        if not same:
+            raise ValueError("kernels of different boxes, grids, amplitudes or inputs cannot be intersected")
+        return Kernel(
+            bounds=self.bounds,
+            r_nodes=self.r_nodes,
+            lower=np.maximum(self.lower, other.lower),
+            upper=np.minimum(self.upper, other.upper),
+            amplitude=self.amplitude,
+            input_bound=self.input_bound,
+            n_inputs=self.n_inputs,
+            omega_low=self.omega_low,
+            omega_high=self.omega_high,
+            dynamics=f"{self.dynamics}+{other.dynamics}",
+            iterations=max(self.iterations, other.iterations),
+            seconds=self.seconds + other.seconds,
+            key=hashlib.sha256(f"{self.key}&{other.key}".encode()).hexdigest(),
+            cached=self.cached and other.cached,
+        )
+
     def describe(self) -> str:
         """One line: what the kernel is and how it was computed."""
-        src = "MuJoCo plant" if self.dynamics == "plant" else "eq. (67)"
+        src = _SOURCES[self.dynamics]
         nxt = "the rectangle between w = -A and +A" if self.amplitude > 0 else "w = 0"
         return (
             f"robust viability kernel of |psi| <= {self.bounds[0]:g}, |r| <= {self.bounds[1]:g} for "

@@ -92,6 +92,20 @@ def test_extremes_suffice_and_sampling(cfg, kernel):
     assert abs(kernel.contains(u).mean() - kernel.viable_fraction) < 0.01
 
 
+def test_kernel_intersection_with_eq67(cfg, kernel):
+    model = viable_kernel(cfg, 0.05, GRID, dynamics="eq67")
+    both = kernel.intersect(model)
+    x = np.random.default_rng(2).uniform(-BOX, BOX, size=(50_000, 2))
+    assert np.array_equal(both.contains(x), kernel.contains(x) & model.contains(x))
+    assert 0 < both.viable_fraction <= min(kernel.viable_fraction, model.viable_fraction)
+    assert abs(both.contains(x).mean() - both.viable_fraction) < 0.01
+    s = both.sample(5000, np.random.default_rng(3))
+    assert kernel.contains(s).all() and model.contains(s).all()
+    assert "MuJoCo plant and eq. (67)" in both.describe()
+    with pytest.raises(ValueError, match="cannot be intersected"):
+        kernel.intersect(viable_kernel(cfg, 0.02, GRID))
+
+
 def test_kernel_cache(cfg, kernel, tmp_path):
     a = viable_kernel(cfg, 0.05, GRID, cache_dir=tmp_path)
     b = viable_kernel(cfg, 0.05, GRID, cache_dir=tmp_path)
@@ -134,6 +148,22 @@ def test_verify_run_reports_consistent_numbers(run_dir, cfg):
     assert "3 standard deviations" in gauss["kernel"]
 
 
+def test_verify_run_on_the_model_based_learners_kernel(run_dir, cfg, kernel, tmp_path):
+    mb = tmp_path / "mb"  # a model-based run directory: verify reads only the config and the policy
+    mb.mkdir()
+    (mb / "config.yaml").write_text((run_dir / "config.yaml").read_text().replace("model_free", "model_based"))
+    (mb / "policy.safetensors").write_bytes((run_dir / "policy.safetensors").read_bytes())
+    rep = verify_run(mb, 32, "uniform:0.05", 20, 0, grid=GRID, kernel="model")
+    both = kernel.intersect(viable_kernel(cfg, 0.05, GRID, dynamics="eq67"))
+    assert rep["viable_fraction"] == pytest.approx(both.viable_fraction)
+    assert both.viable_fraction < kernel.viable_fraction
+    assert "eq. (67)" in rep["kernel"] and rep["states"] == 32
+    with pytest.raises(UserError, match="--kernel model: only for a model-based run"):
+        verify_run(run_dir, 8, "none", 5, 0, grid=GRID, kernel="model")
+    with pytest.raises(UserError, match="--kernel 'eq67'"):
+        verify_run(mb, 8, "none", 5, 0, grid=GRID, kernel="eq67")
+
+
 def test_verify_run_refuses_user_mistakes(run_dir, tmp_path):
     (tmp_path / "config.yaml").write_text((run_dir / "config.yaml").read_text())  # a config but no policy
     for args, match in (
@@ -164,6 +194,7 @@ def test_verify_cli(run_dir, tmp_path):
         (tmp_path / "missing",),
         (tmp_path,),  # exists, but is not a run directory
         (run_dir, "--states", 0),
+        (run_dir, "--kernel", "model"),  # a model-free run
     ):
         res = _cli(*args)
         assert res.returncode == 2, (args, res.stderr)
