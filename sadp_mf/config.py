@@ -377,6 +377,11 @@ class TrainingConfig(_Section):
     """The initial admissible policy is a saturated LQR of an identified linear model with Q scaled by this."""
     constraint_pool: PositiveInt = 4096
     """States drawn inside the box to find the constraint states (those the initial policy keeps safe)."""
+    pool_states: Literal["buffer", "omega"] = "buffer"
+    """Where the pool is drawn: the buffer's states inside the box, or uniformly over Omega inside the box. The
+    pool's states are query points of the mode's source (model-free: the learned model is rolled out from them,
+    as from the PIM's states), so they need not be visited; the buffer is thin where the damping pulls r back
+    (at r > 0.30 about 6x below uniform on the paper experiment), the very states that must brake at once."""
     pool_edge_fraction: Annotated[float, Field(ge=0, le=1)] = 0.0
     """Share of the pool drawn from the states near the box's boundary (h(x) > -pool_edge_width), the rest
     uniformly: where the viable set is thin (|r| near its bound) a uniform pool has few states, and the J_c

@@ -158,8 +158,14 @@ class SADP:
     # -- helpers -----------------------------------------------------------------------------------------------
     def _draw_pool(self) -> torch.Tensor:
         """training.constraint_pool states inside the box: a share pool_edge_fraction from the boundary layer
-        h > -pool_edge_width, the rest uniformly over the buffer's inside states. (N, n)."""
+        h > -pool_edge_width, the rest uniformly over the candidates: the buffer's inside states, or as many (at least
+        twice the pool) drawn uniformly over Omega, inside the box (training.pool_states). (N, n)."""
         t, x = self.cfg.training, self.inside_states
+        if t.pool_states == "omega":
+            lo, hi = (torch.tensor(b, dtype=DTYPE) for b in (self.cfg.problem.omega_low, self.cfg.problem.omega_high))
+            n = max(x.shape[0], 2 * t.constraint_pool)
+            x = lo + (hi - lo) * torch.rand((n, lo.shape[0]), generator=self.gen, dtype=DTYPE)
+            x = x[self.box.h(x) <= 0]
         edge = self.box.h(x) > -t.pool_edge_width
         n_edge = min(int(round(t.pool_edge_fraction * t.constraint_pool)), int(edge.sum()))  # the rest uniform
         parts = []
