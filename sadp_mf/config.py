@@ -146,6 +146,9 @@ class NetworksConfig(_Section):
     """Inputs of the critic's hidden layer: the scaled (x, u, w), or those plus their pairwise products."""
     constraint_features: Literal["linear", "quadratic"] = "linear"
     """Inputs of the constraint-cost network's hidden layer."""
+    constraint_head: Literal["value", "sequence"] = "value"
+    """Output of the constraint-cost network (model-free): J_c itself, or the rollout's h(x_{t+1}) .. h(x_{t+N_c})
+    from which J_c is computed exactly (the max over the horizon is then not approximated; see nets.py)."""
     actor: list[PositiveInt] = [16]
     """Hidden widths of the actor u(x), eq. (46)."""
     actor_activation: Literal["tanh", "relu", "elu", "softplus"] = "relu"

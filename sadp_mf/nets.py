@@ -10,6 +10,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from sadp_mf.plants.base import StateBox
+from sadp_mf.sadp.constraint import safe_cost
+
 _ACT = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "softplus": nn.Softplus}
 
 
@@ -64,7 +67,51 @@ class Critic(_Scaled):
 
 
 class ConstraintCost(Critic):
-    """Constraint-cost network J_c(x, u, w) (eq. 62), same form as the critic, fitted to eq. (64) targets."""
+    """Constraint-cost network J_c(x, u, w) (eq. 62), fitted to the N_c-step rollouts of eq. (64).
+
+    ``head="value"``: the critic's form, the net outputs J_c itself. ``head="sequence"``: the net outputs the
+    rollout's sequence h(x_{t+1}), ..., h(x_{t+N_c}) and J_c is computed from it and h(x_t) exactly, by the CBF
+    aggregate of sadp/constraint.py: the max over the horizon, a kink a value head smooths away where the peak
+    of h moves from one step to another (near the box's edge, where the policy must brake at once), is then not
+    the net's to learn. x: (B, n), u: (B, m), w: (B, k) -> J_c (B,).
+    """
+
+    def __init__(
+        self,
+        scale: torch.Tensor,
+        hidden: list[int],
+        activation: str = "tanh",
+        features: str = "linear",
+        *,
+        head: str = "value",
+        box: StateBox | None = None,
+        horizon: int = 1,
+        gamma_c: float = 1.0,
+        temperature: float = 1.0,
+        level: float = 0.0,
+    ):
+        super().__init__(scale, hidden, activation, features)
+        self.sequence = head == "sequence"
+        if self.sequence:
+            if box is None:
+                raise ValueError("the sequence head needs the state box")
+            self.net[-1] = nn.Linear(self.net[-1].in_features, horizon)  # h(x_{t+1}) .. h(x_{t+N_c})
+            self.box, self.gamma_c, self.temperature, self.level = box, gamma_c, temperature, level
+
+    def head(self, z):
+        """The net's output from precomputed ``features``: J_c (B,) or the h sequence (B, N_c)."""
+        y = self.net(z)
+        return y if self.sequence else y.squeeze(-1)
+
+    def value(self, z, x):
+        """J_c from the features z of (x, u, w) and the state x: (B,), in the network's precision."""
+        if not self.sequence:
+            return self.head(z)
+        h0 = self.box.h(x).to(z.dtype)
+        return safe_cost(h0, self.head(z), self.gamma_c, self.temperature, self.level)  # eq. (64), constraint.py
+
+    def forward(self, x, u, w):
+        return self.value(self.features(x, u, w), x).to(x.dtype)  # eq. (62)
 
 
 class Actor(_Scaled):

@@ -14,10 +14,12 @@ def _state(sadp):
     return nets, rows
 
 
-def test_the_worker_gives_the_same_run_bit_for_bit():
+@pytest.mark.parametrize("head", ["value", "sequence"])
+def test_the_worker_gives_the_same_run_bit_for_bit(head):
     runs = {}
     for worker in (False, True):
-        sadp = smoke_learner([*WORKER_SETS, f"training.constraint_worker={str(worker).lower()}"])
+        sets = [*WORKER_SETS, f"networks.constraint_head={head}", f"training.constraint_worker={str(worker).lower()}"]
+        sadp = smoke_learner(sets)
         try:
             for _ in range(2):
                 sadp.step()

@@ -74,3 +74,36 @@ def test_expectile_fit_of_the_constraint_cost_converges_to_the_analytic_expectil
         with torch.no_grad():
             pred = net(x, u, w)
         assert abs(float(pred.mean()) - tau) < 0.03, (tau, float(pred.mean()))
+
+
+def test_sequence_head_computes_jc_from_its_h_sequence_and_learns_a_kinked_max():
+    """h(x_{t+l}) linear in the inputs with a slope that changes sign over the horizon: the step of the peak moves
+    with psi, so J_c (eq. (64), constraint.py) is a max with kinks. The sequence head fits the smooth sequence and
+    takes the max exactly; the value head must learn the kinks (measured: mean abs error 0.004 against 0.014)."""
+    from sadp_mf.plants.base import StateBox
+    from sadp_mf.sadp.constraint import safe_cost
+
+    gen = torch.Generator().manual_seed(0)
+    x, u, w = _tuples(4096, gen)
+    box, n_c = StateBox(hard_index=(0, 1), hard_bound=(0.348, 0.348)), 5
+    steps = torch.arange(n_c, dtype=torch.float64)
+    h_seq = -0.3 + 0.2 * (steps - 2) * x[:, :1] / 0.348 + 0.1 * u / 0.79  # (B, N_c)
+    kw = dict(gamma_c=0.3, temperature=0.002, level=-0.02)
+    jc = safe_cost(box.h(x), h_seq, kw["gamma_c"], kw["temperature"], kw["level"])
+    roll = SimpleNamespace(x0=x, u0=u, w0=w, h_seq=h_seq)
+    scale = torch.tensor([0.348, 0.348, 0.79, 0.05])
+    err = {}
+    for head in ("value", "sequence"):
+        torch.manual_seed(0)
+        net = ConstraintCost(scale, [32, 32], "tanh", head=head, box=box, horizon=n_c, **kw).float()
+        opt = torch.optim.Adam(net.parameters(), lr=5e-3)
+        batches = minibatches(4096, 600, 256, torch.Generator().manual_seed(1))
+        err[head] = fit_constraint_cost(net, opt, roll, jc, batches=batches)  # the mean abs error of J_c
+        with torch.no_grad():
+            z = net.features(x, u, w)
+            assert torch.equal(net(x, u, w), net.value(z, x).double())
+            if head == "sequence":
+                assert net.head(z).shape == (4096, n_c)
+                expect = safe_cost(box.h(x).float(), net.head(z), kw["gamma_c"], kw["temperature"], kw["level"])
+                assert torch.equal(net.value(z, x), expect)
+    assert err["sequence"] < 0.008 and err["sequence"] < 0.5 * err["value"], err

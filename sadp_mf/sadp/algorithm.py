@@ -63,7 +63,19 @@ class SADP:
             self.disturbance = Disturbance(x_scale, self.w_bound, net.disturbance, "tanh").to(DTYPE)
             self.critic = Critic(in_scale, net.critic, net.critic_activation, net.critic_features).to(DTYPE)
             jc_dtype = getattr(torch, net.constraint_dtype)
-            self.jc_net = ConstraintCost(in_scale, net.constraint, "tanh", net.constraint_features).to(jc_dtype)
+            c = cfg.constraint
+            self.jc_net = ConstraintCost(
+                in_scale,
+                net.constraint,
+                "tanh",
+                net.constraint_features,
+                head=net.constraint_head,
+                box=self.box,
+                horizon=c.n_c,
+                gamma_c=c.gamma_c,
+                temperature=c.temperature,
+                level=c.tolerance,
+            ).to(jc_dtype)
             with torch.no_grad():  # start the disturbance player near w = 0
                 self.disturbance.net[-1].weight.mul_(0.01)
                 self.disturbance.net[-1].bias.zero_()

@@ -97,12 +97,14 @@ def fit_constraint_cost(
 ) -> float:
     """Algorithm 1, step 4: regress J_c(x, u, w) on the rollout targets (eq. 64, in the form of constraint.py),
     one Adam step per row of `batches` (``minibatches``); expectile > 1/2 fits an upper expectile (see _regress).
+    A sequence head (nets.ConstraintCost) regresses the rollouts' h sequences, of which J_c is computed.
 
-    Returns the mean absolute error after the fit.
+    Returns the mean absolute error of J_c after the fit.
     """
     with torch.no_grad():
         features = net.features(roll.x0, roll.u0, roll.w0)
         target = target.to(features.dtype)  # the network's precision
-    _regress(net, opt, features, target, batches, expectile)
+        fit_to = roll.h_seq.to(features.dtype) if net.sequence else target  # eq. (64)'s h(x_{t+l}), or J_c
+    _regress(net, opt, features, fit_to, batches, expectile)
     with torch.no_grad():
-        return float((net.head(features) - target).abs().mean())
+        return float((net.value(features, roll.x0) - target).abs().mean())
