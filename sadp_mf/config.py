@@ -147,8 +147,10 @@ class NetworksConfig(_Section):
     constraint_features: Literal["linear", "quadratic"] = "linear"
     """Inputs of the constraint-cost network's hidden layer."""
     constraint_head: Literal["value", "sequence"] = "value"
-    """Output of the constraint-cost network (model-free): J_c itself, or the rollout's h(x_{t+1}) .. h(x_{t+N_c})
-    from which J_c is computed exactly (the max over the horizon is then not approximated; see nets.py)."""
+    """Output of the constraint-cost network: J_c itself, or the rollout's h(x_{t+1}) .. h(x_{t+N_c}) from which
+    J_c is computed by the CBF aggregate (the max over the horizon is then exact; h's own kinks, |psi| and the
+    switch between psi and r, stay the net's to learn; see nets.py). Only the model-free mode fits the network
+    (model-based and with pim.method: gradient it has no effect). Needs constraint.expectile 0.5."""
     actor: list[PositiveInt] = [16]
     """Hidden widths of the actor u(x), eq. (46)."""
     actor_activation: Literal["tanh", "relu", "elu", "softplus"] = "relu"
@@ -449,6 +451,14 @@ class Config(_Section):
     """The MPC baseline (used by experiments/auv_mpc.yaml and the comparisons)."""
     eval_steps: PositiveInt = 300
     """Control steps of the closed-loop evaluation from x0."""
+
+    @model_validator(mode="after")
+    def _sequence_head_without_expectile(self):
+        if self.networks.constraint_head == "sequence" and self.constraint.expectile != 0.5:
+            raise ValueError(
+                "constraint.expectile needs networks.constraint_head: value (the sequence head regresses h per step)"
+            )
+        return self
 
     @property
     def state_dim(self) -> int:

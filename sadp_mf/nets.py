@@ -70,10 +70,10 @@ class ConstraintCost(Critic):
     """Constraint-cost network J_c(x, u, w) (eq. 62), fitted to the N_c-step rollouts of eq. (64).
 
     ``head="value"``: the critic's form, the net outputs J_c itself. ``head="sequence"``: the net outputs the
-    rollout's sequence h(x_{t+1}), ..., h(x_{t+N_c}) and J_c is computed from it and h(x_t) exactly, by the CBF
-    aggregate of sadp/constraint.py: the max over the horizon, a kink a value head smooths away where the peak
-    of h moves from one step to another (near the box's edge, where the policy must brake at once), is then not
-    the net's to learn. x: (B, n), u: (B, m), w: (B, k) -> J_c (B,).
+    rollout's sequence h(x_{t+1}), ..., h(x_{t+N_c}) and J_c is computed from it and h(x_t) by the CBF aggregate
+    of sadp/constraint.py: the max over the horizon, a kink a value head smooths away where the peak of h moves
+    from one step to another, is then exact (h's own kinks, |psi| and the switch between psi and r, are still
+    the net's to learn). x: (B, n), u: (B, m), w: (B, k) -> J_c (B,).
     """
 
     def __init__(
@@ -91,6 +91,8 @@ class ConstraintCost(Critic):
         level: float = 0.0,
     ):
         super().__init__(scale, hidden, activation, features)
+        if head not in ("value", "sequence"):
+            raise ValueError(f"head {head!r}: expected value or sequence")
         self.sequence = head == "sequence"
         if self.sequence:
             if box is None:

@@ -61,7 +61,7 @@ _FORMAT = "sadp-mf-viability-2"
 _CHUNK = 50_000  # transitions per batched plant call
 
 Dynamics = Literal["plant", "eq67"]
-_SOURCES = {"plant": "MuJoCo plant", "eq67": "eq. (67)", "plant+eq67": "MuJoCo plant and eq. (67) (both)"}
+_SOURCES = {"plant": "MuJoCo plant", "eq67": "eq. (67)"}
 
 
 @dataclass
@@ -169,6 +169,8 @@ class Kernel:
             and np.array_equal(self.r_nodes, other.r_nodes)
             and (self.amplitude, self.input_bound) == (other.amplitude, other.input_bound)
             and self.n_inputs == other.n_inputs
+            and np.array_equal(self.omega_low, other.omega_low)
+            and np.array_equal(self.omega_high, other.omega_high)
         )
         if not same:
             raise ValueError("kernels of different boxes, grids, amplitudes or inputs cannot be intersected")
@@ -191,13 +193,17 @@ class Kernel:
 
     def describe(self) -> str:
         """One line: what the kernel is and how it was computed."""
-        src = _SOURCES[self.dynamics]
+        parts = self.dynamics.split("+")  # an intersection's sources (``intersect``)
+        src = " and ".join(_SOURCES[p] for p in parts) + (" (viable for all)" if len(parts) > 1 else "")
+        fixed = (
+            f"fixed point after {self.iterations}" if len(parts) == 1 else f"fixed points after <= {self.iterations}"
+        )
         nxt = "the rectangle between w = -A and +A" if self.amplitude > 0 else "w = 0"
         return (
             f"robust viability kernel of |psi| <= {self.bounds[0]:g}, |r| <= {self.bounds[1]:g} for "
             f"|w| <= {self.amplitude:.4g} with |u| <= {self.input_bound:g}: {src} one-step map, {self.grid} r nodes "
             f"x {self.n_inputs} inputs, next states {nxt}, psi exact (no force depends on psi), cell rule in r, "
-            f"fixed point after {self.iterations} iterations; viable fraction of Omega {self.viable_fraction:.4f}"
+            f"{fixed} iterations; viable fraction of Omega {self.viable_fraction:.4f}"
         )
 
 

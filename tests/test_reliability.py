@@ -150,6 +150,7 @@ def test_constraint_pool_drawn_uniformly_over_omega():
     sadp = smoke_learner(["training.constraint_pool=4000", "training.pool_states=omega"])
     pool = sadp._draw_pool()
     assert pool.shape[0] == 4000 and bool((sadp.box.h(pool) <= 0).all())
-    assert not (pool[:, None, :] == sadp.inside_states[None, :200, :]).all(-1).any()  # not the buffer's states
     high_r = float((pool[:, 1].abs() > 0.9 * 0.348).float().mean())
     assert abs(high_r - 0.1) < 0.02  # uniform: |r| > 0.9 b_r is a tenth of the box (binomial sd 0.005)
+    buffer_high_r = float((sadp.inside_states[:, 1].abs() > 0.9 * 0.348).float().mean())
+    assert buffer_high_r < 0.07  # where the buffer is thin (the damping pulls r back): the reason for the option

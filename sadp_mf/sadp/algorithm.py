@@ -19,7 +19,7 @@ from torch import nn
 
 from sadp_mf.config import Config
 from sadp_mf.data.buffer import make_replay_buffer
-from sadp_mf.errors import DivergenceError
+from sadp_mf.errors import DivergenceError, UserError
 from sadp_mf.nets import Actor, ConstraintCost, Critic, Disturbance
 from sadp_mf.plants.base import Plant
 from sadp_mf.problem import make_box, make_utility
@@ -171,13 +171,17 @@ class SADP:
     def _draw_pool(self) -> torch.Tensor:
         """training.constraint_pool states inside the box: a share pool_edge_fraction from the boundary layer
         h > -pool_edge_width, the rest uniformly over the candidates: the buffer's inside states, or as many (at least
-        twice the pool) drawn uniformly over Omega, inside the box (training.pool_states). (N, n)."""
+        twice the pool) drawn uniformly over Omega's part of the box (training.pool_states). (N, n)."""
         t, x = self.cfg.training, self.inside_states
-        if t.pool_states == "omega":
+        if t.pool_states == "omega":  # uniform in the rectangle Omega and the box have in common
             lo, hi = (torch.tensor(b, dtype=DTYPE) for b in (self.cfg.problem.omega_low, self.cfg.problem.omega_high))
+            idx = list(self.box.hard_index)
+            bound = torch.tensor(self.box.hard_bound, dtype=DTYPE)
+            lo[idx], hi[idx] = torch.maximum(lo[idx], -bound), torch.minimum(hi[idx], bound)
+            if bool((hi <= lo).any()):
+                raise UserError("training.pool_states: omega: Omega and the state box do not overlap")
             n = max(x.shape[0], 2 * t.constraint_pool)
             x = lo + (hi - lo) * torch.rand((n, lo.shape[0]), generator=self.gen, dtype=DTYPE)
-            x = x[self.box.h(x) <= 0]
         edge = self.box.h(x) > -t.pool_edge_width
         n_edge = min(int(round(t.pool_edge_fraction * t.constraint_pool)), int(edge.sum()))  # the rest uniform
         parts = []

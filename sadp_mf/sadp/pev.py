@@ -30,7 +30,7 @@ def minibatches(n: int, steps: int, minibatch: int, gen: torch.Generator) -> tor
 
 def _regress(net, opt, features, target, batches: torch.Tensor, expectile: float = 0.5) -> float:
     """Adam on 1/2 (net.head(features) - target)^2, one step per row of `batches` (minibatch row indices,
-    (steps, b)); features (N, F) are fixed inputs.
+    (steps, b)); features (N, F) are fixed inputs, target (N,) or (N, K) like the head's output.
 
     With expectile tau != 1/2 the squared error is weighted tau where the net is below its target and 1 - tau
     where above (expectile regression): tau > 1/2 fits an upper expectile, a net that errs on the high side."""
@@ -105,6 +105,8 @@ def fit_constraint_cost(
         features = net.features(roll.x0, roll.u0, roll.w0)
         target = target.to(features.dtype)  # the network's precision
         fit_to = roll.h_seq.to(features.dtype) if net.sequence else target  # eq. (64)'s h(x_{t+l}), or J_c
+        if net.sequence and net.net[-1].out_features != fit_to.shape[-1]:
+            raise ValueError(f"sequence head of {net.net[-1].out_features} steps, rollouts of {fit_to.shape[-1]}")
     _regress(net, opt, features, fit_to, batches, expectile)
     with torch.no_grad():
         return float((net.value(features, roll.x0) - target).abs().mean())
