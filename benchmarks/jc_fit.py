@@ -24,8 +24,7 @@ import torch
 from direct_optimum import load_learner
 from safetensors.numpy import load_file
 
-from sadp_mf.nets import ConstraintCost
-from sadp_mf.sadp.algorithm import DTYPE
+from sadp_mf.sadp.algorithm import DTYPE, constraint_cost_net
 from sadp_mf.sadp.pev import fit_constraint_cost, minibatches
 
 
@@ -81,18 +80,7 @@ def main() -> None:
         size, _, lr = rest.partition("@")
         steps, rows = (int(v) for v in size.split("x"))
         torch.manual_seed(0)
-        net = ConstraintCost(
-            learner.jc_net.scale,
-            cfg.networks.constraint,
-            "tanh",
-            cfg.networks.constraint_features,
-            head=head,
-            box=learner.box,
-            horizon=c.n_c,
-            gamma_c=c.gamma_c,
-            temperature=c.temperature,
-            level=c.tolerance,
-        ).to(getattr(torch, cfg.networks.constraint_dtype))
+        net = constraint_cost_net(cfg, learner.jc_net.scale, learner.box, head)
         opt = torch.optim.Adam(net.parameters(), lr=float(lr) if lr else c.lr, fused=True)
         learner.gen.manual_seed(0)
         set_iterate(learner, iterates[0])

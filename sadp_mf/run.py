@@ -188,10 +188,13 @@ def train(cfg: Config, data, plant, *, out: Path | None = None, resume: bool = F
                 elapsed = before + time.perf_counter() - t0
                 save_checkpoint(out, {**sadp.state_dict(), "train_seconds": elapsed, "dynamics_report": dyn_info})
 
-        def on_iteration(row: dict) -> None:
+        def save_iterate(i: int) -> None:
             if out is not None:  # the actor of every PI iteration, for figures of the iterates (paper Fig. 3)
                 (out / "iterates").mkdir(exist_ok=True)
-                save_module(sadp.actor, out / "iterates" / f"policy_{row['iteration']:03d}.safetensors", "actor")
+                save_module(sadp.actor, out / "iterates" / f"policy_{i:03d}.safetensors", "actor")
+
+        def on_iteration(row: dict) -> None:
+            save_iterate(row["iteration"])
             checkpoint()
             bar.update(1)
             bar.set_postfix(
@@ -204,9 +207,7 @@ def train(cfg: Config, data, plant, *, out: Path | None = None, resume: bool = F
 
         if state is None:
             checkpoint()  # iteration 0: resumable right after the initial policy
-            if out is not None:
-                (out / "iterates").mkdir(exist_ok=True)
-                save_module(sadp.actor, out / "iterates" / "policy_000.safetensors", "actor")
+            save_iterate(0)
         if not (sadp.log and sadp.converged()):
             sadp.train(on_iteration)
     finally:

@@ -290,7 +290,7 @@ def test_ratchet_ceiling_by_rollouts_pushes_back_the_states_the_rollouts_put_abo
 
     def record(actor, states, kw):
         seen.update(jc_now=sadp.safe_cost_now(sadp.cstates, actor), pieces_now=kw["constraint_now"])
-        _, jc = sadp._constraint_targets(sadp.cstates, actor(sadp.cstates))  # the rollouts, by hand
+        _, jc = sadp.jc_fit.targets(sadp.cstates, actor(sadp.cstates))  # the rollouts, by hand
         seen["jc_roll"] = jc.reshape(-1, sadp.cstates.shape[0]).amax(0)
 
     _spy_on_pim(monkeypatch, record)

@@ -34,6 +34,24 @@ from sadp_mf.sadp.rollout import ModelSource, PlantSource, mc_horizon, rollout_t
 DTYPE = torch.float64
 
 
+def constraint_cost_net(cfg: Config, scale: torch.Tensor, box, head: str | None = None) -> ConstraintCost:
+    """The J_c network of the config (networks.constraint*, constraint.n_c, gamma_c, temperature, tolerance), in
+    networks.constraint_dtype; `head` overrides networks.constraint_head. scale: (n + m + k,) of (x, u, w)."""
+    c, net = cfg.constraint, cfg.networks
+    return ConstraintCost(
+        scale,
+        net.constraint,
+        "tanh",
+        net.constraint_features,
+        head=net.constraint_head if head is None else head,
+        box=box,
+        horizon=c.n_c,
+        gamma_c=c.gamma_c,
+        temperature=c.temperature,
+        level=c.tolerance,
+    ).to(getattr(torch, net.constraint_dtype))
+
+
 class SADP:
     """The learner: networks, optimisers, the data source, and one method per step of Algorithm 1.
 
@@ -62,20 +80,7 @@ class SADP:
             self.actor = Actor(x_scale, self.u_bound, net.actor, net.actor_activation).to(DTYPE)
             self.disturbance = Disturbance(x_scale, self.w_bound, net.disturbance, "tanh").to(DTYPE)
             self.critic = Critic(in_scale, net.critic, net.critic_activation, net.critic_features).to(DTYPE)
-            jc_dtype = getattr(torch, net.constraint_dtype)
-            c = cfg.constraint
-            self.jc_net = ConstraintCost(
-                in_scale,
-                net.constraint,
-                "tanh",
-                net.constraint_features,
-                head=net.constraint_head,
-                box=self.box,
-                horizon=c.n_c,
-                gamma_c=c.gamma_c,
-                temperature=c.temperature,
-                level=c.tolerance,
-            ).to(jc_dtype)
+            self.jc_net = constraint_cost_net(cfg, in_scale, self.box)
             with torch.no_grad():  # start the disturbance player near w = 0
                 self.disturbance.net[-1].weight.mul_(0.01)
                 self.disturbance.net[-1].bias.zero_()
@@ -145,7 +150,7 @@ class SADP:
         pool = self._draw_pool()
 
         with torch.no_grad():
-            _, jc = self._constraint_targets(pool, self.actor(pool))
+            _, jc = self.jc_fit.targets(pool, self.actor(pool))
         admission = cfg.constraint.tolerance if cfg.constraint.admission is None else cfg.constraint.admission
         # also reported (not used) by the unconstrained ADHDP
         jc_pool = self._robust(jc, pool.shape[0])
@@ -195,11 +200,6 @@ class SADP:
     def _adversaries(self, actor: nn.Module) -> list[nn.Module]:
         """The disturbance policies of the J_c rollouts (``constraint.adversary``, see sadp/adversary.py)."""
         return adversaries(self.cfg.constraint.adversary, actor, self.disturbance, self.w_bound)
-
-    def _constraint_targets(self, x0: torch.Tensor, u0: torch.Tensor):
-        """The J_c targets of (x0, u0) under the current policy (``constraint_fit.constraint_targets``): the
-        adversaries' rollouts stacked, S * B rows (adversary-major), and J_c, (S * B,)."""
-        return self.jc_fit.targets(x0, u0)
 
     def _robust(self, jc: torch.Tensor, n: int) -> torch.Tensor:
         """Per-state max over the adversaries of J_c given adversary-major, (S * n,) -> (n,)."""
@@ -451,7 +451,7 @@ class SADP:
                 if cfg.constraint.ratchet_ceiling is not None:  # the rise stops at the ceiling
                     ceiling = self.c_init.clamp(min=tol) + cfg.constraint.ratchet_ceiling
                     if cfg.constraint.ceiling_by == "rollouts":  # the ceiling measured by rollouts of u_i
-                        _, jc_roll = self._constraint_targets(cstates, self.actor(cstates))
+                        _, jc_roll = self.jc_fit.targets(cstates, self.actor(cstates))
                         room = ceiling - self._robust(jc_roll, cstates.shape[0])
                         slack = torch.minimum(slack, room.clamp(min=0.0))
                     else:
