@@ -9,9 +9,9 @@ with the rollouts' J_c; the figures are means over those 20 fits, for the states
 
     python benchmarks/jc_fit.py runs/final_model_free value:300x1024 value:300x256 sequence:300x1024@5e-3
 
-Each case is HEAD:STEPSxROWS[@LR] (head value or sequence, Adam steps per fit, rows per step, learning rate;
-default the run's constraint.lr). Prints per case the regression's seconds per fit and the near-edge mean
-absolute error and 1st / 0.1st percentiles.
+Each case is HEAD:STEPSxROWS[@LR][/W,W] (head value or sequence, Adam steps per fit, rows per step, learning
+rate, default the run's constraint.lr; hidden widths, default the run's networks.constraint). Prints per case
+the regression's seconds per fit and the near-edge mean absolute error and 1st / 0.1st percentiles.
 """
 
 from __future__ import annotations
@@ -62,10 +62,28 @@ def near_edge_error(learner, net) -> tuple[float, float, float]:
     return float(e.abs().mean()), float(torch.quantile(e, 0.01)), float(torch.quantile(e, 0.001))
 
 
+def parse_case(case: str) -> tuple[str, int, int, float | None, list[int] | None]:
+    """HEAD:STEPSxROWS[@LR][/W,W] -> (head, steps, rows, lr or None, hidden widths or None)."""
+    try:
+        spec, _, widths = case.partition("/")
+        head, rest = spec.split(":")
+        size, _, lr = rest.partition("@")
+        steps, rows = (int(v) for v in size.split("x"))
+        hidden = [int(w) for w in widths.split(",")] if widths else None
+        if head not in ("value", "sequence") or min(steps, rows, *(hidden or [1])) < 1 or (lr and float(lr) <= 0):
+            raise ValueError
+        return head, steps, rows, float(lr) if lr else None, hidden
+    except ValueError:
+        raise SystemExit(
+            f"jc_fit.py: case {case!r}: expected HEAD:STEPSxROWS[@LR][/W,W], HEAD value or sequence, "
+            "positive numbers (e.g. value:300x1024@2e-3/32,32)"
+        ) from None
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path)
-    ap.add_argument("cases", nargs="+", help="HEAD:STEPSxROWS[@LR], e.g. value:300x1024 sequence:300x1024@5e-3")
+    ap.add_argument("cases", nargs="+", help="HEAD:STEPSxROWS[@LR][/W,W], e.g. value:300x1024 sequence:300x1024@5e-3")
     args = ap.parse_args()
     torch.set_num_threads(1)
     cfg, learner = load_learner(args.run)
@@ -75,13 +93,14 @@ def main() -> None:
     if len(iterates) < 21:
         raise SystemExit(f"{args.run}: needs >= 21 saved iterates, found {len(iterates)}")
     c = cfg.constraint
-    for case in args.cases:
-        head, rest = case.split(":")
-        size, _, lr = rest.partition("@")
-        steps, rows = (int(v) for v in size.split("x"))
+    cases = [(case, parse_case(case)) for case in args.cases]  # all checked before the first fit
+    for case, (head, steps, rows, lr, hidden) in cases:
+        net_cfg = cfg
+        if hidden:  # another hidden size of the J_c network
+            net_cfg = cfg.model_copy(update={"networks": cfg.networks.model_copy(update={"constraint": hidden})})
         torch.manual_seed(0)
-        net = constraint_cost_net(cfg, learner.jc_net.scale, learner.box, head)
-        opt = torch.optim.Adam(net.parameters(), lr=float(lr) if lr else c.lr, fused=True)
+        net = constraint_cost_net(net_cfg, learner.jc_net.scale, learner.box, head)
+        opt = torch.optim.Adam(net.parameters(), lr=lr or c.lr, fused=True)
         learner.gen.manual_seed(0)
         set_iterate(learner, iterates[0])
         fit_once(learner, net, opt, c.warmup_steps, rows)

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sadp_mf.config import Config, load_config
+from sadp_mf.config import Config, load_config, parse_overrides
+from sadp_mf.errors import UserError
 
 
 def bench_collection(cfg: Config, transitions: int, repeats: int) -> dict:
@@ -35,13 +36,16 @@ def bench_collection(cfg: Config, transitions: int, repeats: int) -> dict:
     }
 
 
-def run_benchmarks(config: Path | None, *, transitions: int, repeats: int, only: str | None = None) -> dict:
-    """All benchmarks (or one of collection, latency, pi_iteration)."""
+def run_benchmarks(
+    config: Path | None, *, transitions: int, repeats: int, only: str | None = None, sets: list[str] | None = None
+) -> dict:
+    """All benchmarks (or one of collection, latency, pi_iteration); ``sets`` (``key=value``) override the
+    PI-iteration benchmark's experiment files (every case alike)."""
     cfg = load_config(config) if config is not None else Config()
     parts = {
         "collection": lambda: bench_collection(cfg, transitions, repeats),
         "latency": lambda: bench_latency(cfg),
-        "pi_iteration_seconds": lambda: bench_pi_iteration(),
+        "pi_iteration_seconds": lambda: bench_pi_iteration(sets=sets),
     }
     return {k: f() for k, f in parts.items() if only is None or k.startswith(only)}
 
@@ -95,7 +99,7 @@ def bench_latency(cfg: Config, calls: int = 20000, mpc_steps: int = 100) -> dict
     }
 
 
-def bench_pi_iteration(iterations: int = 8, repeats: int = 2) -> dict:
+def bench_pi_iteration(iterations: int = 8, repeats: int = 2, sets: list[str] | None = None) -> dict:
     """Median seconds per PI iteration (iterations 2..``iterations`` after the initialisation, every repeat) of
     model-based and model-free SADP on the same D_M, the cases interleaved in each repeat (a noisy machine then
     slows them alike).
@@ -103,7 +107,8 @@ def bench_pi_iteration(iterations: int = 8, repeats: int = 2) -> dict:
     Cases: ``same_settings``: the model-free experiment with only the mode switched (the controlled comparison
     of the paper's Table 2), model-free also with its J_c fit in a worker process (training.constraint_worker);
     ``experiments``: each mode's own experiment file (model-based: a smaller constraint pool and no cutting
-    planes, tuned for its exact J_c).
+    planes, tuned for its exact J_c). ``sets`` (``key=value``) are applied to every case's file after the case's
+    own overrides (the CLI's ``bench --set``).
     """
     import torch
 
@@ -114,6 +119,12 @@ def bench_pi_iteration(iterations: int = 8, repeats: int = 2) -> dict:
 
     if iterations < 2:
         raise ValueError(f"iterations {iterations}: at least 2 (the first is a warm-up, not timed)")
+    for key, _ in parse_overrides(sets):
+        if key in (["mode"], ["training", "pi_iterations"]):
+            raise UserError(
+                f"bench --set {'.'.join(key)}: set by the benchmark itself (each case's mode, "
+                f"{iterations} iterations); any other key may be overridden"
+            )
     root = Path(str(resources.files("sadp_mf.experiments")))  # experiments/ (see pyproject.toml)
     n = [f"training.pi_iterations={iterations}"]
     cases = {
@@ -122,7 +133,7 @@ def bench_pi_iteration(iterations: int = 8, repeats: int = 2) -> dict:
         "same_settings/model_free_worker": ("auv_model_free", [*n, "training.constraint_worker=true"]),
         "experiments/model_based": ("auv_model_based", n),
     }
-    cfgs = {k: load_config(root / f"{name}.yaml", sets) for k, (name, sets) in cases.items()}
+    cfgs = {k: load_config(root / f"{name}.yaml", [*case, *(sets or [])]) for k, (name, case) in cases.items()}
     first = cfgs["same_settings/model_free"]
     plant = make_plant(first)
     data = collect(plant, first, np.random.default_rng(first.seed))

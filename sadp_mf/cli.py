@@ -134,16 +134,19 @@ def bench(
     repeats: Annotated[int, typer.Option(help="repetitions; the median is reported")] = 3,
     config: Annotated[Path | None, typer.Option(help="experiment YAML (default: built-in defaults)")] = None,
     only: Annotated[str | None, typer.Option(help="run one benchmark: collection, latency or pi_iteration")] = None,
+    sets: SetOpt = None,
 ) -> None:
     """Benchmarks (printed as JSON): collection throughput, control latency of the deployed policy vs MPC at
-    batch 1, seconds per PI iteration model-based vs model-free."""
+    batch 1, seconds per PI iteration model-based vs model-free (--set overrides its experiments' keys)."""
     from sadp_mf.bench import run_benchmarks
 
     if repeats < 1 or transitions < 1:
         raise UserError(f"--repeats {repeats} / --transitions {transitions}: both must be >= 1")
     if only is not None and only not in ("collection", "latency", "pi_iteration"):
         raise UserError(f"--only {only!r}: expected collection, latency or pi_iteration")
-    typer.echo(json.dumps(run_benchmarks(config, transitions=transitions, repeats=repeats, only=only), indent=2))
+    typer.echo(
+        json.dumps(run_benchmarks(config, transitions=transitions, repeats=repeats, only=only, sets=sets), indent=2)
+    )
 
 
 @app.command()

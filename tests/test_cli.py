@@ -54,6 +54,8 @@ def test_user_mistakes_exit_2_with_one_line(tmp_path):
         ("collect", SMOKE, "--out", tmp_path / "x.h5", "--set", "nope=1"),
         ("info", tmp_path / "junk.h5"),
         ("info", tmp_path / "missing.h5"),
+        ("bench", "--only", "pi_iteration", "--set", "mode=model_based"),  # each case's mode is the benchmark's
+        ("bench", "--only", "pi_iteration", "--set", "constraint.nope=1"),
     ]
     for args in cases:
         res = _cli(*args)
