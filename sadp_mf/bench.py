@@ -45,7 +45,7 @@ def run_benchmarks(
     parts = {
         "collection": lambda: bench_collection(cfg, transitions, repeats),
         "latency": lambda: bench_latency(cfg),
-        "pi_iteration_seconds": lambda: bench_pi_iteration(sets=sets),
+        "pi_iteration_seconds": lambda: bench_pi_iteration(repeats=repeats, sets=sets),
     }
     return {k: f() for k, f in parts.items() if only is None or k.startswith(only)}
 
