@@ -12,11 +12,16 @@ and the limit is the policy iteration (its objective over the state distribution
 not the constraint set. The penalty leaves a few constraint states slightly above the tolerance (printed).
 
     python benchmarks/direct_optimum.py runs/final_model_based [--hidden 64,64] [--steps 1000] [--path-only]
+        [--save DIR]
+
+With --save DIR the result is written as a run directory (the run's config.yaml and disturbance, the new
+policy.safetensors), so that ``sadp-mf verify DIR`` checks its robust safety on the plant.
 """
 
 from __future__ import annotations
 
 import argparse
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -27,11 +32,12 @@ from sadp_mf.config import DisturbanceSpec
 from sadp_mf.data.buffer import load_h5
 from sadp_mf.data.disturbance import make_process
 from sadp_mf.evaluate import closed_loop, metrics
-from sadp_mf.nets import Actor
 from sadp_mf.plants.auv import make_plant
+from sadp_mf.policy import DISTURBANCE_FILE, POLICY_FILE, save_module
 from sadp_mf.run import make_dynamics
 from sadp_mf.sadp.algorithm import DTYPE, SADP
 from sadp_mf.sadp.checkpoint import load_checkpoint
+from sadp_mf.sadp.refine import distil
 from sadp_mf.verify import load_run_config
 
 
@@ -44,23 +50,6 @@ def load_learner(run: Path):
     learner = SADP(cfg, data, dynamics=dynamics)
     learner.load_state_dict(load_checkpoint(run))
     return cfg, learner
-
-
-def distil(actor: Actor, hidden: list[int], states: torch.Tensor, steps: int = 3000) -> tuple[Actor, float]:
-    """A new actor with the given hidden widths fitted to ``actor`` on ``states`` (N, 2). Returns (actor, rms)."""
-    torch.manual_seed(0)
-    new = Actor(actor.scale, actor.bound, hidden, "relu").to(DTYPE)
-    opt = torch.optim.Adam(new.parameters(), lr=3e-3)
-    gen = torch.Generator().manual_seed(0)
-    with torch.no_grad():
-        target = actor(states)
-    for _ in range(steps):
-        idx = torch.randint(states.shape[0], (2048,), generator=gen)
-        loss = ((new(states[idx]) - target[idx]) ** 2).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    return new, float(loss.detach().sqrt())
 
 
 def main() -> None:
@@ -77,12 +66,24 @@ def main() -> None:
         help="penalise h(x_t) > 0 along the nominal trajectory from x0 instead of J_c at the constraint states: "
         "what the actor can reach on the nominal problem alone, without robustness",
     )
+    ap.add_argument(
+        "--active",
+        type=float,
+        default=None,
+        help="penalise only the constraint states within this of the tolerance, re-chosen every 50 steps "
+        "(the others add no gradient while they stay below it): cheaper",
+    )
+    ap.add_argument("--save", type=Path, default=None, help="write the result as a run directory for verify")
     args = ap.parse_args()
+    if args.save is not None and args.save.exists() and any(args.save.iterdir()):
+        raise SystemExit(f"direct_optimum.py: --save {args.save}: not empty (nothing overwritten)")
 
     cfg, s = load_learner(args.run)
     actor = s.actor
     if args.hidden:
-        actor, rms = distil(actor, [int(h) for h in args.hidden.split(",")], s.inside_states)
+        hidden = [int(h) for h in args.hidden.split(",")]
+        gen = torch.Generator().manual_seed(0)
+        actor, rms = distil(actor, hidden, cfg.networks.actor_activation, s.inside_states, 3000, gen)
         print(f"distilled onto {args.hidden}: rms {rms:.4f} rad")
     x0 = torch.tensor([cfg.problem.x0], dtype=DTYPE)
     w0 = torch.zeros(1, 1, dtype=DTYPE)
@@ -104,7 +105,10 @@ def main() -> None:
         if args.path_only:  # the nominal path in the box, h <= 0 (eq. 12), nothing else
             jc, tol = h_path, 0.0
         else:
-            jc = s.safe_cost_now(s.cstates, actor)  # the learner's J_c at its constraint states
+            if args.active is not None and k % 50 == 0:  # the states near their bound, re-chosen
+                with torch.no_grad():
+                    near = s.cstates[s.safe_cost_now(s.cstates, actor) > tol - args.active]
+            jc = s.safe_cost_now(near if args.active is not None else s.cstates, actor)  # the learner's J_c
         loss = f + args.penalty * (torch.relu(jc - tol) ** 2).sum()
         opt.zero_grad()
         loss.backward()
@@ -137,6 +141,12 @@ def main() -> None:
         f"on the MuJoCo plant from x0: discounted cost {m['closed_loop_discounted']:.4f} ({gap:+.1f} % of the "
         f"optimum {opt_cost:.4f}), violations {m['violations']}, max abs psi {m['max_abs_psi']:.4f}"
     )
+    if args.save is not None:
+        args.save.mkdir(parents=True, exist_ok=True)
+        for name in ("config.yaml", DISTURBANCE_FILE):
+            shutil.copyfile(args.run / name, args.save / name)
+        save_module(actor, args.save / POLICY_FILE, "actor")
+        print(f"wrote {args.save}: sadp-mf verify {args.save} checks it")
 
 
 if __name__ == "__main__":

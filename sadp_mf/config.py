@@ -337,6 +337,29 @@ class PIMConfig(_Section):
     """Steps of that trajectory (gamma^100 = 0.006 at gamma 0.95)."""
 
 
+class RefineConfig(_Section):
+    """Refinement of the returned policy from x0 after the policy iteration (beyond the paper; model-based; off by
+    default): the cost from x0 minimised directly through eq. (67), with the constraint states' J_c kept at their
+    bounds by a penalty (see sadp/refine.py)."""
+
+    steps: Annotated[int, Field(ge=0)] = 0
+    """Adam steps of the refinement; 0: off (the returned policy is SADP's)."""
+    hidden: list[PositiveInt] | None = None
+    """Hidden widths of the refined actor, distilled from SADP's before the refinement (e.g. [64, 64]); None:
+    SADP's actor itself is refined."""
+    distil_steps: PositiveInt = 3000
+    """Adam steps of the distillation onto the wider actor (with hidden)."""
+    penalty: PositiveFloat = 1e4
+    """Weight of sum_x relu(J_c(x) - bound(x))^2 over the constraint states."""
+    lr: PositiveFloat = 1e-3
+    """Adam learning rate of the refinement."""
+    horizon: PositiveInt = 150
+    """Steps of the model rollout from x0 whose discounted cost is minimised (gamma^150 ~ 5e-4 at 0.95)."""
+    active: PositiveFloat = 0.03
+    """Only the constraint states with J_c above bound - active are penalised, re-chosen every 50 steps (the
+    others add no gradient while they stay below their bound)."""
+
+
 class TrainingConfig(_Section):
     """The outer loop of Algorithm 1."""
 
@@ -447,10 +470,21 @@ class Config(_Section):
     """Constrained policy improvement."""
     training: TrainingConfig = TrainingConfig()
     """The PI loop."""
+    refine: RefineConfig = RefineConfig()
+    """Refinement of the returned policy from x0 (beyond the paper; model-based)."""
     mpc: MPCConfig = MPCConfig()
     """The MPC baseline (used by experiments/auv_mpc.yaml and the comparisons)."""
     eval_steps: PositiveInt = 300
     """Control steps of the closed-loop evaluation from x0."""
+
+    @model_validator(mode="after")
+    def _refine_model_based(self):
+        if self.refine.steps and (self.mode != "model_based" or self.pim.method != "trust_region"):
+            raise ValueError(
+                "refine.steps > 0 needs mode: model_based and pim.method: trust_region (the refinement keeps J_c "
+                "through eq. (67) at the constraint states; the model-free J_c network follows no refined policy)"
+            )
+        return self
 
     @model_validator(mode="after")
     def _sequence_head_without_expectile(self):

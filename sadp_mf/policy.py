@@ -22,6 +22,7 @@ _ACTS = {
     "softplus": lambda z: np.logaddexp(z, 0.0),
 }
 POLICY_FILE = "policy.safetensors"
+SADP_POLICY_FILE = "policy_sadp.safetensors"  # with refine.steps > 0: SADP's own policy, before the refinement
 DISTURBANCE_FILE = "disturbance.safetensors"
 
 

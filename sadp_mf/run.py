@@ -2,7 +2,8 @@
 
 The run directory holds: config.yaml (resolved), metrics.json, policy.safetensors, disturbance.safetensors,
 log.csv (one row per PI iteration), iterates/policy_NNN.safetensors (the actor after PI iteration NNN, 000 the
-initial policy), checkpoint.pt, buffer.h5, trajectories.npz, and the figures trajectory.png and cost_to_go.png.
+initial policy), checkpoint.pt, buffer.h5, trajectories.npz, and the figures trajectory.png and cost_to_go.png;
+with refine.steps > 0 also policy_sadp.safetensors (SADP's own policy; policy.safetensors is the refined one).
 """
 
 from __future__ import annotations
@@ -23,12 +24,21 @@ from sadp_mf.data.disturbance import make_process
 from sadp_mf.errors import UserError
 from sadp_mf.evaluate import closed_loop, cost_to_go, metrics
 from sadp_mf.plants.auv import make_plant
-from sadp_mf.policy import DISTURBANCE_FILE, POLICY_FILE, load_disturbance, load_policy, save_module
+from sadp_mf.policy import (
+    DISTURBANCE_FILE,
+    POLICY_FILE,
+    SADP_POLICY_FILE,
+    load_disturbance,
+    load_file_policy,
+    load_policy,
+    save_module,
+)
 
 # what a run writes into its directory (removed first by --force)
 OUTPUTS = (
     "metrics.json",
     "policy.safetensors",
+    "policy_sadp.safetensors",
     "disturbance.safetensors",
     "log.csv",
     "trajectories.npz",
@@ -227,6 +237,32 @@ def train(cfg: Config, data, plant, *, out: Path | None = None, resume: bool = F
     return sadp, info
 
 
+def refine(cfg: Config, plant, sadp, out: Path, *, progress: bool = False) -> dict:
+    """Refine the returned policy from x0 (refine.steps > 0, see sadp/refine.py): SADP's own policy is kept as
+    DIR/policy_sadp.safetensors and evaluated nominally from x0 on the plant, the refined actor replaces the
+    learner's. Returns the report for metrics.json."""
+    from sadp_mf.sadp.refine import refine_from_x0
+
+    save_module(sadp.actor, out / SADP_POLICY_FILE, "actor")
+    own = closed_loop(
+        plant,
+        load_file_policy(out / SADP_POLICY_FILE),
+        np.array([cfg.problem.x0]),
+        cfg.eval_steps,
+        cfg=cfg,
+        disturbance=make_process(DisturbanceSpec(kind="none"), None),
+        rng=np.random.default_rng(cfg.seed),
+    )
+    sadp.actor, report = refine_from_x0(sadp, cfg, torch.Generator().manual_seed(cfg.seed + 2), progress=progress)
+    own_metrics = metrics(own, cfg)
+    return {
+        **report,
+        "sadp_policy": SADP_POLICY_FILE,
+        "sadp_closed_loop_discounted": own_metrics["closed_loop_discounted"],
+        "sadp_violations": own_metrics["violations"],
+    }
+
+
 def evaluate_run(cfg: Config, plant, out: Path, sadp=None) -> dict:
     """300 steps from x0 on the MuJoCo plant with no disturbance and with the learned worst-case disturbance."""
     policy = load_policy(out)
@@ -270,6 +306,7 @@ def run_experiment(
     try:
         data = load_or_collect(cfg, plant, out, progress=progress, resume=resume)
         sadp, info = train(cfg, data, plant, out=out, resume=resume, progress=progress)
+        refined = refine(cfg, plant, sadp, out, progress=progress) if cfg.refine.steps else None
         save_module(sadp.actor, out / POLICY_FILE, "actor")
         save_module(sadp.disturbance, out / DISTURBANCE_FILE, "disturbance")
         with open(out / "log.csv", "w", newline="") as f:
@@ -291,6 +328,7 @@ def run_experiment(
         "worst_case_disturbance": ev["worst"],
         "initial_policy": info["initial_policy"],
         "dynamics_model": info["dynamics"],
+        "refine": refined,  # refine.steps > 0: the refinement's report and SADP's own policy's figures
     }
     from sadp_mf.atomic import atomic_write
 

@@ -1,0 +1,77 @@
+"""The refinement from x0 after the policy iteration (sadp/refine.py), on the smoke problem, model-based."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from sadp_mf.config import load_config
+from sadp_mf.errors import UserError
+from sadp_mf.sadp.refine import distil, refine_from_x0
+
+from .conftest import SMOKE, smoke_learner
+
+
+@pytest.fixture(scope="module")
+def learner():
+    return smoke_learner(["mode=model_based"])
+
+
+def test_distilled_actor_reproduces_the_actor_on_held_out_states(learner):
+    gen = torch.Generator().manual_seed(0)
+    states = learner.inside_states
+    wide, rms = distil(learner.actor, [32, 32], "relu", states[::2], 1500, gen)
+    with torch.no_grad():
+        err = (wide(states[1::2]) - learner.actor(states[1::2])).abs()
+        origin = wide(torch.zeros(1, states.shape[1], dtype=states.dtype))
+    assert err.mean() < 0.01 and rms < 0.02, (float(err.mean()), rms)  # rad, of inputs up to 0.79
+    assert float(origin.abs().max()) == 0.0  # the centring (eq. 46) holds for the new actor too
+
+
+def _refine(learner, *overrides):
+    cfg = load_config(SMOKE, ["mode=model_based", "refine.steps=60", "refine.lr=3e-3", *overrides])
+    return refine_from_x0(learner, cfg, torch.Generator().manual_seed(0))
+
+
+def test_refinement_lowers_the_cost_from_x0_and_keeps_the_constraint_states(learner):
+    before = [p.detach().clone() for p in learner.actor.parameters()]
+    actor, report = _refine(learner)
+    assert report["model_cost_after"] < report["model_cost_before"] - 1e-3, report
+    assert report["model_cost_before"] == pytest.approx(report["model_cost_sadp"])  # no distillation: the same
+    with torch.no_grad():  # the report's own figure, recomputed: no state ends far above its bound
+        bound = learner.safe_cost_now(learner.cstates, learner.actor).clamp(min=learner.cfg.constraint.tolerance)
+        excess = learner.safe_cost_now(learner.cstates, actor) - bound
+    assert float(excess.max()) == pytest.approx(report["max_excess"])
+    assert report["max_excess"] < 5e-3, report
+    assert all(torch.equal(a, b) for a, b in zip(before, learner.actor.parameters(), strict=True))  # untouched
+
+
+def test_without_the_penalty_the_refinement_leaves_the_constraint_states(learner):
+    _, kept = _refine(learner)
+    _, free = _refine(learner, "refine.penalty=1e-9")
+    assert free["model_cost_after"] < kept["model_cost_after"]
+    assert free["states_above_bound"] > kept["states_above_bound"] and free["max_excess"] > 10 * max(
+        kept["max_excess"], 1e-4
+    ), (free, kept)
+
+
+def test_refinement_is_refused_where_no_model_keeps_the_constraint():
+    for sets in (["refine.steps=10"], ["mode=model_based", "pim.method=gradient", "refine.steps=10"]):
+        with pytest.raises(UserError, match="refine.steps > 0 needs mode: model_based"):
+            load_config(SMOKE, sets)
+
+
+def test_run_with_refinement_keeps_sadps_policy_and_reports_both(tmp_path):
+    from sadp_mf.policy import load_file_policy
+    from sadp_mf.run import run_experiment
+
+    cfg = load_config(SMOKE, ["mode=model_based", "refine.steps=20", "refine.hidden=[24]", "refine.distil_steps=300"])
+    m = run_experiment(cfg, tmp_path / "run")
+    r = m["refine"]
+    assert r["steps"] == 20 and r["hidden"] == [24] and r["sadp_policy"] == "policy_sadp.safetensors"
+    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["refine"] == r
+    x = np.random.default_rng(0).uniform(-0.3, 0.3, (64, 2))
+    refined, own = (load_file_policy(tmp_path / "run" / f) for f in ("policy.safetensors", "policy_sadp.safetensors"))
+    assert not np.allclose(refined(x), own(x))  # the deployed policy is the refined one
+    assert np.isfinite(r["sadp_closed_loop_discounted"]) and r["sadp_violations"] >= 0
