@@ -75,3 +75,12 @@ def test_run_with_refinement_keeps_sadps_policy_and_reports_both(tmp_path):
     refined, own = (load_file_policy(tmp_path / "run" / f) for f in ("policy.safetensors", "policy_sadp.safetensors"))
     assert not np.allclose(refined(x), own(x))  # the deployed policy is the refined one
     assert np.isfinite(r["sadp_closed_loop_discounted"]) and r["sadp_violations"] >= 0
+
+
+def test_a_refinement_that_diverges_stops_with_a_divergence_error(learner, monkeypatch):
+    from sadp_mf.errors import DivergenceError
+
+    utility = learner.utility
+    monkeypatch.setattr(learner, "utility", lambda x, u, w: utility(x, u, w) * float("nan"))
+    with pytest.raises(DivergenceError, match="refinement step 1"):
+        _refine(learner)

@@ -23,6 +23,7 @@ import torch
 from tqdm import tqdm
 
 from sadp_mf.config import Config
+from sadp_mf.errors import DivergenceError
 from sadp_mf.nets import Actor
 
 
@@ -86,6 +87,8 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
                 near = torch.nonzero(learner.safe_cost_now(cstates, actor) > bound - r.active).squeeze(-1)
         excess = learner.safe_cost_now(cstates[near], actor) - bound[near] if near.numel() else torch.zeros(0)
         loss = cost_from_x0(actor) + r.penalty * (torch.relu(excess) ** 2).sum()
+        if not torch.isfinite(loss):
+            raise DivergenceError(f"refinement step {k + 1}: loss {float(loss)} (try a smaller refine.lr)")
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
