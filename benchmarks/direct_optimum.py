@@ -41,7 +41,9 @@ from sadp_mf.sadp.refine import distil
 from sadp_mf.verify import load_run_config
 
 
-def load_learner(run: Path):
+def load_learner(run: Path, select: bool = True):
+    """The run's learner from its checkpoint; with select, holding the iterate the run returned (training.select)
+    instead of the last one."""
     cfg = load_run_config(run)
     data, _ = load_h5(Path(cfg.data.buffer) if cfg.data.buffer else run / "buffer.h5")
     dynamics, _ = make_dynamics(cfg, data, torch.Generator().manual_seed(cfg.seed + 1), fit=False)
@@ -49,6 +51,8 @@ def load_learner(run: Path):
         raise SystemExit(f"{run}: monte_carlo targets have no model to roll the objective through")
     learner = SADP(cfg, data, dynamics=dynamics)
     learner.load_state_dict(load_checkpoint(run))
+    if select:
+        learner.select_policy()
     return cfg, learner
 
 
@@ -75,8 +79,10 @@ def main() -> None:
     )
     ap.add_argument("--save", type=Path, default=None, help="write the result as a run directory for verify")
     args = ap.parse_args()
-    if args.save is not None and args.save.exists() and any(args.save.iterdir()):
-        raise SystemExit(f"direct_optimum.py: --save {args.save}: not empty (nothing overwritten)")
+    if args.save is not None and args.save.exists() and (not args.save.is_dir() or any(args.save.iterdir())):
+        raise SystemExit(f"direct_optimum.py: --save {args.save}: exists and is not an empty directory")
+    if args.active is not None and args.path_only:
+        raise SystemExit("direct_optimum.py: --active applies to the constraint states, not to --path-only")
 
     cfg, s = load_learner(args.run)
     actor = s.actor

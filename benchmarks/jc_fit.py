@@ -70,7 +70,7 @@ def parse_case(case: str) -> tuple[str, int, int, float | None, list[int] | None
         size, _, lr = rest.partition("@")
         steps, rows = (int(v) for v in size.split("x"))
         hidden = [int(w) for w in widths.split(",")] if widths else None
-        if head not in ("value", "sequence") or min(steps, rows, *(hidden or [1])) < 1 or (lr and float(lr) <= 0):
+        if head not in ("value", "sequence") or min(steps, rows, *(hidden or [1])) < 1 or (lr and not float(lr) > 0):
             raise ValueError
         return head, steps, rows, float(lr) if lr else None, hidden
     except ValueError:
@@ -86,7 +86,7 @@ def main() -> None:
     ap.add_argument("cases", nargs="+", help="HEAD:STEPSxROWS[@LR][/W,W], e.g. value:300x1024 sequence:300x1024@5e-3")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    cfg, learner = load_learner(args.run)
+    cfg, learner = load_learner(args.run, select=False)  # it sets each iterate's actor itself
     if cfg.mode != "model_free":
         raise SystemExit(f"{args.run}: a model-free run is needed (the model-based mode fits no J_c network)")
     iterates = sorted((args.run / "iterates").glob("policy_*.safetensors"))

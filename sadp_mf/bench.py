@@ -42,6 +42,10 @@ def run_benchmarks(
     """All benchmarks (or one of collection, latency, pi_iteration); ``sets`` (``key=value``) override the
     PI-iteration benchmark's experiment files (every case alike)."""
     cfg = load_config(config) if config is not None else Config()
+    if sets:  # checked before any benchmark runs
+        if only not in (None, "pi_iteration"):
+            raise UserError(f"bench --set: applies to the pi_iteration benchmark only, not to --only {only}")
+        pi_iteration_configs(8, sets)
     parts = {
         "collection": lambda: bench_collection(cfg, transitions, repeats),
         "latency": lambda: bench_latency(cfg),
@@ -99,6 +103,28 @@ def bench_latency(cfg: Config, calls: int = 20000, mpc_steps: int = 100) -> dict
     }
 
 
+def pi_iteration_configs(iterations: int, sets: list[str] | None = None) -> dict[str, Config]:
+    """The PI-iteration benchmark's cases (see ``bench_pi_iteration``), validated: a bad ``--set`` is a
+    UserError before any benchmark runs."""
+    if iterations < 2:
+        raise ValueError(f"iterations {iterations}: at least 2 (the first is a warm-up, not timed)")
+    for key, _ in parse_overrides(sets):
+        if key in (["mode"], ["training", "pi_iterations"]):
+            raise UserError(
+                f"bench --set {'.'.join(key)}: set by the benchmark itself (each case's mode, "
+                f"{iterations} iterations); any other key may be overridden"
+            )
+    root = Path(str(resources.files("sadp_mf.experiments")))  # experiments/ (see pyproject.toml)
+    n = [f"training.pi_iterations={iterations}"]
+    cases = {
+        "same_settings/model_based": ("auv_model_free", [*n, "mode=model_based"]),
+        "same_settings/model_free": ("auv_model_free", n),  # the experiment: the J_c fit in the learner's process
+        "same_settings/model_free_worker": ("auv_model_free", [*n, "training.constraint_worker=true"]),
+        "experiments/model_based": ("auv_model_based", n),
+    }
+    return {k: load_config(root / f"{name}.yaml", [*case, *(sets or [])]) for k, (name, case) in cases.items()}
+
+
 def bench_pi_iteration(iterations: int = 8, repeats: int = 2, sets: list[str] | None = None) -> dict:
     """Median seconds per PI iteration (iterations 2..``iterations`` after the initialisation, every repeat) of
     model-based and model-free SADP on the same D_M, the cases interleaved in each repeat (a noisy machine then
@@ -117,30 +143,14 @@ def bench_pi_iteration(iterations: int = 8, repeats: int = 2, sets: list[str] | 
     from sadp_mf.run import make_dynamics
     from sadp_mf.sadp.algorithm import SADP
 
-    if iterations < 2:
-        raise ValueError(f"iterations {iterations}: at least 2 (the first is a warm-up, not timed)")
-    for key, _ in parse_overrides(sets):
-        if key in (["mode"], ["training", "pi_iterations"]):
-            raise UserError(
-                f"bench --set {'.'.join(key)}: set by the benchmark itself (each case's mode, "
-                f"{iterations} iterations); any other key may be overridden"
-            )
-    root = Path(str(resources.files("sadp_mf.experiments")))  # experiments/ (see pyproject.toml)
-    n = [f"training.pi_iterations={iterations}"]
-    cases = {
-        "same_settings/model_based": ("auv_model_free", [*n, "mode=model_based"]),
-        "same_settings/model_free": ("auv_model_free", n),  # the experiment: the J_c fit in the learner's process
-        "same_settings/model_free_worker": ("auv_model_free", [*n, "training.constraint_worker=true"]),
-        "experiments/model_based": ("auv_model_based", n),
-    }
-    cfgs = {k: load_config(root / f"{name}.yaml", [*case, *(sets or [])]) for k, (name, case) in cases.items()}
+    cfgs = pi_iteration_configs(iterations, sets)
     first = cfgs["same_settings/model_free"]
     plant = make_plant(first)
     data = collect(plant, first, np.random.default_rng(first.seed))
     plant.close()
     torch.set_num_threads(first.training.threads)  # as in ``sadp-mf run``
     learned, _ = make_dynamics(first, data, torch.Generator().manual_seed(1))  # fitted once, for both model-free
-    times: dict[str, list[float]] = {k: [] for k in cases}
+    times: dict[str, list[float]] = {k: [] for k in cfgs}
     for _ in range(repeats):
         for key, cfg in cfgs.items():
             dyn = learned if cfg.mode == "model_free" else make_dynamics(cfg, data, torch.Generator())[0]

@@ -117,16 +117,20 @@ def iterates(run_dir: Path) -> tuple[list[DeployedPolicy], list[int], bool]:
     return [load_policy(run_dir)], [-1], False
 
 
-def returned_index(run_dir: Path, its: list[int]) -> int:
-    """Index in ``its`` of the iterate the run returned (metrics.json's selected_iteration; the last one for
-    runs without it)."""
-    from sadp_mf.errors import UserError
+def _metrics_of(run_dir: Path) -> dict:
+    """A run's metrics.json, or {} where it cannot be read."""
     from sadp_mf.policy import read_metrics
 
     try:
-        selected = read_metrics(run_dir).get("selected_iteration")
+        return read_metrics(run_dir)
     except (UserError, OSError, ValueError):
-        selected = None
+        return {}
+
+
+def returned_index(run_dir: Path, its: list[int]) -> int:
+    """Index in ``its`` of the iterate the run returned (metrics.json's selected_iteration; the last one for
+    runs without it)."""
+    selected = _metrics_of(run_dir).get("selected_iteration")
     return its.index(selected) if selected in its else len(its) - 1
 
 
@@ -155,6 +159,7 @@ def fig3(rows: list[Row], out: Path) -> Path | None:
         box = _bounds(row.cfg)
         norm = Normalize(vmin=0, vmax=max(its[-1], 1))
         ret = returned_index(row.run_dir, its)
+        refined = bool(_metrics_of(row.run_dir).get("refine"))
         panels = (
             (traj.states[..., 0], "heading psi [rad]", box.get(0), t),
             (traj.states[..., 1], "yaw rate r [rad/s]", box.get(1), t),
@@ -166,6 +171,8 @@ def fig3(rows: list[Row], out: Path) -> Path | None:
                 if k != ret:
                     ax.plot(tt, y[k], color=cmap(norm(its[k])), lw=0.8, alpha=0.85)
             final = "final policy" if not has else f"returned policy (iterate i = {its[ret]} of {its[-1]})"
+            if refined:  # the run deploys this iterate's refinement (refine.steps > 0), not the iterate itself
+                final = f"SADP's returned iterate (i = {its[ret]}), refined after"
             ax.plot(tt, y[ret], color="black", lw=2.4, label=final)
             _hbounds(ax, bound, f"bound +-{bound:g}" if bound is not None else None)
             ax.set_xlabel("time t [s]")

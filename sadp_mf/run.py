@@ -257,6 +257,9 @@ def refine(cfg: Config, plant, sadp, out: Path, *, progress: bool = False) -> di
     own_metrics = metrics(own, cfg)
     return {
         **report,
+        # the worst-case evaluation, disturbance.safetensors and the critic's cost-to-go are SADP's game solution,
+        # trained against SADP's policy, not re-fitted to the refined one
+        "disturbance": "SADP's disturbance player, trained against SADP's policy",
         "sadp_policy": SADP_POLICY_FILE,
         "sadp_closed_loop_discounted": own_metrics["closed_loop_discounted"],
         "sadp_violations": own_metrics["violations"],
@@ -324,7 +327,7 @@ def run_experiment(
         "selected_iteration": info["selected_iteration"],
         "selection_screen": info["selection_screen"],
         "seconds_per_pi_iteration": statistics.median(per_iter),
-        "train_seconds": info["train_seconds"],
+        "train_seconds": info["train_seconds"] + (refined["seconds"] if refined else 0.0),  # with the refinement
         "worst_case_disturbance": ev["worst"],
         "initial_policy": info["initial_policy"],
         "dynamics_model": info["dynamics"],

@@ -56,6 +56,7 @@ def test_user_mistakes_exit_2_with_one_line(tmp_path):
         ("info", tmp_path / "missing.h5"),
         ("bench", "--only", "pi_iteration", "--set", "mode=model_based"),  # each case's mode is the benchmark's
         ("bench", "--only", "pi_iteration", "--set", "constraint.nope=1"),
+        ("bench", "--only", "latency", "--set", "constraint.steps=2"),  # --set is the PI-iteration benchmark's
     ]
     for args in cases:
         res = _cli(*args)

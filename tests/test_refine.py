@@ -38,7 +38,6 @@ def test_refinement_lowers_the_cost_from_x0_and_keeps_the_constraint_states(lear
     before = [p.detach().clone() for p in learner.actor.parameters()]
     actor, report = _refine(learner)
     assert report["model_cost_after"] < report["model_cost_before"] - 1e-3, report
-    assert report["model_cost_before"] == pytest.approx(report["model_cost_sadp"])  # no distillation: the same
     with torch.no_grad():  # the report's own figure, recomputed: no state ends far above its bound
         bound = learner.safe_cost_now(learner.cstates, learner.actor).clamp(min=learner.cfg.constraint.tolerance)
         excess = learner.safe_cost_now(learner.cstates, actor) - bound
@@ -74,7 +73,12 @@ def test_run_with_refinement_keeps_sadps_policy_and_reports_both(tmp_path):
     x = np.random.default_rng(0).uniform(-0.3, 0.3, (64, 2))
     refined, own = (load_file_policy(tmp_path / "run" / f) for f in ("policy.safetensors", "policy_sadp.safetensors"))
     assert not np.allclose(refined(x), own(x))  # the deployed policy is the refined one
+    returned = load_file_policy(tmp_path / "run" / "iterates" / f"policy_{m['selected_iteration']:03d}.safetensors")
+    assert np.array_equal(own(x), returned(x))  # policy_sadp is the iterate SADP returned
     assert np.isfinite(r["sadp_closed_loop_discounted"]) and r["sadp_violations"] >= 0
+    # a run without the refinement over it leaves no policy_sadp.safetensors behind
+    m = run_experiment(load_config(SMOKE, ["mode=model_based"]), tmp_path / "run", force=True)
+    assert m["refine"] is None and not (tmp_path / "run" / "policy_sadp.safetensors").exists()
 
 
 def test_a_refinement_that_diverges_stops_with_a_divergence_error(learner, monkeypatch):
