@@ -12,7 +12,7 @@ and the limit is the policy iteration (its objective over the state distribution
 not the constraint set. The penalty leaves a few constraint states slightly above the tolerance (printed).
 
     python benchmarks/direct_optimum.py runs/final_model_based [--hidden 64,64] [--steps 1000] [--path-only]
-        [--save DIR]
+        [--last] [--save DIR]
 
 With --save DIR the result is written as a run directory (the run's config.yaml and disturbance, the new
 policy.safetensors), so that ``sadp-mf verify DIR`` checks its robust safety on the plant.
@@ -77,6 +77,9 @@ def main() -> None:
         help="penalise only the constraint states within this of the tolerance, re-chosen every 50 steps "
         "(the others add no gradient while they stay below it): cheaper",
     )
+    ap.add_argument(
+        "--last", action="store_true", help="start from the run's last iterate instead of the one it returned"
+    )
     ap.add_argument("--save", type=Path, default=None, help="write the result as a run directory for verify")
     args = ap.parse_args()
     if args.save is not None and args.save.exists() and (not args.save.is_dir() or any(args.save.iterdir())):
@@ -84,7 +87,7 @@ def main() -> None:
     if args.active is not None and args.path_only:
         raise SystemExit("direct_optimum.py: --active applies to the constraint states, not to --path-only")
 
-    cfg, s = load_learner(args.run)
+    cfg, s = load_learner(args.run, select=not args.last)
     actor = s.actor
     if args.hidden:
         hidden = [int(h) for h in args.hidden.split(",")]

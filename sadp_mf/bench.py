@@ -36,6 +36,9 @@ def bench_collection(cfg: Config, transitions: int, repeats: int) -> dict:
     }
 
 
+PI_ITERATIONS = 8  # per repeat of the PI-iteration benchmark, the first a warm-up
+
+
 def run_benchmarks(
     config: Path | None, *, transitions: int, repeats: int, only: str | None = None, sets: list[str] | None = None
 ) -> dict:
@@ -45,7 +48,7 @@ def run_benchmarks(
     if sets:  # checked before any benchmark runs
         if only not in (None, "pi_iteration"):
             raise UserError(f"bench --set: applies to the pi_iteration benchmark only, not to --only {only}")
-        pi_iteration_configs(8, sets)
+        pi_iteration_configs(PI_ITERATIONS, sets)
     parts = {
         "collection": lambda: bench_collection(cfg, transitions, repeats),
         "latency": lambda: bench_latency(cfg),
@@ -125,7 +128,7 @@ def pi_iteration_configs(iterations: int, sets: list[str] | None = None) -> dict
     return {k: load_config(root / f"{name}.yaml", [*case, *(sets or [])]) for k, (name, case) in cases.items()}
 
 
-def bench_pi_iteration(iterations: int = 8, repeats: int = 2, sets: list[str] | None = None) -> dict:
+def bench_pi_iteration(iterations: int = PI_ITERATIONS, repeats: int = 2, sets: list[str] | None = None) -> dict:
     """Median seconds per PI iteration (iterations 2..``iterations`` after the initialisation, every repeat) of
     model-based and model-free SADP on the same D_M, the cases interleaved in each repeat (a noisy machine then
     slows them alike).
