@@ -338,8 +338,9 @@ class PIMConfig(_Section):
 
 
 class RefineConfig(_Section):
-    """Refinement of the returned policy from x0 after the policy iteration (beyond the paper; model-based; off by
-    default): the cost from x0 minimised directly through eq. (67), with the constraint states' J_c kept at their
+    """Refinement of the returned policy from x0 after the policy iteration (beyond the paper; off by default):
+    the cost from x0 minimised directly through the learner's model (eq. (67) model-based, the learned ensemble
+    model-free), with the constraint states' J_c, by N_c-step rollouts through the same model, kept at their
     bounds by a penalty (see sadp/refine.py)."""
 
     steps: Annotated[int, Field(ge=0)] = 0
@@ -358,6 +359,10 @@ class RefineConfig(_Section):
     active: PositiveFloat = 0.03
     """Only the constraint states with J_c above bound - active are penalised, re-chosen every 50 steps (the
     others add no gradient while they stay below their bound)."""
+    tolerance: Annotated[float, Field(le=0)] | None = None
+    """The refinement's J_c bound where the returned policy's own J_c is below it; None: constraint.tolerance.
+    Model-free, constraint.tolerance is a margin for the J_c network's error; the refinement's J_c is the learned
+    model's rollouts themselves, which may need less (-0.01 measured, README)."""
 
 
 class TrainingConfig(_Section):
@@ -478,11 +483,13 @@ class Config(_Section):
     """Control steps of the closed-loop evaluation from x0."""
 
     @model_validator(mode="after")
-    def _refine_model_based(self):
-        if self.refine.steps and (self.mode != "model_based" or self.pim.method != "trust_region"):
+    def _refine_through_a_model(self):
+        no_model = self.mode == "model_free" and self.training.targets != "learned_dynamics"
+        if self.refine.steps and (self.pim.method != "trust_region" or no_model):
             raise ValueError(
-                "refine.steps > 0 needs mode: model_based and pim.method: trust_region (the refinement keeps J_c "
-                "through eq. (67) at the constraint states; the model-free J_c network follows no refined policy)"
+                "refine.steps > 0 needs pim.method: trust_region and a model to roll through: mode: model_based "
+                "(eq. 67) or model_free with training.targets: learned_dynamics (monte_carlo has no differentiable "
+                "model)"
             )
         return self
 

@@ -7,6 +7,8 @@ values of order one; the scales are buffers of the module, saved with it.
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 from torch import nn
 
@@ -130,12 +132,23 @@ class Actor(_Scaled):
         self.net = mlp(x_scale.numel(), hidden, bound.numel(), activation)
 
     centred = True
+    _offset: torch.Tensor | None = None  # net(0) while ``offset_once`` is active
+
+    @contextlib.contextmanager
+    def offset_once(self):
+        """Within the block net(0) is computed once and shared by every call (one graph node, the same value):
+        a rollout of T steps then costs T evaluations of the net, not 2 T. The weights must not change inside."""
+        self._offset = self.net(torch.zeros(1, self.scale.numel(), dtype=self.bound.dtype)) if self.centred else None
+        try:
+            yield self
+        finally:
+            self._offset = None
 
     def preactivation(self, x):
         """The output before the saturation, (B, m)."""
         y = self.net(x / self.scale)
         if self.centred:
-            y = y - self.net(torch.zeros_like(x[:1]))
+            y = y - (self._offset if self._offset is not None else self.net(torch.zeros_like(x[:1])))
         return y
 
     def forward(self, x):
@@ -153,6 +166,9 @@ class DynamicsEnsemble(nn.Module):
 
     Each member has a linear skip (the plant is nearly linear over a control period) plus an MLP for the rest.
     The prediction is the ensemble mean; the spread across members is available as an uncertainty estimate.
+    The members' weights are stored stacked, (E, out, in) per layer, so that all members run in one batched
+    matrix product per layer (a rollout of T steps is T small products per layer, not T * E, and no stacking
+    per call); they are initialised as E separate ``nn.Linear`` layers would be.
     """
 
     def __init__(
@@ -162,8 +178,37 @@ class DynamicsEnsemble(nn.Module):
         self.register_buffer("in_scale", in_scale.to(torch.get_default_dtype()))
         self.register_buffer("dx_scale", dx_scale.to(torch.get_default_dtype()))
         n_in, n_out = in_scale.numel(), dx_scale.numel()
-        self.linear = nn.ModuleList(nn.Linear(n_in, n_out) for _ in range(members))
-        self.nets = nn.ModuleList(mlp(n_in, hidden, n_out, activation) for _ in range(members))
+        skips = [nn.Linear(n_in, n_out) for _ in range(members)]  # the members' layers, in nn.Linear's init
+        nets = [mlp(n_in, hidden, n_out, activation) for _ in range(members)]
+
+        def stacked(layers: list[nn.Linear]) -> tuple[nn.Parameter, nn.Parameter]:
+            W = torch.stack([m.weight.detach() for m in layers])  # (E, out, in)
+            b = torch.stack([m.bias.detach() for m in layers]).unsqueeze(1)  # (E, 1, out)
+            return nn.Parameter(W), nn.Parameter(b)
+
+        self.skip_weight, self.skip_bias = stacked(skips)
+        self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
+        for k in range(0, len(nets[0]), 2):  # Linear, activation, ..., Linear
+            W, b = stacked([net[k] for net in nets])
+            self.weights.append(W)
+            self.biases.append(b)
+        self.activation = _ACT[activation]()
+        self.members = members
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # a checkpoint from before the members' weights were stacked (one nn.Linear per member and layer:
+        # linear.E.weight, nets.E.L.weight): stacked here, so that older runs still load and --resume
+        if prefix + "linear.0.weight" in state_dict:
+
+            def take(name: str) -> torch.Tensor:
+                return torch.stack([state_dict.pop(prefix + name.format(e)) for e in range(self.members)])
+
+            state_dict[prefix + "skip_weight"] = take("linear.{}.weight")
+            state_dict[prefix + "skip_bias"] = take("linear.{}.bias").unsqueeze(1)
+            for k in range(len(self.weights)):
+                state_dict[prefix + f"weights.{k}"] = take(f"nets.{{}}.{2 * k}.weight")
+                state_dict[prefix + f"biases.{k}"] = take(f"nets.{{}}.{2 * k}.bias").unsqueeze(1)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def members_delta(self, x, u, w) -> torch.Tensor:
         """Scaled state change predicted by every member: (B, .) inputs, or (E, B, .) with one batch per member,
@@ -171,26 +216,16 @@ class DynamicsEnsemble(nn.Module):
         return self.members_delta_scaled(torch.cat([x, u, w], -1).to(self.in_scale.dtype) / self.in_scale)
 
     def members_delta_scaled(self, z: torch.Tensor) -> torch.Tensor:
-        """Members' outputs on scaled inputs z (B, d) or (E, B, d) -> (E, B, n): all members in one batched
-        matrix product per layer (the members' weights stacked), not one small product per member."""
-        E = len(self.nets)
+        """Members' outputs on scaled inputs z (B, d) or (E, B, d) -> (E, B, n)."""
         if z.dim() == 2:
-            z = z.expand(E, *z.shape)
-
-        def layer(mods, h):  # mods: the E members' nn.Linear at one depth
-            W = torch.stack([m.weight for m in mods])  # (E, out, in)
-            b = torch.stack([m.bias for m in mods])  # (E, out)
-            return torch.baddbmm(b.unsqueeze(1), h, W.transpose(1, 2))
-
-        out = layer(self.linear, z)
+            z = z.expand(self.members, *z.shape)
+        out = torch.baddbmm(self.skip_bias, z, self.skip_weight.transpose(1, 2))
         h = z
-        depth = len(self.nets[0])
-        for k in range(depth):
-            first = self.nets[0][k]
-            if isinstance(first, nn.Linear):
-                h = layer([net[k] for net in self.nets], h)
-            else:
-                h = first(h)  # the activation (the same module type in every member)
+        last = len(self.weights) - 1
+        for k, (W, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            h = torch.baddbmm(b, h, W.transpose(1, 2))
+            if k < last:
+                h = self.activation(h)
         return out + h
 
     def forward(self, x, u, w):

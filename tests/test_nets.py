@@ -104,3 +104,20 @@ def test_sequence_head_computes_jc_from_its_h_sequence_and_learns_a_kinked_max()
                 (n_c,) if head == "sequence" else ()
             )
     assert err["sequence"] < 0.008 and err["sequence"] < 0.5 * err["value"], err
+
+
+def test_dynamics_ensemble_loads_a_checkpoint_of_one_layer_per_member():
+    """Runs written before the members' weights were stacked keep loading (and resuming) with the same model."""
+    torch.manual_seed(0)
+    scale = torch.tensor([0.348, 0.348, 0.79, 0.05])
+    model = DynamicsEnsemble(scale, torch.tensor([0.01, 0.02]), [32, 32], 3).double()
+    legacy = {k: v for k, v in model.state_dict().items() if k in ("in_scale", "dx_scale")}
+    for e in range(3):  # the old layout: linear.E.*, nets.E.L.* (Linear, Tanh, Linear, Tanh, Linear)
+        legacy[f"linear.{e}.weight"], legacy[f"linear.{e}.bias"] = model.skip_weight[e], model.skip_bias[e, 0]
+        for k in range(3):
+            legacy[f"nets.{e}.{2 * k}.weight"] = model.weights[k][e]
+            legacy[f"nets.{e}.{2 * k}.bias"] = model.biases[k][e, 0]
+    fresh = DynamicsEnsemble(scale, torch.tensor([0.01, 0.02]), [32, 32], 3).double()
+    fresh.load_state_dict({k: v.detach().clone() for k, v in legacy.items()})
+    x, u, w = _tuples(64, torch.Generator().manual_seed(1))
+    assert torch.equal(fresh(x, u, w), model(x, u, w))

@@ -1,4 +1,4 @@
-"""The refinement from x0 after the policy iteration (sadp/refine.py), on the smoke problem, model-based."""
+"""The refinement from x0 after the policy iteration (sadp/refine.py), on the smoke problem, in both modes."""
 
 import json
 
@@ -30,20 +30,41 @@ def test_distilled_actor_reproduces_the_actor_on_held_out_states(learner):
 
 
 def _refine(learner, *overrides):
-    cfg = load_config(SMOKE, ["mode=model_based", "refine.steps=60", "refine.lr=3e-3", *overrides])
+    mode = learner.cfg.mode
+    cfg = load_config(SMOKE, [f"mode={mode}", "refine.steps=60", "refine.lr=3e-3", *overrides])
     return refine_from_x0(learner, cfg, torch.Generator().manual_seed(0))
 
 
-def test_refinement_lowers_the_cost_from_x0_and_keeps_the_constraint_states(learner):
+@pytest.fixture(scope="module")
+def model_free_learner():
+    return smoke_learner([])
+
+
+@pytest.mark.parametrize("mode", ["model_based", "model_free"])
+def test_refinement_lowers_the_cost_from_x0_and_keeps_the_constraint_states(learner, model_free_learner, mode):
+    learner = learner if mode == "model_based" else model_free_learner
     before = [p.detach().clone() for p in learner.actor.parameters()]
     actor, report = _refine(learner)
     assert report["model_cost_after"] < report["model_cost_before"] - 1e-3, report
-    with torch.no_grad():  # the report's own figure, recomputed: no state ends far above its bound
-        bound = learner.safe_cost_now(learner.cstates, learner.actor).clamp(min=learner.cfg.constraint.tolerance)
-        excess = learner.safe_cost_now(learner.cstates, actor) - bound
+    tol = learner.cfg.constraint.tolerance
+    with torch.no_grad():  # the report's own figure, recomputed by rollouts through the learner's model
+        bound = learner._model_safe_cost(learner.cstates, learner.actor).clamp(min=tol)
+        excess = learner._model_safe_cost(learner.cstates, actor) - bound
     assert float(excess.max()) == pytest.approx(report["max_excess"])
     assert report["max_excess"] < 5e-3, report
     assert all(torch.equal(a, b) for a, b in zip(before, learner.actor.parameters(), strict=True))  # untouched
+    if mode == "model_based":  # there the learner's own J_c is that of the rollouts through eq. (67)
+        x = learner.cstates
+        assert torch.equal(learner.safe_cost_now(x, actor), learner._model_safe_cost(x, actor))
+    else:  # the learned model's rollouts, not the J_c network (fitted to the policy iteration's policy)
+        assert "learned model" in report["constraint"]
+
+
+def test_the_refinements_own_tolerance_sets_its_bound(model_free_learner):
+    _, default = _refine(model_free_learner)
+    _, tighter = _refine(model_free_learner, "refine.tolerance=-0.05")
+    assert default["tolerance"] == model_free_learner.cfg.constraint.tolerance and tighter["tolerance"] == -0.05
+    assert tighter["model_cost_after"] > default["model_cost_after"], (tighter, default)
 
 
 def test_without_the_penalty_the_refinement_leaves_the_constraint_states(learner):
@@ -56,8 +77,11 @@ def test_without_the_penalty_the_refinement_leaves_the_constraint_states(learner
 
 
 def test_refinement_is_refused_where_no_model_keeps_the_constraint():
-    for sets in (["refine.steps=10"], ["mode=model_based", "pim.method=gradient", "refine.steps=10"]):
-        with pytest.raises(UserError, match="refine.steps > 0 needs mode: model_based"):
+    for sets in (
+        ["training.targets=monte_carlo", "refine.steps=10"],
+        ["mode=model_based", "pim.method=gradient", "refine.steps=10"],
+    ):
+        with pytest.raises(UserError, match="refine.steps > 0 needs pim.method: trust_region and a model"):
             load_config(SMOKE, sets)
 
 

@@ -53,6 +53,8 @@ def _spy_on_pim(monkeypatch, record):
 def test_model_free_never_calls_the_analytic_model(monkeypatch, tmp_path, targets):
     _forbid_analytic_model(monkeypatch)  # a call of eq. (67) fails the run ...
     _block_analytic_import(monkeypatch)  # ... and so does an import of its module
+    # with the learned model, the refinement from x0 after the policy iteration runs too (through that model)
+    refine = ["refine.steps=3", "refine.hidden=[16]", "refine.distil_steps=20"] if targets == "learned_dynamics" else []
     cfg = load_config(
         SMOKE,
         [
@@ -61,10 +63,12 @@ def test_model_free_never_calls_the_analytic_model(monkeypatch, tmp_path, target
             "training.batch=128",
             "pev.n_p=8",
             "constraint.n_c=8",
+            *refine,
         ],
     )
     result = run_experiment(cfg, tmp_path / "run")
     assert result["pi_iterations"] == 2 and result["mode"] == f"model_free/{targets}"
+    assert (result["refine"] is not None) == bool(refine)
 
 
 def test_model_based_uses_the_analytic_model(monkeypatch, tmp_path):

@@ -29,6 +29,19 @@ class Detached(nn.Module):
             return self.fn(x)
 
 
+class Blocks(nn.Module):
+    """Several disturbance policies on stacked blocks of B states, one policy per block (rows k B .. (k + 1) B - 1
+    get the k-th): S rollouts as one batch of S * B rows. (S * B, n) -> (S * B, k)."""
+
+    def __init__(self, parts: list[nn.Module], block: int):
+        super().__init__()
+        self.parts, self.block = nn.ModuleList(parts), block
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B = self.block
+        return torch.cat([p(x[k * B : (k + 1) * B]) for k, p in enumerate(self.parts)])
+
+
 def extremes(w_bound: torch.Tensor) -> list[nn.Module]:
     """The disturbance held at +omega_m and at -omega_m. w_bound: (k,)."""
     return [ConstantDisturbance(w_bound), ConstantDisturbance(-w_bound)]

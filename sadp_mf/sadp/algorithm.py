@@ -9,6 +9,7 @@ The objective gradient comes from the action-dependent critic in both modes.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Callable
@@ -23,7 +24,7 @@ from sadp_mf.errors import DivergenceError, UserError
 from sadp_mf.nets import Actor, ConstraintCost, Critic, Disturbance
 from sadp_mf.plants.base import Plant
 from sadp_mf.problem import make_box, make_utility
-from sadp_mf.sadp.adversary import ConstantDisturbance, adversaries, extremes
+from sadp_mf.sadp.adversary import Blocks, ConstantDisturbance, adversaries, extremes
 from sadp_mf.sadp.constraint import safe_cost
 from sadp_mf.sadp.constraint_fit import ConstraintFit, ConstraintFitWorker
 from sadp_mf.sadp.improvement import gradient_step, improve_policy, update_disturbance
@@ -246,15 +247,18 @@ class SADP:
             self.worker = None
 
     def _model_safe_cost(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:
-        """J_c(x), the max over the adversaries of N_c-step rollouts through the model, differentiable in the actor
-        (model-based)."""
-        c, h0 = self.cfg.constraint, self.box.h(x)
-        per_adversary = []
-        for adversary in self._adversaries(actor):
-            x1 = self.dynamics(x, actor(x), adversary(x))
-            hs = self.box.h(self.source.rollout(x1, c.n_c, actor, adversary))  # (B, N_c), self.source: eq. (67)
-            per_adversary.append(safe_cost(h0, hs, c.gamma_c, c.temperature, c.tolerance))
-        return torch.stack(per_adversary).amax(0)
+        """J_c(x), the max over the adversaries of N_c-step rollouts through the model (eq. (67) model-based, the
+        learned one in a model-free refinement), differentiable in the actor; the adversaries' rollouts as one
+        batch. (B, n) -> (B,)."""
+        c, B = self.cfg.constraint, x.shape[0]
+        advs = self._adversaries(actor)
+        adversary = Blocks(advs, B) if len(advs) > 1 else advs[0]
+        xs = x.repeat(len(advs), 1)  # adversary-major, (S * B, n)
+        with actor.offset_once() if isinstance(actor, Actor) else contextlib.nullcontext():
+            x1 = self.dynamics(xs, actor(xs), adversary(xs))
+            hs = self.box.h(ModelSource(self.dynamics).rollout(x1, c.n_c, actor, adversary))  # (S * B, N_c)
+        jc = safe_cost(self.box.h(xs), hs, c.gamma_c, c.temperature, c.tolerance)  # eq. (64)
+        return jc.reshape(len(advs), B).amax(0)
 
     def safe_cost_now(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:
         """J_c(x) of the policy `actor`: through the model (model-based) or the J_c network (model-free), max over

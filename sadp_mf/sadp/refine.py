@@ -1,4 +1,4 @@
-"""Refinement of the returned policy from x0 after the policy iteration (beyond the paper; model-based).
+"""Refinement of the returned policy from x0 after the policy iteration (beyond the paper; both modes).
 
 The policy iteration improves the actor on the critic over a distribution of states; its fixed point stays above
 the cost from x0 that its own constraint set admits (README, "Where the gap is not"). The refinement minimises
@@ -6,12 +6,17 @@ that cost itself, through the learner's model, and keeps the learner's constrain
 
     min_theta  sum_{t < T} gamma^t U(x_t, u_theta(x_t), 0)  +  penalty * sum_x relu(J_c(x) - bound(x))^2
 
-x_{t+1} = eq. (67) under w = 0 from problem.x0 (eq. (3), discounted as eq. (2)); x over the constraint states,
-J_c(x) the robust safe cost of the learner's constraint (eq. (64) through eq. (67), the max over the adversaries),
-bound(x) = max(tolerance, J_c of the returned policy): no state may end worse than the policy iteration left it.
-Optionally on a wider actor distilled from SADP's first (``refine.hidden``): SADP's 2-16-1 actor cannot bend its
-path at the box's edge and keep its brake next to it (README). A penalty leaves the few active states a hair above
-their bound (the run reports how many and by how much); ``sadp-mf verify`` checks the result on the plant.
+x_{t+1} = f(x_t, u_t, 0) from problem.x0 (eq. (3), discounted as eq. (2)), f the learner's model: eq. (67)
+model-based, the ensemble learned from D_M model-free (the analytic model is never called there); x over the
+constraint states, J_c(x) the robust safe cost of eq. (64) by N_c-step rollouts through the same f (the max over
+the adversaries), bound(x) = max(tolerance, J_c of the returned policy): no state may end worse than the policy
+iteration left it. Model-free, J_c is not the J_c network: that is fitted to the closed loop of the policy
+iteration's last policy and does not follow a refined one (a prototype that refitted it along the refinement
+chased its refit noise, README); the rollouts through the learned model follow any policy exactly as the model
+does. Optionally on a wider actor distilled from SADP's first (``refine.hidden``): SADP's 2-16-1 actor cannot
+bend its path at the box's edge and keep its brake next to it (README). A penalty leaves the few active states
+a hair above their bound (the run reports how many and by how much); ``sadp-mf verify`` checks the result on
+the plant.
 """
 
 from __future__ import annotations
@@ -55,6 +60,7 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
     penalised and those left above their bound, seconds."""
     r = cfg.refine
     t0 = time.perf_counter()
+    model_name = "eq. (67)" if cfg.mode == "model_based" else "the learned model"
     actor, distil_rms = learner.actor, None
     if r.hidden is not None:
         hidden, act = list(r.hidden), cfg.networks.actor_activation
@@ -66,15 +72,18 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
     calm = torch.zeros(1, learner.w_bound.numel(), dtype=dtype)
     discount = cfg.problem.gamma ** torch.arange(r.horizon, dtype=dtype)
     cstates = learner.cstates
+    tolerance = cfg.constraint.tolerance if r.tolerance is None else r.tolerance
+    safe_cost = learner._model_safe_cost  # eq. (64) through the learner's model, differentiable in the actor
     with torch.no_grad():
-        bound = torch.clamp(learner.safe_cost_now(cstates, learner.actor), min=cfg.constraint.tolerance)
+        bound = torch.clamp(safe_cost(cstates, learner.actor), min=tolerance)
 
     def cost_from_x0(actor: Actor) -> torch.Tensor:
         x, costs = x0, []
-        for _ in range(r.horizon):
-            u = actor(x)
-            costs.append(learner.utility(x, u, calm))  # eq. (3)
-            x = learner.dynamics(x, u, calm)  # eq. (67)
+        with actor.offset_once():
+            for _ in range(r.horizon):
+                u = actor(x)
+                costs.append(learner.utility(x, u, calm))  # eq. (3)
+                x = learner.dynamics(x, u, calm)  # eq. (67), or the learned model
         return torch.cat(costs) @ discount  # eq. (2), discounted
 
     with torch.no_grad():
@@ -84,8 +93,8 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
     for k in tqdm(range(r.steps), desc="refine", unit="step", disable=not progress):
         if k % 50 == 0:  # the states near their bound, re-chosen
             with torch.no_grad():
-                near = torch.nonzero(learner.safe_cost_now(cstates, actor) > bound - r.active).squeeze(-1)
-        excess = learner.safe_cost_now(cstates[near], actor) - bound[near] if near.numel() else torch.zeros(0)
+                near = torch.nonzero(safe_cost(cstates, actor) > bound - r.active).squeeze(-1)
+        excess = safe_cost(cstates[near], actor) - bound[near] if near.numel() else torch.zeros(0)
         loss = cost_from_x0(actor) + r.penalty * (torch.relu(excess) ** 2).sum()
         if not torch.isfinite(loss):
             raise DivergenceError(f"refinement step {k + 1}: loss {float(loss)} (try a smaller refine.lr)")
@@ -94,7 +103,7 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
         opt.step()
     with torch.no_grad():
         after = float(cost_from_x0(actor))
-        excess = learner.safe_cost_now(cstates, actor) - bound
+        excess = safe_cost(cstates, actor) - bound
     report = {
         "steps": r.steps,
         "hidden": list(r.hidden) if r.hidden is not None else None,
@@ -102,6 +111,8 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
         "model_cost_sadp": sadp_cost,  # SADP's actor
         "model_cost_before": before,  # the actor refined (distilled, with hidden) before its first step
         "model_cost_after": after,
+        "tolerance": tolerance,
+        "constraint": f"J_c by N_c-step rollouts through {model_name}",
         "constraint_states": int(cstates.shape[0]),
         "penalised_states_last": int(near.numel()),
         "states_above_bound": int((excess > 0).sum()),
