@@ -78,13 +78,15 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
         bound = torch.clamp(safe_cost(cstates, learner.actor), min=tolerance)
 
     def cost_from_x0(actor: Actor) -> torch.Tensor:
-        x, costs = x0, []
+        x, xs, us = x0, [], []
         with actor.offset_once():
             for _ in range(r.horizon):
                 u = actor(x)
-                costs.append(learner.utility(x, u, calm))  # eq. (3)
+                xs.append(x)
+                us.append(u)
                 x = learner.dynamics(x, u, calm)  # eq. (67), or the learned model
-        return torch.cat(costs) @ discount  # eq. (2), discounted
+        U = learner.utility(torch.cat(xs), torch.cat(us), calm)  # eq. (3) at x_0 .. x_{T-1}, in one call
+        return U @ discount  # eq. (2), discounted
 
     with torch.no_grad():
         sadp_cost, before = float(cost_from_x0(learner.actor)), float(cost_from_x0(actor))
