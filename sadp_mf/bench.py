@@ -121,8 +121,8 @@ def pi_iteration_configs(iterations: int, sets: list[str] | None = None) -> dict
     n = [f"training.pi_iterations={iterations}"]
     cases = {
         "same_settings/model_based": ("auv_model_free", [*n, "mode=model_based"]),
-        "same_settings/model_free": ("auv_model_free", n),  # the experiment: the J_c fit in the learner's process
-        "same_settings/model_free_worker": ("auv_model_free", [*n, "training.constraint_worker=true"]),
+        "same_settings/model_free": ("auv_model_free", n),  # the experiment: the J_c fit in a worker process
+        "same_settings/model_free_in_process": ("auv_model_free", [*n, "training.constraint_worker=false"]),
         "experiments/model_based": ("auv_model_based", n),
     }
     return {k: load_config(root / f"{name}.yaml", [*case, *(sets or [])]) for k, (name, case) in cases.items()}
@@ -134,7 +134,8 @@ def bench_pi_iteration(iterations: int = PI_ITERATIONS, repeats: int = 2, sets: 
     slows them alike).
 
     Cases: ``same_settings``: the model-free experiment with only the mode switched (the controlled comparison
-    of the paper's Table 2), model-free also with its J_c fit in a worker process (training.constraint_worker);
+    of the paper's Table 2; model-free with its J_c fit in a worker process, training.constraint_worker, as in the
+    experiment), model-free also with the fit in the learner's process;
     ``experiments``: each mode's own experiment file (model-based: a smaller constraint pool and no cutting
     planes, tuned for its exact J_c). ``sets`` (``key=value``) are applied to every case's file after the case's
     own overrides (the CLI's ``bench --set``).
@@ -168,7 +169,9 @@ def bench_pi_iteration(iterations: int = PI_ITERATIONS, repeats: int = 2, sets: 
     out["torch_threads"] = torch.get_num_threads()
     out["ratio_model_based_over_model_free"] = {
         "same_settings": round(out["same_settings/model_based"] / out["same_settings/model_free"], 2),
-        "same_settings_worker": round(out["same_settings/model_based"] / out["same_settings/model_free_worker"], 2),
+        "same_settings_in_process": round(
+            out["same_settings/model_based"] / out["same_settings/model_free_in_process"], 2
+        ),
         "experiments": round(out["experiments/model_based"] / out["same_settings/model_free"], 2),
     }
     return out

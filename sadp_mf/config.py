@@ -394,12 +394,12 @@ class TrainingConfig(_Section):
     """Model-free: fit the J_c network (its rollout targets through the learned model and its Adam steps) in a
     worker process while PEV runs, on a second core: the fit reads the policy, not the critic. The run is bit
     for bit the same as without the worker (every random number is drawn by the learner). Needs targets:
-    learned_dynamics; no effect model-based or with pim.method: gradient (no J_c network is fitted). Off in the
-    experiments: on the README's 2-vCPU machine it gains nothing (1.29 s per PI iteration with it, 1.20 s
-    without, medians of 24 interleaved; two fits at once take 0.68 s against 0.80 s one after the other, so its
-    two vCPUs give ~1.2 times one's throughput on this work). Where two cores give twice the throughput it
-    hides the fit (0.4-0.5 s of the iteration); ``sadp-mf bench --only pi_iteration`` measures both. Left out
-    of the config digest (RESULT_NEUTRAL): a run can be resumed, or reused by compare, with it switched."""
+    learned_dynamics; no effect model-based or with pim.method: gradient (no J_c network is fitted). On in the
+    model-free experiment. What it gains depends on what the second core adds: on the README's 2-vCPU machine
+    on 2026-12-16 two processes ran at 1.9 times one's throughput and the worker took the iteration from 1.73 to
+    1.08 s (``sadp-mf bench --only pi_iteration``); on earlier days the same machine gave 1.2 times and the
+    worker nothing (1.29 against 1.20 s). Left out of the config digest (RESULT_NEUTRAL): a run can be resumed,
+    or reused by compare, with it switched."""
     min_pi_iterations: Annotated[int, Field(ge=0)] = 5
     """Iterations run before the convergence test may stop the loop."""
     delta_v_eps: PositiveFloat = 1e-6
