@@ -393,8 +393,9 @@ class TrainingConfig(_Section):
     constraint_worker: bool = False
     """Model-free: fit the J_c network (its rollout targets through the learned model and its Adam steps) in a
     worker process while PEV runs, on a second core: the fit reads the policy, not the critic. The run is bit
-    for bit the same as without the worker (every random number is drawn by the learner). Needs targets:
-    learned_dynamics; no effect model-based or with pim.method: gradient (no J_c network is fitted). On in the
+    for bit the same as without the worker (every random number is drawn by the learner). No effect with
+    targets: monte_carlo (the fit's rollouts are on the plant, which the worker has not), model-based or with
+    pim.method: gradient (no J_c network is fitted). On in the
     model-free experiment. What it gains depends on what the second core adds: on the README's 2-vCPU machine
     on 2026-12-16 two processes ran at 1.9 times one's throughput and the worker took the iteration from 1.73 to
     1.08 s (``sadp-mf bench --only pi_iteration``); on earlier days the same machine gave 1.2 times and the
@@ -428,8 +429,6 @@ class TrainingConfig(_Section):
     def _screen_needs_selection(self):
         if self.select_screen_steps is not None and self.select != "model_cost":
             raise ValueError("select_screen_steps needs select: model_cost (it screens the selected iterate)")
-        if self.constraint_worker and self.targets != "learned_dynamics":
-            raise ValueError("constraint_worker needs targets: learned_dynamics (the worker has no plant to roll out)")
         return self
 
 
@@ -476,7 +475,7 @@ class Config(_Section):
     training: TrainingConfig = TrainingConfig()
     """The PI loop."""
     refine: RefineConfig = RefineConfig()
-    """Refinement of the returned policy from x0 (beyond the paper; model-based)."""
+    """Refinement of the returned policy from x0 (beyond the paper; both modes, through the learner's model)."""
     mpc: MPCConfig = MPCConfig()
     """The MPC baseline (used by experiments/auv_mpc.yaml and the comparisons)."""
     eval_steps: PositiveInt = 300

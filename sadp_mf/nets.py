@@ -132,23 +132,32 @@ class Actor(_Scaled):
         self.net = mlp(x_scale.numel(), hidden, bound.numel(), activation)
 
     centred = True
-    _offset: torch.Tensor | None = None  # net(0) while ``offset_once`` is active
+    _offset: tuple[torch.Tensor, bool] | None = None  # (net(0), grad mode it was computed in), in offset_once
 
     @contextlib.contextmanager
     def offset_once(self):
         """Within the block net(0) is computed once and shared by every call (one graph node, the same value):
-        a rollout of T steps then costs T evaluations of the net, not 2 T. The weights must not change inside."""
-        self._offset = self.net(torch.zeros(1, self.scale.numel(), dtype=self.bound.dtype)) if self.centred else None
+        a rollout of T steps then costs T evaluations of the net, not 2 T. The weights must not change inside
+        (no optimiser step, no copy of the actor used in its place); a call in another grad mode than the
+        block's start computes net(0) afresh; nested blocks restore the outer one's."""
+        outer = self._offset
+        if self.centred:
+            zero = torch.zeros(1, self.scale.numel(), dtype=self.bound.dtype)
+            self._offset = (self.net(zero), torch.is_grad_enabled())
         try:
             yield self
         finally:
-            self._offset = None
+            self._offset = outer
 
     def preactivation(self, x):
         """The output before the saturation, (B, m)."""
         y = self.net(x / self.scale)
         if self.centred:
-            y = y - (self._offset if self._offset is not None else self.net(torch.zeros_like(x[:1])))
+            shared = self._offset
+            if shared is not None and shared[1] == torch.is_grad_enabled():
+                y = y - shared[0]
+            else:
+                y = y - self.net(torch.zeros_like(x[:1]))
         return y
 
     def forward(self, x):

@@ -42,7 +42,6 @@ def test_unknown_key_names_file_and_key(tmp_path):
         ("problem:\n  x0: [0.1]\n", "x0"),
         ("constraint:\n  tolerance: 0.0\n  admission: -0.1\n", "admission -0.1 must be >= tolerance"),
         ("constraint:\n  admission: 0.1\n  ratchet: false\n", "needs ratchet: true"),
-        ("training:\n  constraint_worker: true\n  targets: monte_carlo\n", "constraint_worker needs targets"),
     ],
 )
 def test_bad_values_are_refused_with_the_key(tmp_path, text, key):

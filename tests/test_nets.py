@@ -121,3 +121,28 @@ def test_dynamics_ensemble_loads_a_checkpoint_of_one_layer_per_member():
     fresh.load_state_dict({k: v.detach().clone() for k, v in legacy.items()})
     x, u, w = _tuples(64, torch.Generator().manual_seed(1))
     assert torch.equal(fresh(x, u, w), model(x, u, w))
+
+
+def test_actor_offset_once_gives_the_same_actions_and_gradients():
+    """The centring net(0) shared over a block: the same values and gradients as computed per call, in nested
+    blocks and across grad modes."""
+    torch.manual_seed(0)
+    actor = Actor(torch.tensor([0.348, 0.348]), torch.tensor([0.79]), [16], "relu").double()
+    x = torch.rand(32, 2, dtype=torch.float64) - 0.5
+
+    def grads(loss):
+        actor.zero_grad()
+        loss.backward()
+        return [p.grad.clone() for p in actor.parameters()]
+
+    plain = grads((actor(x) ** 2).sum() + actor(x[:4]).sum())
+    with actor.offset_once():
+        with actor.offset_once():
+            inner = actor(x)
+        shared = grads((inner**2).sum() + actor(x[:4]).sum())  # the outer block's offset again after the inner
+    assert all(torch.allclose(a, b, rtol=1e-12, atol=1e-14) for a, b in zip(plain, shared, strict=True))
+    with torch.no_grad(), actor.offset_once():  # a block entered without grad ...
+        with torch.enable_grad():
+            late = grads((actor(x) ** 2).sum() + actor(x[:4]).sum())  # ... still gives the full gradient
+    assert all(torch.allclose(a, b, rtol=1e-12, atol=1e-14) for a, b in zip(plain, late, strict=True))
+    assert actor._offset is None

@@ -41,8 +41,16 @@ def model_free_learner():
 
 
 @pytest.mark.parametrize("mode", ["model_based", "model_free"])
-def test_refinement_lowers_the_cost_from_x0_and_keeps_the_constraint_states(learner, model_free_learner, mode):
+def test_refinement_lowers_the_cost_from_x0_and_keeps_the_constraint_states(
+    learner, model_free_learner, mode, monkeypatch
+):
     learner = learner if mode == "model_based" else model_free_learner
+    if mode == "model_free":  # its constraint is the learned model's rollouts: the J_c network is never asked
+
+        def boom(*a, **k):
+            raise AssertionError("the refinement called the J_c network")
+
+        monkeypatch.setattr(learner.jc_net, "forward", boom)
     before = [p.detach().clone() for p in learner.actor.parameters()]
     actor, report = _refine(learner)
     assert report["model_cost_after"] < report["model_cost_before"] - 1e-3, report
@@ -53,11 +61,8 @@ def test_refinement_lowers_the_cost_from_x0_and_keeps_the_constraint_states(lear
     assert float(excess.max()) == pytest.approx(report["max_excess"])
     assert report["max_excess"] < 5e-3, report
     assert all(torch.equal(a, b) for a, b in zip(before, learner.actor.parameters(), strict=True))  # untouched
-    if mode == "model_based":  # there the learner's own J_c is that of the rollouts through eq. (67)
-        x = learner.cstates
-        assert torch.equal(learner.safe_cost_now(x, actor), learner._model_safe_cost(x, actor))
-    else:  # the learned model's rollouts, not the J_c network (fitted to the policy iteration's policy)
-        assert "learned model" in report["constraint"]
+    assert all(p.requires_grad for p in learner.dynamics.parameters())  # the model's parameters restored
+    assert "learned model" in report["constraint"] if mode == "model_free" else "eq. (67)" in report["constraint"]
 
 
 def test_the_refinements_own_tolerance_sets_its_bound(model_free_learner):

@@ -236,7 +236,8 @@ class SADP:
 
     def _start_worker(self) -> None:
         """The J_c fit's worker process (training.constraint_worker), started once (it boots in the background)."""
-        if self.worker is None and self.cfg.training.constraint_worker and self.jc_fitted:
+        wanted = self.cfg.training.constraint_worker and self.jc_fitted and not self.monte_carlo_targets
+        if self.worker is None and wanted:
             self.worker = ConstraintFitWorker(self.jc_fit, self.cfg.training.threads)
 
     def close(self) -> None:
@@ -246,18 +247,20 @@ class SADP:
             self.worker.close()
             self.worker = None
 
-    def _model_safe_cost(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:
+    def _model_safe_cost(self, x: torch.Tensor, actor: nn.Module, level: float | None = None) -> torch.Tensor:
         """J_c(x), the max over the adversaries of N_c-step rollouts through the model (eq. (67) model-based, the
         learned one in a model-free refinement), differentiable in the actor; the adversaries' rollouts as one
-        batch. (B, n) -> (B,)."""
+        batch. ``level``: the tightened box of the CBF condition (constraint.py), default constraint.tolerance.
+        (B, n) -> (B,)."""
         c, B = self.cfg.constraint, x.shape[0]
+        level = c.tolerance if level is None else level
         advs = self._adversaries(actor)
         adversary = Blocks(advs, B) if len(advs) > 1 else advs[0]
         xs = x.repeat(len(advs), 1)  # adversary-major, (S * B, n)
         with actor.offset_once() if isinstance(actor, Actor) else contextlib.nullcontext():
             x1 = self.dynamics(xs, actor(xs), adversary(xs))
             hs = self.box.h(ModelSource(self.dynamics).rollout(x1, c.n_c, actor, adversary))  # (S * B, N_c)
-        jc = safe_cost(self.box.h(xs), hs, c.gamma_c, c.temperature, c.tolerance)  # eq. (64)
+        jc = safe_cost(self.box.h(xs), hs, c.gamma_c, c.temperature, level)  # eq. (64)
         return jc.reshape(len(advs), B).amax(0)
 
     def safe_cost_now(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:

@@ -73,7 +73,12 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
     discount = cfg.problem.gamma ** torch.arange(r.horizon, dtype=dtype)
     cstates = learner.cstates
     tolerance = cfg.constraint.tolerance if r.tolerance is None else r.tolerance
-    safe_cost = learner._model_safe_cost  # eq. (64) through the learner's model, differentiable in the actor
+
+    def safe_cost(x: torch.Tensor, actor: Actor) -> torch.Tensor:
+        """eq. (64) through the learner's model, differentiable in the actor, for the box tightened to the
+        refinement's tolerance (constraint.py: J_c <= tolerance then keeps h <= tolerance)."""
+        return learner._model_safe_cost(x, actor, level=tolerance)
+
     with torch.no_grad():
         bound = torch.clamp(safe_cost(cstates, learner.actor), min=tolerance)
 
@@ -92,17 +97,24 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
         sadp_cost, before = float(cost_from_x0(learner.actor)), float(cost_from_x0(actor))
     opt = torch.optim.Adam(actor.parameters(), lr=r.lr)
     near = torch.zeros(0, dtype=torch.long)
-    for k in tqdm(range(r.steps), desc="refine", unit="step", disable=not progress):
-        if k % 50 == 0:  # the states near their bound, re-chosen
-            with torch.no_grad():
-                near = torch.nonzero(safe_cost(cstates, actor) > bound - r.active).squeeze(-1)
-        excess = safe_cost(cstates[near], actor) - bound[near] if near.numel() else torch.zeros(0)
-        loss = cost_from_x0(actor) + r.penalty * (torch.relu(excess) ** 2).sum()
-        if not torch.isfinite(loss):
-            raise DivergenceError(f"refinement step {k + 1}: loss {float(loss)} (try a smaller refine.lr)")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+    model_params = [p for p in learner.dynamics.parameters() if p.requires_grad]  # the learned model's, if any
+    for p in model_params:  # the gradient is the actor's only: none is computed for the (fixed) model
+        p.requires_grad_(False)
+    try:
+        for k in tqdm(range(r.steps), desc="refine", unit="step", disable=not progress):
+            if k % 50 == 0:  # the states near their bound, re-chosen
+                with torch.no_grad():
+                    near = torch.nonzero(safe_cost(cstates, actor) > bound - r.active).squeeze(-1)
+            excess = safe_cost(cstates[near], actor) - bound[near] if near.numel() else torch.zeros(0)
+            loss = cost_from_x0(actor) + r.penalty * (torch.relu(excess) ** 2).sum()
+            if not torch.isfinite(loss):
+                raise DivergenceError(f"refinement step {k + 1}: loss {float(loss)} (try a smaller refine.lr)")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+    finally:
+        for p in model_params:
+            p.requires_grad_(True)
     with torch.no_grad():
         after = float(cost_from_x0(actor))
         excess = safe_cost(cstates, actor) - bound
