@@ -360,9 +360,10 @@ class RefineConfig(_Section):
     """Only the constraint states with J_c above bound - active are penalised, re-chosen every 50 steps (the
     others add no gradient while they stay below their bound)."""
     tolerance: Annotated[float, Field(le=0)] | None = None
-    """The refinement's J_c bound where the returned policy's own J_c is below it; None: constraint.tolerance.
-    Model-free, constraint.tolerance is a margin for the J_c network's error; the refinement's J_c is the learned
-    model's rollouts themselves, which may need less (-0.01 measured, README)."""
+    """The refinement's tightened box: its J_c is written for h <= tolerance (constraint.py) and bounded by it
+    where the returned policy's own J_c is below it; None: constraint.tolerance. Model-free, constraint.tolerance
+    is a margin for the J_c network's error; the refinement's J_c is the learned model's rollouts themselves,
+    which may need less (-0.01 measured, README)."""
 
 
 class TrainingConfig(_Section):
@@ -395,12 +396,12 @@ class TrainingConfig(_Section):
     worker process while PEV runs, on a second core: the fit reads the policy, not the critic. The run is bit
     for bit the same as without the worker (every random number is drawn by the learner). No effect with
     targets: monte_carlo (the fit's rollouts are on the plant, which the worker has not), model-based or with
-    pim.method: gradient (no J_c network is fitted). On in the
-    model-free experiment. What it gains depends on what the second core adds: on the README's 2-vCPU machine
-    on 2026-12-16 two processes ran at 1.9 times one's throughput and the worker took the iteration from 1.73 to
-    1.08 s (``sadp-mf bench --only pi_iteration``); on earlier days the same machine gave 1.2 times and the
-    worker nothing (1.29 against 1.20 s). Left out of the config digest (RESULT_NEUTRAL): a run can be resumed,
-    or reused by compare, with it switched."""
+    pim.method: gradient (no J_c network is fitted). On in the model-free experiment. What it gains depends on
+    what the second core adds: on the README's 2-vCPU machine on 2026-12-16 two processes ran at 1.9 times
+    one's throughput and the worker took the iteration from 1.73 to 1.08 s (``sadp-mf bench --only
+    pi_iteration``); on earlier days the same machine gave 1.2 times and the worker nothing (1.29 against
+    1.20 s). Left out of the config digest (RESULT_NEUTRAL): a run can be resumed, or reused by compare, with
+    it switched."""
     min_pi_iterations: Annotated[int, Field(ge=0)] = 5
     """Iterations run before the convergence test may stop the loop."""
     delta_v_eps: PositiveFloat = 1e-6

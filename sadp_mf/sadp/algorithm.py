@@ -259,7 +259,7 @@ class SADP:
         xs = x.repeat(len(advs), 1)  # adversary-major, (S * B, n)
         with actor.offset_once() if isinstance(actor, Actor) else contextlib.nullcontext():
             x1 = self.dynamics(xs, actor(xs), adversary(xs))
-            hs = self.box.h(ModelSource(self.dynamics).rollout(x1, c.n_c, actor, adversary))  # (S * B, N_c)
+            hs = self.box.h(self.source.rollout(x1, c.n_c, actor, adversary))  # (S * B, N_c), the model's source
         jc = safe_cost(self.box.h(xs), hs, c.gamma_c, c.temperature, level)  # eq. (64)
         return jc.reshape(len(advs), B).amax(0)
 
