@@ -344,7 +344,8 @@ class RefineConfig(_Section):
     bounds by a penalty (see sadp/refine.py)."""
 
     steps: Annotated[int, Field(ge=0)] = 0
-    """Adam steps of the refinement; 0: off (the returned policy is SADP's)."""
+    """Loss evaluations (a forward and backward pass each: Adam's steps, L-BFGS's evaluations including its line
+    searches') of the refinement; 0: off (the returned policy is SADP's)."""
     hidden: list[PositiveInt] | None = None
     """Hidden widths of the refined actor, distilled from SADP's before the refinement (e.g. [64, 64]); None:
     SADP's actor itself is refined."""
@@ -352,13 +353,34 @@ class RefineConfig(_Section):
     """Adam steps of the distillation onto the wider actor (with hidden)."""
     penalty: PositiveFloat = 1e4
     """Weight of sum_x relu(J_c(x) - bound(x))^2 over the constraint states."""
+    optimizer: Literal["lbfgs", "adam"] = "lbfgs"
+    """The refinement's optimiser. ``lbfgs``: L-BFGS with a strong-Wolfe line search (the objective is
+    deterministic: the same cost along the refinement reached in about half the evaluations of Adam's, README);
+    ``adam``: Adam at ``lr``."""
+    dtype: Literal["float32", "float64"] = "float32"
+    """Precision of the refinement's rollouts (the actor, the model, the adversaries); the refined actor is
+    returned in the learner's precision, and the report's costs and constraint states are the learner's own
+    model's in its own. float32 ran the J_c rollouts 1.7 times faster; its error (1e-7) is far below the
+    constraint's resolution."""
+    reselect: PositiveInt = 10
+    """The penalised states are re-chosen every ``reselect`` Adam steps, or L-BFGS iterations (a round; its
+    history is kept across rounds unless one makes no progress, see sadp/refine.py)."""
+    history: PositiveInt = 20
+    """L-BFGS's history size."""
     lr: PositiveFloat = 1e-3
-    """Adam learning rate of the refinement."""
+    """Adam's learning rate (optimizer: adam)."""
     horizon: PositiveInt = 150
     """Steps of the model rollout from x0 whose discounted cost is minimised (gamma^150 ~ 5e-4 at 0.95)."""
+    proximal: Annotated[float, Field(ge=0)] = 1.0
+    """Weight of the mean squared difference of the refined actions from SADP's (rad^2) over ``proximal_states``
+    buffer states inside the box, added to the loss: the cost from x0 weighs the states of the path by gamma^t,
+    so late on the path and off it nothing holds the policy, and a refined policy may stop at psi != 0 (measured:
+    |psi| 0.13 and 0.19 after 300 steps without it); 0: none."""
+    proximal_states: PositiveInt = 2048
+    """States of the proximal term (a fixed draw of the buffer's states inside the box)."""
     active: PositiveFloat = 0.03
-    """Only the constraint states with J_c above bound - active are penalised, re-chosen every 50 steps (the
-    others add no gradient while they stay below their bound)."""
+    """Only the constraint states with J_c above bound - active are penalised, re-chosen as ``reselect``
+    says (the others add no gradient while they stay below their bound)."""
     tolerance: Annotated[float, Field(le=0)] | None = None
     """The refinement's tightened box: its J_c is written for h <= tolerance (constraint.py) and bounded by it
     where the returned policy's own J_c is below it; None: constraint.tolerance. Model-free, constraint.tolerance

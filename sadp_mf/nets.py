@@ -241,6 +241,46 @@ class DynamicsEnsemble(nn.Module):
         """x: (B, n), u: (B, m), w: (B, k) -> x_next: (B, n)."""
         return x + (self.members_delta(x, u, w).mean(0) * self.dx_scale).to(x.dtype)
 
+    def mean_model(self, dtype: torch.dtype | None = None) -> EnsembleMean:
+        """This ensemble's mean prediction, as it is now, as one wide MLP (EnsembleMean) in ``dtype`` (default:
+        the ensemble's)."""
+        return EnsembleMean(self, self.skip_weight.dtype if dtype is None else dtype)
+
+
+class EnsembleMean(nn.Module):
+    """A fixed DynamicsEnsemble's mean prediction as one wide MLP: the members side by side (their first layers
+    stacked, deeper ones block-diagonal, the output layer averaging them), the scalings folded into the weights.
+    The same function as ``DynamicsEnsemble.forward`` up to rounding, in one matrix product per layer instead
+    of E batched ones and a mean (the refinement's rollouts at batch 1, overhead-bound, ran 1.4 times faster).
+    A snapshot: its weights are plain tensors that take no gradient and do not follow the ensemble's later fits.
+    x: (B, n), u: (B, m), w: (B, k) -> x_next: (B, n)."""
+
+    def __init__(self, ens: DynamicsEnsemble, dtype: torch.dtype):
+        super().__init__()
+        E = ens.members
+        inv = 1.0 / ens.in_scale.double()  # z = (x, u, w) / in_scale, folded into the first layers' columns
+        dx = ens.dx_scale.double()  # the change's scale, folded into the output rows
+        Ws = [W.detach().double() for W in ens.weights]
+        bs = [b.detach().double().squeeze(1) for b in ens.biases]  # (E, out)
+        hidden = [torch.cat(list(Ws[0]), 0) * inv]  # (E * h_1, d)
+        hidden += [torch.block_diag(*W) for W in Ws[1:-1]]  # (E * h_k, E * h_{k-1})
+        self.hidden_biases = [b.reshape(-1).to(dtype) for b in bs[:-1]]
+        self.hidden_weights = [W.to(dtype) for W in hidden]
+        self.out_weight = (torch.cat(list(Ws[-1]), 1) / E * dx[:, None]).to(dtype)  # mean_e W_L^e h^e, (n, E h_L)
+        self.skip_weight = (ens.skip_weight.detach().double().mean(0) * inv * dx[:, None]).to(dtype)  # (n, d)
+        skip_b = ens.skip_bias.detach().double().squeeze(1).mean(0)
+        self.out_bias = ((skip_b + bs[-1].mean(0)) * dx).to(dtype)  # (n,)
+        self.activation = ens.activation
+        self.dtype = dtype
+
+    def forward(self, x, u, w):
+        z = torch.cat([x, u, w], -1).to(self.dtype)
+        h = z
+        for W, b in zip(self.hidden_weights, self.hidden_biases, strict=True):
+            h = self.activation(torch.addmm(b, h, W.T))
+        delta = torch.addmm(torch.addmm(self.out_bias, z, self.skip_weight.T), h, self.out_weight.T)
+        return x + delta.to(x.dtype)
+
 
 def flat_params(module: nn.Module) -> torch.Tensor:
     """All parameters of a module as one flat vector (a copy)."""

@@ -3,6 +3,7 @@
 import copy
 from types import SimpleNamespace
 
+import pytest
 import torch
 
 from sadp_mf.nets import Actor, ConstraintCost, DynamicsEnsemble
@@ -146,3 +147,25 @@ def test_actor_offset_once_gives_the_same_actions_and_gradients():
             late = grads((actor(x) ** 2).sum() + actor(x[:4]).sum())  # ... still gives the full gradient
     assert all(torch.allclose(a, b, rtol=1e-12, atol=1e-14) for a, b in zip(plain, late, strict=True))
     assert actor._offset is None
+
+
+@pytest.mark.parametrize("hidden", [[32], [16, 8]])
+def test_ensemble_mean_is_the_ensembles_prediction_as_one_wide_net(hidden):
+    """EnsembleMean (the members side by side, block-diagonal deeper layers, scalings folded in) predicts what
+    the ensemble's mean does, to rounding in float64 and to float32's resolution in float32, and passes the
+    gradient to the state and the action (the refinement differentiates through it)."""
+    torch.manual_seed(0)
+    model = DynamicsEnsemble(torch.tensor([0.348, 0.348, 0.79, 0.05]), torch.tensor([0.01, 0.02]), hidden, 3)
+    model = model.double()
+    x, u, w = _tuples(256, torch.Generator().manual_seed(1))
+    x, u = x.clone().requires_grad_(True), u.clone().requires_grad_(True)
+    exact = model(x, u, w)
+    gx, gu = torch.autograd.grad(exact.square().sum(), (x, u))
+    wide = model.mean_model()
+    folded = wide(x, u, w)
+    fx, fu = torch.autograd.grad(folded.square().sum(), (x, u))
+    assert float((folded - exact).detach().abs().max()) < 1e-12
+    assert torch.allclose(fx, gx, atol=1e-10) and torch.allclose(fu, gu, atol=1e-10)
+    single = model.mean_model(torch.float32)(x.float(), u.float(), w.float())
+    assert single.dtype == torch.float32 and float((single.double() - exact).detach().abs().max()) < 1e-5
+    assert not any(p.requires_grad for p in wide.parameters())  # a snapshot: nothing of it is trained

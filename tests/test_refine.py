@@ -115,5 +115,30 @@ def test_a_refinement_that_diverges_stops_with_a_divergence_error(learner, monke
 
     utility = learner.utility
     monkeypatch.setattr(learner, "utility", lambda x, u, w: utility(x, u, w) * float("nan"))
-    with pytest.raises(DivergenceError, match="refinement step 1"):
+    with pytest.raises(DivergenceError, match="refinement evaluation 1"):
         _refine(learner)
+
+
+def test_adam_and_float64_refine_too(learner):
+    """The other optimiser and precision: both lower the cost from x0 and keep the constraint states; the
+    precision changes nothing of the start (its report is the learner's own model's, in float64)."""
+    _, lbfgs = _refine(learner)
+    for sets in (["refine.optimizer=adam"], ["refine.dtype=float64"]):
+        _, other = _refine(learner, *sets)
+        assert other["model_cost_after"] < other["model_cost_before"] - 1e-3 and other["max_excess"] < 5e-3, other
+        assert other["model_cost_before"] == pytest.approx(lbfgs["model_cost_before"], abs=1e-6)
+    assert lbfgs["evaluations"] >= 60 and lbfgs["optimizer"] == "lbfgs" and lbfgs["dtype"] == "float32"
+
+
+def test_the_proximal_term_holds_the_policy_away_from_the_path(learner):
+    """refine.proximal keeps the refined actions near SADP's over the states inside the box (the cost from x0
+    gives the states off its path no weight)."""
+    states = learner.inside_states
+
+    def moved(*sets):
+        actor, _ = _refine(learner, "refine.hidden=[24]", "refine.distil_steps=300", *sets)
+        with torch.no_grad():
+            return float((actor(states) - learner.actor(states)).pow(2).mean().sqrt())
+
+    free, held = moved("refine.proximal=0"), moved("refine.proximal=1000")
+    assert held < 0.5 * free, (held, free)

@@ -9,7 +9,6 @@ The objective gradient comes from the action-dependent critic in both modes.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from collections.abc import Callable
@@ -24,13 +23,12 @@ from sadp_mf.errors import DivergenceError, UserError
 from sadp_mf.nets import Actor, ConstraintCost, Critic, Disturbance
 from sadp_mf.plants.base import Plant
 from sadp_mf.problem import make_box, make_utility
-from sadp_mf.sadp.adversary import Blocks, ConstantDisturbance, adversaries, extremes
-from sadp_mf.sadp.constraint import safe_cost
+from sadp_mf.sadp.adversary import ConstantDisturbance, adversaries, extremes
 from sadp_mf.sadp.constraint_fit import ConstraintFit, ConstraintFitWorker
 from sadp_mf.sadp.improvement import gradient_step, improve_policy, update_disturbance
 from sadp_mf.sadp.initial import fit_initial_actor, initial_gain
 from sadp_mf.sadp.pev import evaluate_policy, minibatches
-from sadp_mf.sadp.rollout import ModelSource, PlantSource, mc_horizon, rollout_targets
+from sadp_mf.sadp.rollout import ModelSource, PlantSource, mc_horizon, model_safe_cost, rollout_targets
 
 DTYPE = torch.float64
 
@@ -248,20 +246,16 @@ class SADP:
             self.worker = None
 
     def _model_safe_cost(self, x: torch.Tensor, actor: nn.Module, level: float | None = None) -> torch.Tensor:
-        """J_c(x), the max over the adversaries of N_c-step rollouts through the model (eq. (67) model-based, the
-        learned one in a model-free refinement), differentiable in the actor; the adversaries' rollouts as one
-        batch. ``level``: the tightened box of the CBF condition (constraint.py), default constraint.tolerance.
+        """J_c(x), the max over the adversaries of N_c-step rollouts through the learner's model (eq. (67)
+        model-based, the learned one in a model-free refinement), differentiable in the actor (rollout.py).
+        ``level``: the tightened box of the CBF condition (constraint.py), default constraint.tolerance.
         (B, n) -> (B,)."""
-        c, B = self.cfg.constraint, x.shape[0]
+        c = self.cfg.constraint
         level = c.tolerance if level is None else level
         advs = self._adversaries(actor)
-        adversary = Blocks(advs, B) if len(advs) > 1 else advs[0]
-        xs = x.repeat(len(advs), 1)  # adversary-major, (S * B, n)
-        with actor.offset_once() if isinstance(actor, Actor) else contextlib.nullcontext():
-            x1 = self.dynamics(xs, actor(xs), adversary(xs))
-            hs = self.box.h(self.source.rollout(x1, c.n_c, actor, adversary))  # (S * B, N_c), the model's source
-        jc = safe_cost(self.box.h(xs), hs, c.gamma_c, c.temperature, level)  # eq. (64)
-        return jc.reshape(len(advs), B).amax(0)
+        return model_safe_cost(
+            x, actor, self.dynamics, advs, self.box, n_c=c.n_c, gamma_c=c.gamma_c, tau=c.temperature, level=level
+        )
 
     def safe_cost_now(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:
         """J_c(x) of the policy `actor`: through the model (model-based) or the J_c network (model-free), max over

@@ -17,6 +17,13 @@ does. Optionally on a wider actor distilled from SADP's first (``refine.hidden``
 bend its path at the box's edge and keep its brake next to it (README). A penalty leaves the few active states
 a hair above their bound (the run reports how many and by how much); ``sadp-mf verify`` checks the result on
 the plant.
+
+The objective is deterministic, so L-BFGS (strong-Wolfe line search) is the default optimiser: it reached the
+cost of 1000 Adam steps in 300-400 evaluations (README). Its history is kept while the penalised states are
+re-chosen every ``refine.reselect`` iterations and restarted when a round makes no progress (the history of
+the earlier states then misleads it: one seed stalled 2 % above its later cost, measured). The rollouts run in
+``refine.dtype`` (float32 by default) through the learned ensemble's mean folded into one wide net
+(nets.EnsembleMean); the report's figures are the learner's own model's, in its own precision.
 """
 
 from __future__ import annotations
@@ -29,15 +36,18 @@ from tqdm import tqdm
 
 from sadp_mf.config import Config
 from sadp_mf.errors import DivergenceError
-from sadp_mf.nets import Actor
+from sadp_mf.nets import Actor, DynamicsEnsemble
+from sadp_mf.sadp.adversary import adversaries
+from sadp_mf.sadp.rollout import model_safe_cost
 
 
 def distil(
     actor: Actor, hidden: list[int], activation: str, states: torch.Tensor, steps: int, gen: torch.Generator
 ) -> tuple[Actor, float]:
     """A new actor with the given hidden widths fitted to ``actor`` on ``states`` (N, n) by Adam on the squared
-    difference of their actions. Returns (actor, rms of the last minibatch, rad)."""
+    difference of their actions, in the actor's dtype. Returns (actor, rms of the last minibatch, rad)."""
     dtype = next(actor.parameters()).dtype
+    states = states.to(dtype)
     with torch.random.fork_rng():  # initial weights from the run's generator, global RNG untouched
         torch.manual_seed(int(torch.randint(2**31 - 1, (1,), generator=gen)))
         new = Actor(actor.scale, actor.bound, hidden, activation).to(dtype)
@@ -54,77 +64,158 @@ def distil(
     return new, float(loss.detach().sqrt())
 
 
+def cost_from_x0(actor: Actor, model, utility, x0: torch.Tensor, w_dim: int, horizon: int, gamma: float):
+    """sum_{t < T} gamma^t U(x_t, u(x_t), 0) from x0 (1, n) through ``model`` f(x, u, w) with w = 0, T =
+    ``horizon`` (eq. (3), discounted as eq. (2)), in x0's dtype; differentiable in the actor. A scalar."""
+    calm = torch.zeros(1, w_dim, dtype=x0.dtype)
+    x, xs, us = x0, [], []
+    with actor.offset_once():
+        for _ in range(horizon):
+            u = actor(x)
+            xs.append(x)
+            us.append(u)
+            x = model(x, u, calm)  # eq. (67), or the learned model
+    U = utility(torch.cat(xs), torch.cat(us), calm)  # eq. (3) at x_0 .. x_{T-1}, in one call
+    return U @ gamma ** torch.arange(horizon, dtype=x0.dtype)  # eq. (2), discounted
+
+
 def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = False) -> tuple[Actor, dict]:
     """Refine ``learner.actor`` (the returned policy) as the module docstring says; returns the refined actor (a new
-    module; the learner's is untouched) and a report: model cost from x0 before and after, the constraint states
-    penalised and those left above their bound, seconds."""
-    r = cfg.refine
+    module in the learner's dtype; the learner's is untouched) and a report: model cost from x0 before and after,
+    the constraint states penalised and those left above their bound (by the learner's own model, in its dtype),
+    seconds."""
+    r, c, p = cfg.refine, cfg.constraint, cfg.problem
     t0 = time.perf_counter()
     model_name = "eq. (67)" if cfg.mode == "model_based" else "the learned model"
-    actor, distil_rms = learner.actor, None
+    tolerance = c.tolerance if r.tolerance is None else r.tolerance
+    dtype, own_dtype = getattr(torch, r.dtype), next(learner.actor.parameters()).dtype
+    # the refinement's copies, in refine.dtype: the model (the ensemble's mean as one wide net), the adversaries
+    if isinstance(learner.dynamics, DynamicsEnsemble):
+        model = learner.dynamics.mean_model(dtype)
+    else:
+        model = learner.dynamics  # eq. (67): dtype-generic arithmetic
+    disturbance, w_bound = copy.deepcopy(learner.disturbance).to(dtype), learner.w_bound.to(dtype)
+    w_dim = w_bound.numel()
+    sadp_actor = copy.deepcopy(learner.actor).to(dtype)
+    actor, distil_rms = sadp_actor, None
     if r.hidden is not None:
         hidden, act = list(r.hidden), cfg.networks.actor_activation
-        actor, distil_rms = distil(actor, hidden, act, learner.inside_states, r.distil_steps, gen)
+        actor, distil_rms = distil(sadp_actor, hidden, act, learner.inside_states, r.distil_steps, gen)
     else:
-        actor = copy.deepcopy(actor)
-    dtype = next(actor.parameters()).dtype
-    x0 = torch.tensor([cfg.problem.x0], dtype=dtype)
-    calm = torch.zeros(1, learner.w_bound.numel(), dtype=dtype)
-    discount = cfg.problem.gamma ** torch.arange(r.horizon, dtype=dtype)
-    cstates = learner.cstates
-    tolerance = cfg.constraint.tolerance if r.tolerance is None else r.tolerance
+        actor = copy.deepcopy(sadp_actor)
+    x0 = torch.tensor([p.x0], dtype=dtype)
+    cstates = learner.cstates.to(dtype)
 
     def safe_cost(x: torch.Tensor, actor: Actor) -> torch.Tensor:
-        """eq. (64) through the learner's model, differentiable in the actor, for the box tightened to the
+        """eq. (64) through the refinement's model, differentiable in the actor, for the box tightened to the
         refinement's tolerance (constraint.py: J_c <= tolerance then keeps h <= tolerance)."""
-        return learner._model_safe_cost(x, actor, level=tolerance)
+        advs = adversaries(c.adversary, actor, disturbance, w_bound)
+        return model_safe_cost(
+            x, actor, model, advs, learner.box, n_c=c.n_c, gamma_c=c.gamma_c, tau=c.temperature, level=tolerance
+        )
+
+    def cost(actor: Actor) -> torch.Tensor:
+        return cost_from_x0(actor, model, learner.utility, x0, w_dim, r.horizon, p.gamma)
 
     with torch.no_grad():
-        bound = torch.clamp(safe_cost(cstates, learner.actor), min=tolerance)
-
-    def cost_from_x0(actor: Actor) -> torch.Tensor:
-        x, xs, us = x0, [], []
-        with actor.offset_once():
-            for _ in range(r.horizon):
-                u = actor(x)
-                xs.append(x)
-                us.append(u)
-                x = learner.dynamics(x, u, calm)  # eq. (67), or the learned model
-        U = learner.utility(torch.cat(xs), torch.cat(us), calm)  # eq. (3) at x_0 .. x_{T-1}, in one call
-        return U @ discount  # eq. (2), discounted
-
-    with torch.no_grad():
-        sadp_cost, before = float(cost_from_x0(learner.actor)), float(cost_from_x0(actor))
-    opt = torch.optim.Adam(actor.parameters(), lr=r.lr)
+        bound = torch.clamp(safe_cost(cstates, sadp_actor), min=tolerance)
+        before = float(cost(actor))
     near = torch.zeros(0, dtype=torch.long)
-    model_params = [p for p in learner.dynamics.parameters() if p.requires_grad]  # the learned model's, if any
-    for p in model_params:  # the gradient is the actor's only: none is computed for the (fixed) model
-        p.requires_grad_(False)
-    try:
-        for k in tqdm(range(r.steps), desc="refine", unit="step", disable=not progress):
-            if k % 50 == 0:  # the states near their bound, re-chosen
-                with torch.no_grad():
-                    near = torch.nonzero(safe_cost(cstates, actor) > bound - r.active).squeeze(-1)
-            excess = safe_cost(cstates[near], actor) - bound[near] if near.numel() else torch.zeros(0)
-            loss = cost_from_x0(actor) + r.penalty * (torch.relu(excess) ** 2).sum()
-            if not torch.isfinite(loss):
-                raise DivergenceError(f"refinement step {k + 1}: loss {float(loss)} (try a smaller refine.lr)")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-    finally:
-        for p in model_params:
-            p.requires_grad_(True)
+
+    # the proximal term's states: a fixed draw of the buffer's states inside the box, and SADP's actions there
+    inside = learner.inside_states
+    anchor = inside[torch.randperm(inside.shape[0], generator=gen)[: r.proximal_states]].to(dtype)
     with torch.no_grad():
-        after = float(cost_from_x0(actor))
-        excess = safe_cost(cstates, actor) - bound
+        anchor_u = sadp_actor(anchor)
+
+    def loss_fn() -> torch.Tensor:
+        excess = safe_cost(cstates[near], actor) - bound[near] if near.numel() else torch.zeros(0, dtype=dtype)
+        loss = cost(actor) + r.penalty * (torch.relu(excess) ** 2).sum()
+        if r.proximal > 0:  # SADP's policy away from the path from x0, where the cost gives no weight
+            loss = loss + r.proximal * ((actor(anchor) - anchor_u) ** 2).sum(-1).mean()
+        return loss
+
+    def choose_near() -> torch.Tensor:
+        """The constraint states near their bound (the others add no gradient while they stay below it)."""
+        with torch.no_grad():
+            return torch.nonzero(safe_cost(cstates, actor) > bound - r.active).squeeze(-1)
+
+    evals, bar = 0, tqdm(total=r.steps, desc="refine", unit="eval", disable=not progress)
+
+    def closure() -> torch.Tensor:
+        nonlocal evals
+        loss = loss_fn()
+        evals += 1
+        bar.update()
+        if not torch.isfinite(loss):
+            raise DivergenceError(f"refinement evaluation {evals}: loss {float(loss)} (try a smaller refine.lr)")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        return loss
+
+    model_params = [q for q in learner.dynamics.parameters() if q.requires_grad]  # eq. (67) has none
+    for q in model_params:  # the gradient is the actor's only: none is computed for the (fixed) model
+        q.requires_grad_(False)
+    try:
+        if r.optimizer == "adam":
+            opt = torch.optim.Adam(actor.parameters(), lr=r.lr)
+            while evals < r.steps:
+                if evals % r.reselect == 0:
+                    near = choose_near()
+                opt.step(closure)
+        else:  # L-BFGS with a strong-Wolfe line search, its curvature history kept across the re-choices
+
+            def lbfgs() -> torch.optim.LBFGS:
+                return torch.optim.LBFGS(
+                    actor.parameters(),
+                    lr=1.0,
+                    max_iter=r.reselect,
+                    history_size=r.history,
+                    line_search_fn="strong_wolfe",
+                )
+
+            opt, fresh = lbfgs(), True
+            first = next(actor.parameters())
+            while evals < r.steps:
+                near = choose_near()
+                opt.param_groups[0]["max_eval"] = r.steps - evals
+                start = float(opt.step(closure))
+                if opt.state[first]["prev_loss"] < start - 1e-12:  # it made progress
+                    fresh = False
+                elif fresh:  # no progress from a fresh history: nothing left to gain
+                    break
+                else:  # no progress: the history of the earlier penalised states misleads it; restart it
+                    opt, fresh = lbfgs(), True
+    finally:
+        for q in model_params:
+            q.requires_grad_(True)
+        bar.close()
+    refined = actor.to(own_dtype)
+    with torch.no_grad():  # the report, by the learner's own model in its own dtype
+        x0_own = x0.to(own_dtype)
+
+        def own_cost(a: Actor) -> float:
+            return float(cost_from_x0(a, learner.dynamics, learner.utility, x0_own, w_dim, r.horizon, p.gamma))
+
+        own_jc = learner._model_safe_cost(learner.cstates, learner.actor, level=tolerance)
+        own_bound = torch.clamp(own_jc, min=tolerance)
+        excess = learner._model_safe_cost(learner.cstates, refined, level=tolerance) - own_bound
+        sadp_cost, after = own_cost(learner.actor), own_cost(refined)
+        x = x0_own
+        calm = torch.zeros(1, w_dim, dtype=own_dtype)
+        for _ in range(cfg.eval_steps):  # where the learner's model puts the refined closed loop at the end
+            x = learner.dynamics(x, refined(x), calm)
     report = {
         "steps": r.steps,
+        "optimizer": r.optimizer,
+        "evaluations": evals,
+        "dtype": r.dtype,
         "hidden": list(r.hidden) if r.hidden is not None else None,
         "distil_rms": distil_rms,
         "model_cost_sadp": sadp_cost,  # SADP's actor
         "model_cost_before": before,  # the actor refined (distilled, with hidden) before its first step
         "model_cost_after": after,
+        "model_final_state": x[0].tolist(),  # after eval_steps (the evaluation's |x| < 0.01 at the end)
         "tolerance": tolerance,
         "constraint": f"J_c by N_c-step rollouts through {model_name}",
         "constraint_states": int(cstates.shape[0]),
@@ -133,4 +224,4 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
         "max_excess": float(excess.max()) if excess.numel() else 0.0,
         "seconds": time.perf_counter() - t0,
     }
-    return actor, report
+    return refined, report

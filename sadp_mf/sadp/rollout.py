@@ -7,6 +7,7 @@ transition of every sample is given: (x_0, u_0, w_0) and x_1, from the buffer or
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,6 +16,8 @@ from torch import nn
 
 from sadp_mf.plants.base import Plant, StateBox
 from sadp_mf.problem import Utility
+from sadp_mf.sadp.adversary import Blocks
+from sadp_mf.sadp.constraint import safe_cost
 
 
 @dataclass
@@ -56,6 +59,32 @@ class ModelSource:
             x = self.model(x, actor(x), disturbance(x))
             xs.append(x)
         return torch.stack(xs, 1)  # (B, steps, n)
+
+
+def model_safe_cost(
+    x: torch.Tensor,
+    actor: nn.Module,
+    model: nn.Module,
+    advs: list[nn.Module],
+    box: StateBox,
+    *,
+    n_c: int,
+    gamma_c: float,
+    tau: float,
+    level: float,
+) -> torch.Tensor:
+    """J_c(x) of eq. (64) by N_c-step rollouts through a dynamics module, the max over the adversaries ``advs``
+    (their rollouts as one batch), differentiable in the actor, for the box tightened to ``level``
+    (constraint.py). (B, n) -> (B,)."""
+    B = x.shape[0]
+    adversary = Blocks(advs, B) if len(advs) > 1 else advs[0]
+    xs = x.repeat(len(advs), 1)  # adversary-major, (S * B, n)
+    once = getattr(actor, "offset_once", None)  # nets.Actor: its centring net(0) once per rollout
+    with once() if once is not None else contextlib.nullcontext():
+        x1 = model(xs, actor(xs), adversary(xs))
+        hs = box.h(ModelSource(model).rollout(x1, n_c, actor, adversary))  # (S * B, N_c)
+    jc = safe_cost(box.h(xs), hs, gamma_c, tau, level)  # eq. (64)
+    return jc.reshape(len(advs), B).amax(0)
 
 
 class PlantSource:
