@@ -37,3 +37,12 @@ pim:
   initial_share: 0.5       # half the mass of the PIM's states on the trajectory from x0 (weights gamma^t): the
                            # state distribution of the cost from x0, which the evaluation judges
   constraint_margin: 0.02  # J_c through eq. (67) is exact for the model: steps along the active pieces aim 0.02 inside
+refine:
+  # Beyond the paper: after SADP, the cost from x0 minimised through eq. (67), the constraint states' J_c by its
+  # rollouts kept at their bounds (sadp/refine.py), on a 2-64-64-1 actor distilled from SADP's: 300 L-BFGS
+  # evaluations (under a minute), horizon 150 (the default). The figures: README, "The
+  # refinement from x0".
+  steps: 300
+  hidden: [64, 64]
+  tolerance: -0.01         # a margin for the plant's difference from eq. (67) (0.0 left 2 of 4000 failing per seed)
+  active: 0.01

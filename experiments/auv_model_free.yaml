@@ -51,3 +51,12 @@ pim:
                            # state distribution of the cost from x0, which the evaluation judges
   max_infeasible: 20
   cut_rounds: 2             # pieces that rise above their bound outside the bundle join it (the pool is large)
+refine:
+  # Beyond the paper: after SADP, the cost from x0 minimised through the learned model (never eq. 67), the
+  # constraint states' J_c by its rollouts kept at their bounds (sadp/refine.py), on a 2-64-64-1 actor distilled
+  # from SADP's: 300 L-BFGS evaluations (about a minute), horizon 150 (the default). The
+  # figures: README, "The refinement from x0".
+  steps: 300
+  hidden: [64, 64]
+  tolerance: -0.01         # the rollouts need no margin for the J_c network's error, half of constraint.tolerance's
+  active: 0.01

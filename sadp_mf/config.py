@@ -355,7 +355,7 @@ class RefineConfig(_Section):
     """Weight of sum_x relu(J_c(x) - bound(x))^2 over the constraint states."""
     optimizer: Literal["lbfgs", "adam"] = "lbfgs"
     """The refinement's optimiser. ``lbfgs``: L-BFGS with a strong-Wolfe line search (the objective is
-    deterministic: the same cost along the refinement reached in about half the evaluations of Adam's, README);
+    deterministic; model-free seed 0, float64: the model cost of 1000 Adam steps in 472 evaluations, README);
     ``adam``: Adam at ``lr``."""
     dtype: Literal["float32", "float64"] = "float32"
     """Precision of the refinement's rollouts (the actor, the model, the adversaries); the refined actor is
@@ -372,10 +372,12 @@ class RefineConfig(_Section):
     horizon: PositiveInt = 150
     """Steps of the model rollout from x0 whose discounted cost is minimised (gamma^150 ~ 5e-4 at 0.95)."""
     proximal: Annotated[float, Field(ge=0)] = 1.0
-    """Weight of the mean squared difference of the refined actions from SADP's (rad^2) over ``proximal_states``
-    buffer states inside the box, added to the loss: the cost from x0 weighs the states of the path by gamma^t,
-    so late on the path and off it nothing holds the policy, and a refined policy may stop at psi != 0 (measured:
-    |psi| 0.13 and 0.19 after 300 steps without it); 0: none."""
+    """Weight of the mean squared difference of the refined actions from SADP's, each divided by its state's size
+    |x / x_scale| (+ 0.01), over ``proximal_states`` buffer states inside the box shrunk towards the origin
+    (sadp/refine.py), added to the loss: the cost from x0 weighs only its path, and the utility's gradient
+    vanishes near the origin, so nothing else holds the policy off the path and SADP's gain near the origin
+    (without it, or with a plain difference, refined policies held |psi| 0.009-0.19 after 300 steps, measured;
+    a tail of the rollout with its discount restarted did not prevent it); 0: none."""
     proximal_states: PositiveInt = 2048
     """States of the proximal term (a fixed draw of the buffer's states inside the box)."""
     active: PositiveFloat = 0.03

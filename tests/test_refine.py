@@ -142,3 +142,16 @@ def test_the_proximal_term_holds_the_policy_away_from_the_path(learner):
 
     free, held = moved("refine.proximal=0"), moved("refine.proximal=1000")
     assert held < 0.5 * free, (held, free)
+
+
+def test_the_refined_policy_keeps_sadps_gain_near_the_origin(learner):
+    """The proximal term is relative to the state's size: near the origin, where the utility's gradient vanishes,
+    the refined actions keep SADP's sign and size (a dead zone or a reversed gain would hold a small state)."""
+    actor, _ = _refine(learner, "refine.hidden=[24]", "refine.distil_steps=300")
+    s = learner.actor.scale
+    x = torch.stack([torch.linspace(-0.02, 0.02, 9), torch.zeros(9)], 1).to(torch.float64) * s / s.max()
+    x = x[x[:, 0] != 0]
+    with torch.no_grad():
+        refined, own = actor(x), learner.actor(x)
+    assert torch.all(torch.sign(refined) == torch.sign(own)), (refined, own)
+    assert float(((refined - own) / own).abs().max()) < 0.5, (refined, own)

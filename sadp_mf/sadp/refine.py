@@ -24,11 +24,18 @@ re-chosen every ``refine.reselect`` iterations and restarted when a round makes 
 the earlier states then misleads it: one seed stalled 2 % above its later cost, measured). The rollouts run in
 ``refine.dtype`` (float32 by default) through the learned ensemble's mean folded into one wide net
 (nets.EnsembleMean); the report's figures are the learner's own model's, in its own precision.
+
+The cost from x0 weighs only its own path, by gamma^t, and the utility's gradient vanishes near the origin, so
+nothing in it holds the policy elsewhere: refined policies stopped at |psi| 0.009-0.19 after 300 steps (a dead
+zone, or a gain of the wrong sign, next to the origin). A proximal term holds SADP's actions at buffer states
+shrunk towards the origin, the difference divided by the state's size (``refine.proximal``), which keeps SADP's
+gain near the origin as firmly as its actions at the box's edge.
 """
 
 from __future__ import annotations
 
 import copy
+import math
 import time
 
 import torch
@@ -122,9 +129,14 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
         before = float(cost(actor))
     near = torch.zeros(0, dtype=torch.long)
 
-    # the proximal term's states: a fixed draw of the buffer's states inside the box, and SADP's actions there
+    # the proximal term's states: a fixed draw of the buffer's states inside the box, each scaled towards the
+    # origin by a log-uniform factor in [0.01, 1], and SADP's actions there; the difference is taken relative to
+    # the state's size, so that SADP's gain near the origin is held as firmly as its actions at the box's edge
     inside = learner.inside_states
     anchor = inside[torch.randperm(inside.shape[0], generator=gen)[: r.proximal_states]].to(dtype)
+    shrink = torch.exp(torch.rand(anchor.shape[0], 1, generator=gen, dtype=dtype) * math.log(0.01))
+    anchor = anchor * shrink
+    size = (anchor / sadp_actor.scale).norm(dim=-1, keepdim=True) + 0.01  # |x / x_scale|, floored
     with torch.no_grad():
         anchor_u = sadp_actor(anchor)
 
@@ -132,13 +144,25 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
         excess = safe_cost(cstates[near], actor) - bound[near] if near.numel() else torch.zeros(0, dtype=dtype)
         loss = cost(actor) + r.penalty * (torch.relu(excess) ** 2).sum()
         if r.proximal > 0:  # SADP's policy away from the path from x0, where the cost gives no weight
-            loss = loss + r.proximal * ((actor(anchor) - anchor_u) ** 2).sum(-1).mean()
+            loss = loss + r.proximal * (((actor(anchor) - anchor_u) / size) ** 2).sum(-1).mean()
         return loss
 
+    rounds, candidates = 0, torch.arange(cstates.shape[0])
+
     def choose_near() -> torch.Tensor:
-        """The constraint states near their bound (the others add no gradient while they stay below it)."""
+        """The constraint states near their bound (the others add no gradient while they stay below it), chosen
+        among the candidates: every state each fifth round, else those found within 4 * active of their bound
+        then (J_c over all of them was a fifth of the refinement's time)."""
+        nonlocal rounds, candidates
         with torch.no_grad():
-            return torch.nonzero(safe_cost(cstates, actor) > bound - r.active).squeeze(-1)
+            if rounds % 5 == 0:
+                candidates = torch.arange(cstates.shape[0])
+            gap = safe_cost(cstates[candidates], actor) - bound[candidates]
+            if rounds % 5 == 0:
+                candidates = candidates[gap > -4 * r.active]
+                gap = gap[gap > -4 * r.active]
+            rounds += 1
+            return candidates[gap > -r.active]
 
     evals, bar = 0, tqdm(total=r.steps, desc="refine", unit="eval", disable=not progress)
 
@@ -179,7 +203,7 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
             while evals < r.steps:
                 near = choose_near()
                 opt.param_groups[0]["max_eval"] = r.steps - evals
-                start = float(opt.step(closure))
+                start = float(opt.step(closure).detach())
                 if opt.state[first]["prev_loss"] < start - 1e-12:  # it made progress
                     fresh = False
                 elif fresh:  # no progress from a fresh history: nothing left to gain
