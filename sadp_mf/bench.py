@@ -70,10 +70,12 @@ def bench_latency(cfg: Config, calls: int = 20000, mpc_steps: int = 100) -> dict
     from sadp_mf.policy import POLICY_FILE, load_policy, save_module
 
     torch.manual_seed(0)
+    # the experiment's deployed actor: the refined one's widths where the experiment refines, else SADP's
+    hidden = list(cfg.refine.hidden) if cfg.refine.steps and cfg.refine.hidden is not None else cfg.networks.actor
     actor = Actor(
         torch.tensor([0.348, 0.348]),
         torch.tensor(cfg.problem.input_bound),
-        cfg.networks.actor,
+        hidden,
         cfg.networks.actor_activation,
     ).double()
     with tempfile.TemporaryDirectory() as d:
@@ -97,6 +99,7 @@ def bench_latency(cfg: Config, calls: int = 20000, mpc_steps: int = 100) -> dict
         xm = eq67(xm, np.asarray(u).reshape(1), np.zeros(1))
     sadp_us, mpc_us = float(np.median(ns)) / 1e3, float(np.median(mpc_ns)) / 1e3
     return {
+        "sadp_policy": "2-" + "-".join(str(h) for h in hidden) + "-1",
         "sadp_policy_us_median": round(sadp_us, 2),
         "sadp_policy_us_p99": round(float(np.percentile(ns, 99)) / 1e3, 2),
         "mpc_us_median": round(mpc_us, 1),
