@@ -360,7 +360,8 @@ class RefineConfig(_Section):
     dtype: Literal["float32", "float64"] = "float32"
     """Precision of the refinement's rollouts (the actor, the model, the adversaries); the refined actor is
     returned in the learner's precision, and the report's costs and constraint states are the learner's own
-    model's in its own. float32 ran the J_c rollouts 1.7 times faster; its error (1e-7) is far below the
+    model's in its own (the proximal term's random shrink factors are drawn in it too, so the two precisions
+    refine from different anchors). float32 ran the J_c rollouts 1.7 times faster; its error (1e-7) is far below the
     constraint's resolution."""
     reselect: PositiveInt = 10
     """The penalised states are re-chosen every ``reselect`` Adam steps, or L-BFGS iterations (a round; its
@@ -382,7 +383,9 @@ class RefineConfig(_Section):
     """States of the proximal term (a fixed draw of the buffer's states inside the box)."""
     active: PositiveFloat = 0.03
     """Only the constraint states with J_c above bound - active are penalised, re-chosen as ``reselect``
-    says (the others add no gradient while they stay below their bound)."""
+    says (the others add no gradient while they stay below their bound); between the rounds that look at every
+    state (each fifth), only the states found within 4 * active of their bound then are looked at. The report
+    counts the states above their bound over all of them."""
     tolerance: Annotated[float, Field(le=0)] | None = None
     """The refinement's tightened box: its J_c is written for h <= tolerance (constraint.py) and bounded by it
     where the returned policy's own J_c is below it; None: constraint.tolerance. Model-free, constraint.tolerance

@@ -262,11 +262,15 @@ class EnsembleMean(nn.Module):
         dx = ens.dx_scale.double()  # the change's scale, folded into the output rows
         Ws = [W.detach().double() for W in ens.weights]
         bs = [b.detach().double().squeeze(1) for b in ens.biases]  # (E, out)
-        hidden = [torch.cat(list(Ws[0]), 0) * inv]  # (E * h_1, d)
-        hidden += [torch.block_diag(*W) for W in Ws[1:-1]]  # (E * h_k, E * h_{k-1})
+        if len(Ws) > 1:
+            hidden = [torch.cat(list(Ws[0]), 0) * inv]  # (E * h_1, d)
+            hidden += [torch.block_diag(*W) for W in Ws[1:-1]]  # (E * h_k, E * h_{k-1})
+            out = torch.cat(list(Ws[-1]), 1) / E  # mean_e W_L^e h^e, (n, E h_L)
+        else:  # no hidden layer: the output layer is linear in z, like the skip
+            hidden, out = [], Ws[0].mean(0) * inv
         self.hidden_biases = [b.reshape(-1).to(dtype) for b in bs[:-1]]
         self.hidden_weights = [W.to(dtype) for W in hidden]
-        self.out_weight = (torch.cat(list(Ws[-1]), 1) / E * dx[:, None]).to(dtype)  # mean_e W_L^e h^e, (n, E h_L)
+        self.out_weight = (out * dx[:, None]).to(dtype)
         self.skip_weight = (ens.skip_weight.detach().double().mean(0) * inv * dx[:, None]).to(dtype)  # (n, d)
         skip_b = ens.skip_bias.detach().double().squeeze(1).mean(0)
         self.out_bias = ((skip_b + bs[-1].mean(0)) * dx).to(dtype)  # (n,)

@@ -149,7 +149,7 @@ def test_actor_offset_once_gives_the_same_actions_and_gradients():
     assert actor._offset is None
 
 
-@pytest.mark.parametrize("hidden", [[32], [16, 8]])
+@pytest.mark.parametrize("hidden", [[32], [16, 8], []])
 def test_ensemble_mean_is_the_ensembles_prediction_as_one_wide_net(hidden):
     """EnsembleMean (the members side by side, block-diagonal deeper layers, scalings folded in) predicts what
     the ensemble's mean does, to rounding in float64 and to float32's resolution in float32, and passes the
@@ -168,4 +168,4 @@ def test_ensemble_mean_is_the_ensembles_prediction_as_one_wide_net(hidden):
     assert torch.allclose(fx, gx, atol=1e-10) and torch.allclose(fu, gu, atol=1e-10)
     single = model.mean_model(torch.float32)(x.float(), u.float(), w.float())
     assert single.dtype == torch.float32 and float((single.double() - exact).detach().abs().max()) < 1e-5
-    assert not any(p.requires_grad for p in wide.parameters())  # a snapshot: nothing of it is trained
+    assert not any(W.requires_grad for W in wide.hidden_weights + [wide.out_weight])  # a snapshot, fixed

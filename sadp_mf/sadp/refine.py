@@ -126,7 +126,7 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
 
     with torch.no_grad():
         bound = torch.clamp(safe_cost(cstates, sadp_actor), min=tolerance)
-        before = float(cost(actor))
+    start_actor = copy.deepcopy(actor).to(own_dtype)  # for the report: the start, in the learner's model
     near = torch.zeros(0, dtype=torch.long)
 
     # the proximal term's states: a fixed draw of the buffer's states inside the box, each scaled towards the
@@ -134,7 +134,7 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
     # the state's size, so that SADP's gain near the origin is held as firmly as its actions at the box's edge
     inside = learner.inside_states
     anchor = inside[torch.randperm(inside.shape[0], generator=gen)[: r.proximal_states]].to(dtype)
-    shrink = torch.exp(torch.rand(anchor.shape[0], 1, generator=gen, dtype=dtype) * math.log(0.01))
+    shrink = torch.exp(torch.rand(anchor.shape[0], 1, generator=gen, dtype=dtype) * math.log(0.01))  # in dtype
     anchor = anchor * shrink
     size = (anchor / sadp_actor.scale).norm(dim=-1, keepdim=True) + 0.01  # |x / x_scale|, floored
     with torch.no_grad():
@@ -172,7 +172,9 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
         evals += 1
         bar.update()
         if not torch.isfinite(loss):
-            raise DivergenceError(f"refinement evaluation {evals}: loss {float(loss)} (try a smaller refine.lr)")
+            raise DivergenceError(
+                f"refinement evaluation {evals}: loss {float(loss)} (try refine.optimizer: adam, a smaller refine.lr)"
+            )
         opt.zero_grad(set_to_none=True)
         loss.backward()
         return loss
@@ -193,7 +195,7 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
                 return torch.optim.LBFGS(
                     actor.parameters(),
                     lr=1.0,
-                    max_iter=r.reselect,
+                    max_iter=max(2, r.reselect),
                     history_size=r.history,
                     line_search_fn="strong_wolfe",
                 )
@@ -204,7 +206,9 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
                 near = choose_near()
                 opt.param_groups[0]["max_eval"] = r.steps - evals
                 start = float(opt.step(closure).detach())
-                if opt.state[first]["prev_loss"] < start - 1e-12:  # it made progress
+                # progress: the loss at the start of the round's last iteration below the round's start (a
+                # round has at least two iterations, so a round that gained only in its last is judged stalled)
+                if opt.state[first].get("prev_loss", start) < start - 1e-12:
                     fresh = False
                 elif fresh:  # no progress from a fresh history: nothing left to gain
                     break
@@ -224,7 +228,7 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
         own_jc = learner._model_safe_cost(learner.cstates, learner.actor, level=tolerance)
         own_bound = torch.clamp(own_jc, min=tolerance)
         excess = learner._model_safe_cost(learner.cstates, refined, level=tolerance) - own_bound
-        sadp_cost, after = own_cost(learner.actor), own_cost(refined)
+        sadp_cost, before, after = own_cost(learner.actor), own_cost(start_actor), own_cost(refined)
         x = x0_own
         calm = torch.zeros(1, w_dim, dtype=own_dtype)
         for _ in range(cfg.eval_steps):  # where the learner's model puts the refined closed loop at the end
