@@ -40,8 +40,8 @@ pim:
 refine:
   # Beyond the paper: after SADP, the cost from x0 minimised through eq. (67), the constraint states' J_c by its
   # rollouts kept at their bounds (sadp/refine.py), on a 2-64-64-1 actor distilled from SADP's: 300 L-BFGS
-  # evaluations (under a minute), horizon 150 (the default). The figures: README, "The
-  # refinement from x0".
+  # evaluations (under a minute), horizon 150 (the default). Figures: README, "The experiments as they
+  # run".
   steps: 300
   hidden: [64, 64]
   tolerance: -0.01         # a margin for the plant's difference from eq. (67) (0.0 left 2 of 4000 failing per seed)

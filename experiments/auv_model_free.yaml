@@ -54,8 +54,8 @@ pim:
 refine:
   # Beyond the paper: after SADP, the cost from x0 minimised through the learned model (never eq. 67), the
   # constraint states' J_c by its rollouts kept at their bounds (sadp/refine.py), on a 2-64-64-1 actor distilled
-  # from SADP's: 300 L-BFGS evaluations (about a minute), horizon 150 (the default). The
-  # figures: README, "The refinement from x0".
+  # from SADP's: 300 L-BFGS evaluations (about a minute), horizon 150 (the default). Figures: README, "The
+  # experiments as they run".
   steps: 300
   hidden: [64, 64]
   tolerance: -0.01         # the rollouts need no margin for the J_c network's error, half of constraint.tolerance's

@@ -364,8 +364,8 @@ class RefineConfig(_Section):
     refine from different anchors). float32 ran the J_c rollouts 1.7 times faster; its error (1e-7) is far below the
     constraint's resolution."""
     reselect: PositiveInt = 10
-    """The penalised states are re-chosen every ``reselect`` Adam steps, or L-BFGS iterations (a round; its
-    history is kept across rounds unless one makes no progress, see sadp/refine.py)."""
+    """The penalised states are re-chosen every ``reselect`` Adam steps, or L-BFGS iterations (a round of at
+    least two; its history is kept across rounds unless one makes no progress, see sadp/refine.py)."""
     history: PositiveInt = 20
     """L-BFGS's history size."""
     lr: PositiveFloat = 1e-3

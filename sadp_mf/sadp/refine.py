@@ -19,9 +19,10 @@ a hair above their bound (the run reports how many and by how much); ``sadp-mf v
 the plant.
 
 The objective is deterministic, so L-BFGS (strong-Wolfe line search) is the default optimiser: it reached the
-cost of 1000 Adam steps in 300-400 evaluations (README). Its history is kept while the penalised states are
-re-chosen every ``refine.reselect`` iterations and restarted when a round makes no progress (the history of
-the earlier states then misleads it: one seed stalled 2 % above its later cost, measured). The rollouts run in
+model cost of 1000 Adam steps in 472 evaluations (seed 0, float64, README). Its history is kept while the
+penalised states are re-chosen every ``refine.reselect`` iterations and restarted when a round makes no
+progress (the history of the earlier states then misleads it: one seed stalled 2 % above its later cost,
+measured). The rollouts run in
 ``refine.dtype`` (float32 by default) through the learned ensemble's mean folded into one wide net
 (nets.EnsembleMean); the report's figures are the learner's own model's, in its own precision.
 
@@ -154,14 +155,14 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
         among the candidates: every state each fifth round, else those found within 4 * active of their bound
         then (J_c over all of them was a fifth of the refinement's time)."""
         nonlocal rounds, candidates
+        full, rounds = rounds % 5 == 0, rounds + 1
         with torch.no_grad():
-            if rounds % 5 == 0:
+            if full:
                 candidates = torch.arange(cstates.shape[0])
             gap = safe_cost(cstates[candidates], actor) - bound[candidates]
-            if rounds % 5 == 0:
-                candidates = candidates[gap > -4 * r.active]
-                gap = gap[gap > -4 * r.active]
-            rounds += 1
+            if full:
+                keep = gap > -4 * r.active
+                candidates, gap = candidates[keep], gap[keep]
             return candidates[gap > -r.active]
 
     evals, bar = 0, tqdm(total=r.steps, desc="refine", unit="eval", disable=not progress)
