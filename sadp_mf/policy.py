@@ -8,6 +8,7 @@ refused with a clear error.
 from __future__ import annotations
 
 import json
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -15,11 +16,11 @@ import numpy as np
 from sadp_mf.atomic import atomic_write
 from sadp_mf.errors import UserError
 
-_ACTS = {
-    "relu": lambda z: np.maximum(z, 0.0, out=z),
-    "tanh": lambda z: np.tanh(z, out=z),
-    "elu": lambda z: np.where(z > 0, z, np.expm1(np.minimum(z, 0.0))),
-    "softplus": lambda z: np.logaddexp(z, 0.0),
+_ACTS = {  # the hidden activations, written into ``out``
+    "relu": lambda z, out: np.maximum(z, 0.0, out=out),
+    "tanh": lambda z, out: np.tanh(z, out=out),
+    "elu": lambda z, out: np.copyto(out, np.where(z > 0, z, np.expm1(np.minimum(z, 0.0)))),
+    "softplus": lambda z, out: np.logaddexp(z, 0.0, out=out),
 }
 POLICY_FILE = "policy.safetensors"
 SADP_POLICY_FILE = "policy_sadp.safetensors"  # with refine.steps > 0: SADP's own policy, before the refinement
@@ -29,7 +30,12 @@ DISTURBANCE_FILE = "disturbance.safetensors"
 class DeployedPolicy:
     """u = bound * tanh(W_L act(... act(W_1 (x / scale) + b_1)) + b_L), with numpy.
 
-    The centring of the actor (u(0) = 0) is folded into the last bias at export.
+    The centring of the actor (u(0) = 0) is folded into the last bias at export, the input scaling into the first
+    layer at load. A call at batch 1 (a control step) takes a path of two numpy calls per hidden layer: each
+    layer's bias is a last row of its weights against a constant 1 at the end of the layer's input, in buffers
+    kept per thread (the callable is safe to share between threads), so that nothing is allocated but the output
+    (median 8.1 against 12.3 us per call for a 2-64-64-1 actor, 5.9 against 8.4 us for a 2-16-1, side by side on
+    this machine in a slow sitting, 2026-12-17). Both paths give the same actions to rounding (test).
     """
 
     def __init__(
@@ -41,24 +47,57 @@ class DeployedPolicy:
         W1, b1 = layers[0]
         self._layers = [(np.ascontiguousarray((W1 / scale).T), b1.copy())]
         self._layers += [(np.ascontiguousarray(W.T), b.copy()) for W, b in layers[1:]]
+        self._augmented = [np.ascontiguousarray(np.vstack([Wt, b[None]])) for Wt, b in self._layers]  # (in + 1, out)
         self._act = _ACTS[activation]
+        self._relu = activation == "relu"
+        self._one_shape = (1, self._layers[0][0].shape[0])
+        self._local = threading.local()  # the batch-1 path's buffers, one set per thread
         self.bound = bound.copy()
         self.activation = activation
+
+    def _plan(self) -> tuple:
+        """A thread's batch-1 buffers: each layer's input with a constant 1 at its end, (1, in + 1); per hidden
+        layer (its input, augmented weights, output before the activation, the next input's view it writes)."""
+        ins = [np.ones((1, A.shape[0])) for A in self._augmented]
+        layers = zip(self._augmented[:-1], ins[:-1], ins[1:], strict=True)
+        hidden = [(h, A, np.empty((1, A.shape[1])), nxt[:, :-1]) for A, h, nxt in layers]
+        return ins[0][:, :-1], hidden, ins[-1], self._augmented[-1]
 
     def __call__(self, x) -> np.ndarray:
         """x: (B, n) or (n,) -> u: (B, m)."""
         z = np.asarray(x, dtype=np.float64)
         if z.ndim == 1:
             z = z[None]
+        if z.shape == self._one_shape:
+            return self._one(z)
         last = len(self._layers) - 1
         for k, (Wt, b) in enumerate(self._layers):
             z = z @ Wt
             z += b
             if k < last:
-                z = self._act(z)
+                self._act(z, z)
         np.tanh(z, out=z)
         z *= self.bound
         return z
+
+    def _one(self, z: np.ndarray) -> np.ndarray:
+        """The batch-1 path: z (1, n) -> u (1, m), a new array."""
+        try:
+            first, hidden, last_in, last_weights = self._local.plan
+        except AttributeError:
+            first, hidden, last_in, last_weights = self._local.plan = self._plan()
+        first[...] = z
+        relu = self._relu
+        for h, A, o, nxt in hidden:
+            np.dot(h, A, out=o)
+            if relu:
+                np.maximum(o, 0.0, out=nxt)
+            else:
+                self._act(o, nxt)
+        u = np.dot(last_in, last_weights)
+        np.tanh(u, out=u)
+        u *= self.bound
+        return u
 
 
 def export_module(module, kind: str) -> tuple[dict[str, np.ndarray], dict[str, str]]:

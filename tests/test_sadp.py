@@ -135,6 +135,43 @@ def test_deployed_policy_matches_torch_actor(tmp_path):
     )
 
 
+@pytest.mark.parametrize(("hidden", "activation"), [([16], "relu"), ([64, 64], "relu"), ([8, 8], "tanh"), ([8], "elu")])
+def test_deployed_policy_batch_one_path_matches_batch_path(tmp_path, hidden, activation):
+    import threading
+
+    from sadp_mf.nets import Actor
+    from sadp_mf.policy import save_module
+
+    torch.manual_seed(0)
+    actor = Actor(torch.tensor([0.348, 0.348]), torch.tensor([0.79]), hidden, activation).double()
+    save_module(actor, tmp_path / "p.safetensors", "actor")
+    policy = load_file_policy(tmp_path / "p.safetensors")
+    x = np.random.default_rng(1).uniform(-0.4, 0.4, (50, 2))
+    batch = policy(x)  # the general path
+    ones = np.vstack([policy(x[i : i + 1]) for i in range(50)])  # the batch-1 path, its buffers reused
+    np.testing.assert_allclose(ones, batch, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(batch, actor(torch.as_tensor(x)).detach().numpy(), atol=1e-12)
+    first = policy(x[:1])
+    policy(x[1:2])
+    assert first[0, 0] == ones[0, 0]  # an earlier output is not a buffer the next call overwrites
+    np.testing.assert_allclose(policy(x[3]), batch[3:4], atol=1e-14)  # (n,) is a batch of one
+    with pytest.raises(ValueError):
+        policy(np.zeros((1, 1)))  # a wrong width is refused, not broadcast into the buffer
+
+    out: dict[int, np.ndarray] = {}
+
+    def worker(k: int) -> None:
+        out[k] = np.vstack([policy(x[i : i + 1]) for i in range(k, 50, 4) for _ in range(20)][::20])
+
+    threads = [threading.Thread(target=worker, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for k in range(4):  # threads calling one policy each get their own buffers
+        np.testing.assert_allclose(out[k], batch[k::4], atol=1e-14)
+
+
 def test_tampered_policy_is_refused(tmp_path):
     (tmp_path / "policy.safetensors").write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json}")
     with pytest.raises(UserError, match="policy"):
