@@ -383,3 +383,26 @@ def test_selection_screen_rejects_an_iterate_that_loses_a_state_the_initial_poli
     # if no candidate passes, the one that loses the fewest is returned, and the record says so
     sadp.candidates = [c for c in sadp.candidates if c["iteration"] == 2]
     assert sadp.select_policy() == 2 and sadp.screened[-1]["fallback"]
+
+
+def test_model_free_rollouts_use_the_ensemble_mean_and_follow_a_loaded_model():
+    from sadp_mf.nets import DynamicsEnsemble, EnsembleMean
+
+    sadp = smoke_learner(["mode=model_free"])
+    assert isinstance(sadp.dynamics, DynamicsEnsemble) and isinstance(sadp.source.model, EnsembleMean)
+    gen = torch.Generator().manual_seed(3)
+    x = (torch.rand(256, 2, generator=gen, dtype=torch.float64) * 2 - 1) * 0.348
+    u, w = sadp.actor(x), sadp.disturbance(x)
+
+    def gap() -> float:
+        with torch.no_grad():
+            return float((sadp.source.model(x, u, w) - sadp.dynamics(x, u, w)).abs().max())
+
+    step = float((sadp.dynamics(x, u, w) - x).abs().max())
+    assert gap() < 1e-6 * step  # the same function to the ensemble's float32 rounding
+    state = sadp.state_dict()
+    state["dynamics"] = {k: v * 1.1 if v.is_floating_point() else v for k, v in state["dynamics"].items()}
+    before = sadp.source.model(x, u, w)
+    sadp.load_state_dict(state)  # a resumed run: the rollouts follow the loaded model, not the fitted one
+    assert gap() < 1e-6 * step and float((sadp.source.model(x, u, w) - before).abs().max()) > 1e-3 * step
+    assert sadp.jc_fit.source is sadp.source  # the J_c fit's rollouts too

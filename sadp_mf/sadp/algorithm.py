@@ -28,7 +28,14 @@ from sadp_mf.sadp.constraint_fit import ConstraintFit, ConstraintFitWorker
 from sadp_mf.sadp.improvement import gradient_step, improve_policy, update_disturbance
 from sadp_mf.sadp.initial import fit_initial_actor, initial_gain
 from sadp_mf.sadp.pev import evaluate_policy, minibatches
-from sadp_mf.sadp.rollout import ModelSource, PlantSource, mc_horizon, model_safe_cost, rollout_targets
+from sadp_mf.sadp.rollout import (
+    ModelSource,
+    PlantSource,
+    mc_horizon,
+    model_safe_cost,
+    rollout_model,
+    rollout_targets,
+)
 
 DTYPE = torch.float64
 
@@ -96,7 +103,7 @@ class SADP:
         else:
             if dynamics is None:
                 raise ValueError("a dynamics model is needed (eq. 67 or the learned one)")
-            self.source = ModelSource(dynamics)
+            self.source = ModelSource(rollout_model(dynamics))
         self.dynamics = dynamics
         self.n_p = cfg.pev.n_p if cfg.pev.n_p is not None else mc_horizon(cfg.problem.gamma, cfg.pev.mc_tolerance)
         self.mc_returns = cfg.pev.n_p is None
@@ -254,7 +261,7 @@ class SADP:
         level = c.tolerance if level is None else level
         advs = self._adversaries(actor)
         return model_safe_cost(
-            x, actor, self.dynamics, advs, self.box, n_c=c.n_c, gamma_c=c.gamma_c, tau=c.temperature, level=level
+            x, actor, self.source.model, advs, self.box, n_c=c.n_c, gamma_c=c.gamma_c, tau=c.temperature, level=level
         )
 
     def safe_cost_now(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:
@@ -578,6 +585,7 @@ class SADP:
             getattr(self, k).load_state_dict(sd)
         if state["dynamics"] is not None and isinstance(self.dynamics, nn.Module):
             self.dynamics.load_state_dict(state["dynamics"])
+            self.source.model = rollout_model(self.dynamics)  # the J_c fit shares this source
         self.gen.set_state(state["generator"])
         self.iteration = int(state["iteration"])
         self.v_prev = float(state["v_prev"])

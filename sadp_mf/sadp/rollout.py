@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from sadp_mf.nets import DynamicsEnsemble
 from sadp_mf.plants.base import Plant, StateBox
 from sadp_mf.problem import Utility
 from sadp_mf.sadp.adversary import Blocks
@@ -41,6 +42,13 @@ class Rollouts:
     h0: torch.Tensor
     h_seq: torch.Tensor
     visited: torch.Tensor
+
+
+def rollout_model(dynamics: nn.Module) -> nn.Module:
+    """The dynamics as the policy iteration's rollouts use it: a learned ensemble, fixed after its fit, as its mean
+    folded into one wide MLP (nets.EnsembleMean, in the ensemble's precision: the same function to rounding, in a
+    third of the time); eq. (67) as it is."""
+    return dynamics.mean_model() if isinstance(dynamics, DynamicsEnsemble) else dynamics
 
 
 class ModelSource:
