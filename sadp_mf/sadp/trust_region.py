@@ -113,12 +113,15 @@ def _nnqp(S: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
     min ||A lam - y|| with A = E^1/2 V', y = -E^-1/2 V'p from S = V E V', factorised once (eigenvalues below
     1e-12 of the largest clipped: S from conjugate-gradient products can be slightly indefinite). The answer is
     checked against the optimality conditions (S lam + p >= 0, = 0 where lam > 0) and refined by a bounded
-    quasi-Newton solve if they fail (some SciPy versions' NNLS can stop short)."""
+    quasi-Newton solve if they fail (some SciPy versions' NNLS can stop short) of the same clipped problem as the
+    NNLS's (with S itself, slightly indefinite, the problem can be unbounded below: the solve overflowed to NaN,
+    test)."""
     from scipy.optimize import minimize, nnls
 
     e, V = np.linalg.eigh(S)
     root = np.sqrt(np.maximum(e, 1e-12 * max(float(e[-1]), 1e-300)))
     A, P = root[:, None] * V.T, V.T / root[:, None]
+    S_clipped = A.T @ A  # V max(E, floor) V', positive definite
 
     def solve(p: np.ndarray) -> np.ndarray:
         lam = nnls(A, -(P @ p), maxiter=50 * S.shape[0])[0]
@@ -127,7 +130,7 @@ def _nnqp(S: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
         if grad.min() >= -tol and float(np.abs(lam * grad).max()) <= tol * max(float(lam.max()), 1.0):
             return lam
         res = minimize(
-            lambda x: (0.5 * x @ S @ x + p @ x, S @ x + p),
+            lambda x: (0.5 * x @ S_clipped @ x + p @ x, S_clipped @ x + p),
             lam,
             jac=True,
             method="L-BFGS-B",
