@@ -16,12 +16,25 @@ import numpy as np
 from sadp_mf.atomic import atomic_write
 from sadp_mf.errors import UserError
 
-_ACTS = {  # the hidden activations, written into ``out``
-    "relu": lambda z, out: np.maximum(z, 0.0, out=out),
-    "tanh": lambda z, out: np.tanh(z, out=out),
-    "elu": lambda z, out: np.copyto(out, np.where(z > 0, z, np.expm1(np.minimum(z, 0.0)))),
-    "softplus": lambda z, out: np.logaddexp(z, 0.0, out=out),
-}
+
+def _relu(z: np.ndarray, out: np.ndarray) -> np.ndarray:
+    return np.maximum(z, 0.0, out=out)
+
+
+def _tanh(z: np.ndarray, out: np.ndarray) -> np.ndarray:
+    return np.tanh(z, out=out)
+
+
+def _elu(z: np.ndarray, out: np.ndarray) -> np.ndarray:
+    np.copyto(out, np.where(z > 0, z, np.expm1(np.minimum(z, 0.0))))
+    return out
+
+
+def _softplus(z: np.ndarray, out: np.ndarray) -> np.ndarray:
+    return np.logaddexp(z, 0.0, out=out)
+
+
+_ACTS = {"relu": _relu, "tanh": _tanh, "elu": _elu, "softplus": _softplus}  # hidden activations, into ``out``
 POLICY_FILE = "policy.safetensors"
 SADP_POLICY_FILE = "policy_sadp.safetensors"  # with refine.steps > 0: SADP's own policy, before the refinement
 DISTURBANCE_FILE = "disturbance.safetensors"
@@ -54,6 +67,15 @@ class DeployedPolicy:
         self._local = threading.local()  # the batch-1 path's buffers, one set per thread
         self.bound = bound.copy()
         self.activation = activation
+
+    def __getstate__(self) -> dict:  # copies and pickles leave the per-thread buffers behind
+        state = self.__dict__.copy()
+        del state["_local"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._local = threading.local()
 
     def _plan(self) -> tuple:
         """A thread's batch-1 buffers: each layer's input with a constant 1 at its end, (1, in + 1); per hidden

@@ -137,6 +137,8 @@ def test_deployed_policy_matches_torch_actor(tmp_path):
 
 @pytest.mark.parametrize(("hidden", "activation"), [([16], "relu"), ([64, 64], "relu"), ([8, 8], "tanh"), ([8], "elu")])
 def test_deployed_policy_batch_one_path_matches_batch_path(tmp_path, hidden, activation):
+    import copy
+    import pickle
     import threading
 
     from sadp_mf.nets import Actor
@@ -148,7 +150,9 @@ def test_deployed_policy_batch_one_path_matches_batch_path(tmp_path, hidden, act
     policy = load_file_policy(tmp_path / "p.safetensors")
     x = np.random.default_rng(1).uniform(-0.4, 0.4, (50, 2))
     batch = policy(x)  # the general path
+    assert not hasattr(policy._local, "plan")
     ones = np.vstack([policy(x[i : i + 1]) for i in range(50)])  # the batch-1 path, its buffers reused
+    assert hasattr(policy._local, "plan")  # the batch-1 path was taken (its buffers exist)
     np.testing.assert_allclose(ones, batch, rtol=0, atol=1e-14)
     np.testing.assert_allclose(batch, actor(torch.as_tensor(x)).detach().numpy(), atol=1e-12)
     first = policy(x[:1])
@@ -159,17 +163,22 @@ def test_deployed_policy_batch_one_path_matches_batch_path(tmp_path, hidden, act
         policy(np.zeros((1, 1)))  # a wrong width is refused, not broadcast into the buffer
 
     out: dict[int, np.ndarray] = {}
+    plans: dict[int, tuple] = {}
 
     def worker(k: int) -> None:
-        out[k] = np.vstack([policy(x[i : i + 1]) for i in range(k, 50, 4) for _ in range(20)][::20])
+        out[k] = np.vstack([policy(x[i : i + 1]) for i in range(k, 50, 4) for _ in range(20)])
+        plans[k] = policy._local.plan  # held, so that no two threads' buffers can share an address
 
     threads = [threading.Thread(target=worker, args=(k,)) for k in range(4)]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    for k in range(4):  # threads calling one policy each get their own buffers
-        np.testing.assert_allclose(out[k], batch[k::4], atol=1e-14)
+    for k in range(4):  # threads calling one policy each get their own buffers: every call's answer is right
+        np.testing.assert_allclose(out[k], np.repeat(batch[k::4], 20, axis=0), atol=1e-14)
+    assert len({id(plan) for plan in [*plans.values(), policy._local.plan]}) == 5
+    for clone in (copy.deepcopy(policy), pickle.loads(pickle.dumps(policy))):  # copies leave the buffers behind
+        np.testing.assert_allclose(clone(x[:1]), ones[:1], atol=0)
 
 
 def test_tampered_policy_is_refused(tmp_path):
@@ -191,11 +200,11 @@ def test_pim_state_distribution_puts_its_share_on_the_discounted_trajectory_from
 
     sadp = smoke_learner(["pim.initial_share=0.3", "pim.initial_horizon=20"])
     cfg = sadp.cfg
-    with torch.no_grad():  # the trajectory, rolled out here step by step through the same model
+    with torch.no_grad():  # the trajectory, rolled out here step by step through the learner's rollout model
         x = torch.tensor([cfg.problem.x0], dtype=torch.float64)
         traj = [x]
         for _ in range(19):
-            x = sadp.dynamics(x, sadp.actor(x), sadp.disturbance(x))
+            x = sadp.source.model(x, sadp.actor(x), sadp.disturbance(x))
             traj.append(x)
         traj = torch.cat(traj)
     seen = {}
@@ -263,13 +272,13 @@ def test_selected_policy_is_the_cheapest_admissible_iterate_by_the_learners_pred
 
     sadp = smoke_learner(["training.select=model_cost"])
     cfg = sadp.cfg
-    with torch.no_grad():  # the prediction, by hand: eval_steps through the learned model with w = 0
+    with torch.no_grad():  # the prediction, by hand: eval_steps through the rollout model with w = 0
         x, cost, zero = torch.tensor([cfg.problem.x0], dtype=torch.float64), 0.0, torch.zeros(1, 1, dtype=torch.float64)
         max_h = -1.0
         for t in range(cfg.eval_steps):
             u = sadp.actor(x)
             cost += cfg.problem.gamma**t * float(sadp.utility(x, u, zero))
-            x = sadp.dynamics(x, u, zero)
+            x = sadp.source.model(x, u, zero)
             max_h = max(max_h, float(sadp.box.h(x)))
     assert abs(sadp.predicted_cost()[0] - cost) < 1e-9 and abs(sadp.predicted_cost()[1] - max_h) < 1e-12
     # scripted predictions for iterations 1..5: 2 is the cheapest but leaves the box, 4 the cheapest admissible
@@ -362,7 +371,7 @@ def test_selection_screen_rejects_an_iterate_that_loses_a_state_the_initial_poli
             for w in (0.05, -0.05):
                 z, W = x.clone(), torch.full((x.shape[0], 1), w, dtype=torch.float64)
                 for _ in range(T):
-                    z = sadp.dynamics(z, sadp.actor(z), W)
+                    z = sadp.source.model(z, sadp.actor(z), W)
                     worst = torch.maximum(worst, sadp.box.h(z))
         return worst
 

@@ -299,14 +299,22 @@ def test_cutting_planes_add_the_pieces_that_rise_outside_the_bundle():
 def test_nonnegative_qp_of_a_slightly_indefinite_matrix_stays_finite():
     import warnings
 
+    import scipy.optimize
+
     from sadp_mf.sadp.trust_region import _nnqp
 
     # S from conjugate-gradient products can be slightly indefinite: here -1e-10 along e_2, where p < 0, so the
     # problem with S itself is unbounded below; the solve answers the clipped problem (eigenvalues floored at
-    # 1e-12 of the largest) that its NNLS solves, finite and without overflow (the fallback overflowed before)
+    # 1e-12 of the largest) that its NNLS solves, finite and without overflow (the fallback overflowed before),
+    # and NNLS's answer passes the clipped problem's conditions without the fallback
     S = np.array([[1.0, 0.0], [0.0, -1e-10]])
-    with warnings.catch_warnings():
+
+    def no_fallback(*args, **kwargs):
+        raise AssertionError("NNLS's answer of the clipped problem passes its own optimality conditions")
+
+    with warnings.catch_warnings(), pytest.MonkeyPatch.context() as mp:
         warnings.simplefilter("error")
+        mp.setattr(scipy.optimize, "minimize", no_fallback)
         lam = _nnqp(S)(np.array([-1.0, -1e-3]))
     np.testing.assert_allclose(lam, [1.0, 1e-3 / 1e-12], rtol=1e-6)  # the clipped optimum, -p_2 / floor
     lam = _nnqp(np.array([[2.0, 1.0], [1.0, 2.0]]))(np.array([-1.0, 1.0]))  # positive definite: the exact optimum

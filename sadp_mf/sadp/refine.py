@@ -24,7 +24,8 @@ penalised states are re-chosen every ``refine.reselect`` iterations and restarte
 progress (the history of the earlier states then misleads it: one seed stalled 2 % above its later cost,
 measured). The rollouts run in
 ``refine.dtype`` (float32 by default) through the learned ensemble's mean folded into one wide net
-(nets.EnsembleMean); the report's figures are the learner's own model's, in its own precision.
+(nets.EnsembleMean); the report's figures are the learner's own rollout model's (the one its policy iteration
+used: eq. (67), or the ensemble's mean in the ensemble's precision), with float64 states.
 
 The cost from x0 weighs only its own path, by gamma^t, and the utility's gradient vanishes near the origin, so
 nothing in it holds the policy elsewhere: refined policies stopped at |psi| 0.009-0.19 after 300 steps (a dead
@@ -220,11 +221,12 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
             q.requires_grad_(True)
         bar.close()
     refined = actor.to(own_dtype)
-    with torch.no_grad():  # the report, by the learner's own model in its own dtype
+    own_model = learner.source.model  # the learner's rollout model, as its J_c (_model_safe_cost) uses it
+    with torch.no_grad():  # the report, by the learner's own rollout model in its own dtype
         x0_own = x0.to(own_dtype)
 
         def own_cost(a: Actor) -> float:
-            return float(cost_from_x0(a, learner.dynamics, learner.utility, x0_own, w_dim, r.horizon, p.gamma))
+            return float(cost_from_x0(a, own_model, learner.utility, x0_own, w_dim, r.horizon, p.gamma))
 
         own_jc = learner._model_safe_cost(learner.cstates, learner.actor, level=tolerance)
         own_bound = torch.clamp(own_jc, min=tolerance)
@@ -233,7 +235,7 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
         x = x0_own
         calm = torch.zeros(1, w_dim, dtype=own_dtype)
         for _ in range(cfg.eval_steps):  # where the learner's model puts the refined closed loop at the end
-            x = learner.dynamics(x, refined(x), calm)
+            x = own_model(x, refined(x), calm)
     report = {
         "steps": r.steps,
         "optimizer": r.optimizer,

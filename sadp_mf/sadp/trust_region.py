@@ -112,10 +112,11 @@ def _nnqp(S: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
     """p -> argmin_{lam >= 0} 1/2 lam'S lam + p'lam for a symmetric PSD S (K, K): the non-negative least squares
     min ||A lam - y|| with A = E^1/2 V', y = -E^-1/2 V'p from S = V E V', factorised once (eigenvalues below
     1e-12 of the largest clipped: S from conjugate-gradient products can be slightly indefinite). The answer is
-    checked against the optimality conditions (S lam + p >= 0, = 0 where lam > 0) and refined by a bounded
-    quasi-Newton solve if they fail (some SciPy versions' NNLS can stop short) of the same clipped problem as the
-    NNLS's (with S itself, slightly indefinite, the problem can be unbounded below: the solve overflowed to NaN,
-    test)."""
+    checked against the optimality conditions of that clipped problem (S_c lam + p >= 0, = 0 where lam > 0) and
+    refined by a bounded quasi-Newton solve of it if they fail (some SciPy versions' NNLS can stop short). Both
+    are the clipped problem's: with S itself, slightly indefinite, the problem can be unbounded below (the
+    fallback overflowed to NaN), and NNLS's exact answer would fail S's conditions and run the fallback every
+    time (test)."""
     from scipy.optimize import minimize, nnls
 
     e, V = np.linalg.eigh(S)
@@ -125,8 +126,8 @@ def _nnqp(S: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
 
     def solve(p: np.ndarray) -> np.ndarray:
         lam = nnls(A, -(P @ p), maxiter=50 * S.shape[0])[0]
-        grad = S @ lam + p
-        tol = 1e-7 * max(float(np.abs(p).max()), float(np.abs(S @ lam).max()), 1e-300)
+        grad = S_clipped @ lam + p
+        tol = 1e-7 * max(float(np.abs(p).max()), float(np.abs(S_clipped @ lam).max()), 1e-300)
         if grad.min() >= -tol and float(np.abs(lam * grad).max()) <= tol * max(float(lam.max()), 1.0):
             return lam
         res = minimize(
