@@ -253,8 +253,9 @@ class SADP:
             self.worker = None
 
     def _model_safe_cost(self, x: torch.Tensor, actor: nn.Module, level: float | None = None) -> torch.Tensor:
-        """J_c(x), the max over the adversaries of N_c-step rollouts through the learner's model (eq. (67)
-        model-based, the learned one in a model-free refinement), differentiable in the actor (rollout.py).
+        """J_c(x), the max over the adversaries of N_c-step rollouts through the learner's rollout model (eq. (67)
+        model-based; model-free, the learned ensemble's folded mean, for the refinement's report), differentiable
+        in the actor (rollout.py).
         ``level``: the tightened box of the CBF condition (constraint.py), default constraint.tolerance.
         (B, n) -> (B,)."""
         c = self.cfg.constraint

@@ -45,9 +45,9 @@ from tqdm import tqdm
 
 from sadp_mf.config import Config
 from sadp_mf.errors import DivergenceError
-from sadp_mf.nets import Actor, DynamicsEnsemble
+from sadp_mf.nets import Actor
 from sadp_mf.sadp.adversary import adversaries
-from sadp_mf.sadp.rollout import model_safe_cost
+from sadp_mf.sadp.rollout import model_safe_cost, rollout_model
 
 
 def distil(
@@ -99,10 +99,7 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
     tolerance = c.tolerance if r.tolerance is None else r.tolerance
     dtype, own_dtype = getattr(torch, r.dtype), next(learner.actor.parameters()).dtype
     # the refinement's copies, in refine.dtype: the model (the ensemble's mean as one wide net), the adversaries
-    if isinstance(learner.dynamics, DynamicsEnsemble):
-        model = learner.dynamics.mean_model(dtype)
-    else:
-        model = learner.dynamics  # eq. (67): dtype-generic arithmetic
+    model = rollout_model(learner.dynamics, dtype)
     disturbance, w_bound = copy.deepcopy(learner.disturbance).to(dtype), learner.w_bound.to(dtype)
     w_dim = w_bound.numel()
     sadp_actor = copy.deepcopy(learner.actor).to(dtype)
@@ -181,9 +178,6 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
         loss.backward()
         return loss
 
-    model_params = [q for q in learner.dynamics.parameters() if q.requires_grad]  # eq. (67) has none
-    for q in model_params:  # the gradient is the actor's only: none is computed for the (fixed) model
-        q.requires_grad_(False)
     try:
         if r.optimizer == "adam":
             opt = torch.optim.Adam(actor.parameters(), lr=r.lr)
@@ -217,8 +211,6 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
                 else:  # no progress: the history of the earlier penalised states misleads it; restart it
                     opt, fresh = lbfgs(), True
     finally:
-        for q in model_params:
-            q.requires_grad_(True)
         bar.close()
     refined = actor.to(own_dtype)
     own_model = learner.source.model  # the learner's rollout model, as its J_c (_model_safe_cost) uses it

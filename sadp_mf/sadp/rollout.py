@@ -44,12 +44,12 @@ class Rollouts:
     visited: torch.Tensor
 
 
-def rollout_model(dynamics: nn.Module) -> nn.Module:
-    """The dynamics as the policy iteration's rollouts use it: a learned ensemble, fixed after its fit, as its mean
-    folded into one wide MLP (nets.EnsembleMean, in the ensemble's precision: the same function to rounding, one
-    matrix product per layer instead of the members' batched ones and their mean; the model-free PI iteration
-    1.94 -> 1.75 s in the learner's process, measured); eq. (67) as it is."""
-    return dynamics.mean_model() if isinstance(dynamics, DynamicsEnsemble) else dynamics
+def rollout_model(dynamics: nn.Module, dtype: torch.dtype | None = None) -> nn.Module:
+    """The dynamics as rollouts use it: a learned ensemble, fixed after its fit, as its mean folded into one wide
+    MLP (nets.EnsembleMean, in ``dtype``, default the ensemble's: the same function to rounding, one matrix
+    product per layer instead of the members' batched ones and their mean; the model-free PI iteration 1.94 ->
+    1.75 s in the learner's process, measured); eq. (67) as it is (dtype-generic arithmetic)."""
+    return dynamics.mean_model(dtype) if isinstance(dynamics, DynamicsEnsemble) else dynamics
 
 
 class ModelSource:
