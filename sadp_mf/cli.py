@@ -159,11 +159,21 @@ def verify(
     kernel: Annotated[
         str, typer.Option(help="plant | model: the plant's kernel, or (model-based) its intersection with eq. (67)'s")
     ] = "plant",
+    optimality: Annotated[
+        int, typer.Option(help="also the optimality gap over N kernel states against each one's optimum (0: off)")
+    ] = 0,
+    policy: Annotated[
+        str | None, typer.Option(help="a policy file of DIR instead of policy.safetensors (policy_sadp.safetensors)")
+    ] = None,
 ) -> None:
-    """Monte-Carlo safety check of a run: N closed loops on the MuJoCo plant from the viability kernel; JSON."""
+    """Monte-Carlo safety check of a run: N closed loops on the MuJoCo plant from the viability kernel; with
+    --optimality, the gap to each state's own optimum too (and DIR/optimality.png); JSON."""
     from sadp_mf.verify import verify_run
 
-    typer.echo(json.dumps(verify_run(directory, states, disturbance, steps, seed, kernel=kernel), indent=2))
+    report = verify_run(
+        directory, states, disturbance, steps, seed, kernel=kernel, optimality=optimality, policy_file=policy
+    )
+    typer.echo(json.dumps(report, indent=2))
 
 
 @app.command()

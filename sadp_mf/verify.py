@@ -95,6 +95,8 @@ def verify_run(
     threads: int = 2,
     cache: bool = True,
     kernel: str = "plant",
+    optimality: int = 0,
+    policy_file: str | None = None,
 ) -> dict:
     """Closed-loop Monte-Carlo safety check of a run directory; returns the report as a dict (no printing).
 
@@ -109,6 +111,9 @@ def verify_run(
         threads: threads of the MuJoCo rollout pool.
         cache: keep the kernel in DIR/viability-<key>.npz and reuse it.
         kernel: plant | model (see the module docstring; model only for a model-based run).
+        optimality: N > 0 adds the optimality gap over N kernel states (``sadp_mf.optimality``) under
+            ``optimality`` and writes DIR/optimality.png (the gap over the (psi, r) plane).
+        policy_file: a policy file in DIR to check instead of policy.safetensors (e.g. policy_sadp.safetensors).
 
     Returns:
         dict with ``states``, ``violations`` (runs with any violation), ``violation_rate``,
@@ -126,6 +131,8 @@ def verify_run(
         raise UserError(f"--steps {steps}: must be >= 1")
     if seed < 0:
         raise UserError(f"--seed {seed}: must be >= 0")
+    if optimality < 0:
+        raise UserError(f"--optimality {optimality}: must be >= 0")
     if kernel not in ("plant", "model"):
         raise UserError(f"--kernel {kernel!r}: expected plant or model")
     spec = parse_spec(disturbance_spec)
@@ -138,10 +145,15 @@ def verify_run(
     # imported after the checks above, so that a user mistake is reported without loading torch and MuJoCo
     from sadp_mf.evaluate import closed_loop, violations
     from sadp_mf.plants.auv import make_plant
-    from sadp_mf.policy import load_disturbance, load_policy
+    from sadp_mf.policy import load_disturbance, load_file_policy, load_policy
     from sadp_mf.viability import viable_kernel
 
-    policy = load_policy(directory)
+    if policy_file is not None:
+        if Path(policy_file).name != policy_file or not (directory / policy_file).is_file():
+            raise UserError(f"--policy {policy_file!r}: not a file in {directory}")
+        policy = load_file_policy(directory / policy_file)
+    else:
+        policy = load_policy(directory)
     worst = load_disturbance(directory) if spec.kind == "policy" else None
     amplitude, note = kernel_amplitude(spec, cfg)
 
@@ -159,6 +171,14 @@ def verify_run(
     bad = violations(traj, cfg) > 0
     k = int(bad.sum())
     disc = cfg.problem.gamma ** np.arange(steps)
+    extra = {}
+    if optimality:
+        from sadp_mf.optimality import optimality_report, plot_gap_map, public
+
+        rep = optimality_report(cfg, policy, optimality, steps=steps, seed=seed, kernel_cache=cache_dir)
+        name = "optimality.png" if policy_file is None else f"optimality-{Path(policy_file).stem}.png"
+        plot_gap_map(rep, directory / name)
+        extra = {"optimality": public(rep)}
     return {
         "states": states,
         "violations": k,
@@ -172,4 +192,5 @@ def verify_run(
         "seed": seed,
         "viable_fraction": viable.viable_fraction,
         "kernel": f"{viable.describe()}; {note}",
+        **extra,
     }

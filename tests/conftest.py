@@ -6,6 +6,10 @@ import pytest
 import torch
 
 os.environ.setdefault("MUJOCO_GL", "disable")
+if "SADP_MF_CACHE" not in os.environ:  # the optimality references of the tests stay out of the user's cache
+    import tempfile
+
+    os.environ["SADP_MF_CACHE"] = tempfile.mkdtemp(prefix="sadp-mf-test-cache-")
 
 from sadp_mf.config import load_config  # noqa: E402
 

@@ -337,6 +337,112 @@ def _rk4_period(c: PlantConstants, x: ca.SX, u: ca.SX, substeps: int) -> ca.SX:
     return x
 
 
+class ReferenceNLP:
+    """The constrained open-loop optimum on the plant (ODE eq. 66 with the MJCF's constants), w = 0, as one
+    multiple-shooting NLP built once and parameterised by the start state (solve it from many states).
+
+    min sum_{t<T} gamma^t U(x_t, u_t, 0) (eq. 3), x_{t+1} = RK4 of eq. (66) over one control period, |u_t| <= u_bar,
+    and for t = 1..T the hard state box tightened by ``margin`` (absolute, in the components' units),
+    |x_{t,i}| <= b_i - margin; ``unconstrained=True`` drops the state box.
+
+    Args:
+        cfg: the experiment (problem and plant sections; plant overrides are honoured).
+        horizon: number of control steps T.
+        margin: tightening of the hard state bounds.
+        unconstrained: drop the state box (input bound kept).
+        kernel: a robust viability kernel (``sadp_mf.viability.Kernel``) for |w| <= A: the states x_1..x_T must
+            also lie in it, L(r_t) <= psi_t <= U(r_t) (linear interpolation of its rows; the kernel's own cell rule
+            is slightly stricter). This is the robust optimum: the cheapest nominal trajectory from every state of
+            which some input keeps the box against every disturbance |w| <= A.
+        substeps: RK4 steps per control period.
+        tol, max_iter: IPOPT settings.
+    """
+
+    def __init__(
+        self,
+        cfg: Config,
+        horizon: int = 200,
+        margin: float = 0.0,
+        *,
+        unconstrained: bool = False,
+        kernel=None,
+        substeps: int = 8,
+        tol: float = 1e-10,
+        max_iter: int = 1000,
+    ):
+        c = PlantConstants.from_model(load_model(cfg.plant.xml, cfg.plant.overrides))
+        q = np.asarray(cfg.problem.Q, dtype=float)
+        r = np.asarray(cfg.problem.R, dtype=float)
+        bounds = _Bounds.of(cfg, margin)
+        self.u_bar = float(cfg.problem.input_bound[0])
+        gamma = cfg.problem.gamma
+        T = self.horizon = horizon
+
+        xs, us = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
+        self.F = ca.Function("F", [xs, us], [_rk4_period(c, xs, us[0], substeps)])
+        L = ca.Function("L", [xs, us], [_stage_cost(xs, us, q, r, bounds)])
+        X = ca.SX.sym("X", 2, T + 1)
+        U = ca.SX.sym("U", 1, T)
+        P = ca.SX.sym("x_init", 2)
+        J = 0
+        g = [X[:, 0] - P]
+        for t in range(T):
+            J += gamma**t * L(X[:, t], U[:, t])  # discounted eq. (3)
+            g.append(X[:, t + 1] - self.F(X[:, t], U[:, t]))  # eq. (66), one control period
+        self.nx = nx = 2 * (T + 1)
+        self.lbx = np.full(nx + T, -np.inf)
+        self.ubx = np.full(nx + T, np.inf)
+        self.lbx[nx:], self.ubx[nx:] = -self.u_bar, self.u_bar
+        if not unconstrained:
+            for i, b in bounds.hard:
+                self.lbx[2 + i : nx : 2], self.ubx[2 + i : nx : 2] = -b, b
+        self.lbg, self.ubg = [0.0] * (2 * (T + 1)), [0.0] * (2 * (T + 1))
+        if kernel is not None:
+            rows = np.asarray(kernel.r_nodes, dtype=float)
+            big = float(kernel.bounds[0]) + 1.0  # an empty row (L = +inf, U = -inf) as finite values the NLP can use
+            lower = np.nan_to_num(np.asarray(kernel.lower, dtype=float), posinf=big, neginf=-big)
+            upper = np.nan_to_num(np.asarray(kernel.upper, dtype=float), posinf=big, neginf=-big)
+            lo = ca.interpolant("kernel_lower", "linear", [rows], lower)
+            hi = ca.interpolant("kernel_upper", "linear", [rows], upper)
+            for t in range(1, T + 1):
+                g += [X[0, t] - lo(X[1, t]), hi(X[1, t]) - X[0, t]]  # L(r) <= psi <= U(r)
+                self.lbg += [0.0, 0.0]
+                self.ubg += [np.inf, np.inf]
+        self.solver = ca.nlpsol(
+            "reference",
+            "ipopt",
+            {"x": ca.vertcat(ca.vec(X), ca.vec(U)), "f": J, "g": ca.vertcat(*g), "p": P},
+            _ipopt_options(max_iter, tol),
+        )
+        _, self.K = terminal_lqr(cfg)
+
+    def solve(self, x0: np.ndarray) -> dict:
+        """The optimum from x0 (2,): dict with ``discounted_cost``, ``states`` (T+1, 2), ``inputs`` (T,),
+        ``max_abs_psi``, ``min_psi``, ``status`` (IPOPT return status), ``success``."""
+        T, nx = self.horizon, self.nx
+        x_init = np.asarray(x0, dtype=float).reshape(2)
+        # initial guess: the clipped discounted-LQR rollout of the plant, projected into the box
+        Xg, Ug = np.empty((T + 1, 2)), np.empty(T)
+        Xg[0] = x_init
+        for t in range(T):
+            Ug[t] = np.clip(-(self.K @ Xg[t])[0], -self.u_bar, self.u_bar)
+            Xg[t + 1] = np.asarray(self.F(Xg[t], Ug[t])).ravel()
+        z0 = np.concatenate([np.clip(Xg.ravel(), self.lbx[:nx], self.ubx[:nx]), Ug])
+        sol = self.solver(x0=z0, p=x_init, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg)
+        status = self.solver.stats()["return_status"]
+        z = np.asarray(sol["x"]).ravel()
+        states = z[:nx].reshape(T + 1, 2)
+        return {
+            "discounted_cost": float(sol["f"]),
+            "states": states,
+            "inputs": z[nx:],
+            "max_abs_psi": float(np.max(np.abs(states[:, 0]))),
+            "min_psi": float(np.min(states[:, 0])),
+            "status": status,
+            "success": status in _OK,
+        }
+
+
 def reference_optimum(
     cfg: Config,
     x0: np.ndarray | None = None,
@@ -349,96 +455,11 @@ def reference_optimum(
     tol: float = 1e-10,
     max_iter: int = 1000,
 ) -> dict:
-    """The constrained open-loop optimum from x0 on the plant (ODE eq. 66 with the MJCF's constants), w = 0.
-
-    Multiple-shooting NLP: min sum_{t<horizon} gamma^t U(x_t, u_t, 0) (eq. 3), x_{t+1} = RK4 of eq. (66) over one
-    control period, |u_t| <= u_bar, and for t = 1..horizon the hard state box tightened by ``margin`` (absolute,
-    in the components' units), |x_{t,i}| <= b_i - margin; ``unconstrained=True`` drops the state box.
-
-    Args:
-        cfg: the experiment (problem and plant sections; plant overrides are honoured).
-        x0: (2,) start state; None uses ``cfg.problem.x0``.
-        horizon: number of control steps T.
-        margin: tightening of the hard state bounds.
-        unconstrained: drop the state box (input bound kept).
-        kernel: a robust viability kernel (``sadp_mf.viability.Kernel``) for |w| <= A: the states x_1..x_T must
-            also lie in it, L(r_t) <= psi_t <= U(r_t) (linear interpolation of its rows; the kernel's own cell rule
-            is slightly stricter). This is the robust
-            optimum: the cheapest nominal trajectory from every state of which some input keeps the box against
-            every disturbance |w| <= A, a lower bound on the nominal cost of any robustly safe policy.
-        substeps: RK4 steps per control period.
-        tol, max_iter: IPOPT settings.
-
-    Returns:
-        dict with ``discounted_cost`` (float), ``states`` (T+1, 2), ``inputs`` (T,), ``max_abs_psi`` (float),
-        ``min_psi`` (float), ``solve_seconds`` (float, build + solve), ``status`` (IPOPT return status),
-        ``success`` (bool).
-    """
+    """The constrained open-loop optimum from x0 (None: ``cfg.problem.x0``) on the plant: ``ReferenceNLP`` built
+    and solved once. Returns its ``solve`` dict plus ``solve_seconds`` (build + solve)."""
     t_start = time.perf_counter()
-    c = PlantConstants.from_model(load_model(cfg.plant.xml, cfg.plant.overrides))
-    x_init = np.asarray(cfg.problem.x0 if x0 is None else x0, dtype=float).reshape(2)
-    q = np.asarray(cfg.problem.Q, dtype=float)
-    r = np.asarray(cfg.problem.R, dtype=float)
-    bounds = _Bounds.of(cfg, margin)
-    u_bar = float(cfg.problem.input_bound[0])
-    gamma = cfg.problem.gamma
-    T = horizon
-
-    xs, us = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
-    F = ca.Function("F", [xs, us], [_rk4_period(c, xs, us[0], substeps)])
-    L = ca.Function("L", [xs, us], [_stage_cost(xs, us, q, r, bounds)])
-    X = ca.SX.sym("X", 2, T + 1)
-    U = ca.SX.sym("U", 1, T)
-    J = 0
-    g = [X[:, 0] - x_init]
-    for t in range(T):
-        J += gamma**t * L(X[:, t], U[:, t])  # discounted eq. (3)
-        g.append(X[:, t + 1] - F(X[:, t], U[:, t]))  # eq. (66), one control period
-    nx = 2 * (T + 1)
-    lbx = np.full(nx + T, -np.inf)
-    ubx = np.full(nx + T, np.inf)
-    lbx[nx:], ubx[nx:] = -u_bar, u_bar
-    if not unconstrained:
-        for i, b in bounds.hard:
-            lbx[2 + i : nx : 2], ubx[2 + i : nx : 2] = -b, b
-    lbg, ubg = [0.0] * (2 * (T + 1)), [0.0] * (2 * (T + 1))
-    if kernel is not None:
-        rows = np.asarray(kernel.r_nodes, dtype=float)
-        big = float(kernel.bounds[0]) + 1.0  # an empty row (L = +inf, U = -inf) as finite values the NLP can use
-        lower = np.nan_to_num(np.asarray(kernel.lower, dtype=float), posinf=big, neginf=-big)
-        upper = np.nan_to_num(np.asarray(kernel.upper, dtype=float), posinf=big, neginf=-big)
-        lo = ca.interpolant("kernel_lower", "linear", [rows], lower)
-        hi = ca.interpolant("kernel_upper", "linear", [rows], upper)
-        for t in range(1, T + 1):
-            g += [X[0, t] - lo(X[1, t]), hi(X[1, t]) - X[0, t]]  # L(r) <= psi <= U(r)
-            lbg += [0.0, 0.0]
-            ubg += [np.inf, np.inf]
-    solver = ca.nlpsol(
-        "reference",
-        "ipopt",
-        {"x": ca.vertcat(ca.vec(X), ca.vec(U)), "f": J, "g": ca.vertcat(*g)},
-        _ipopt_options(max_iter, tol),
+    nlp = ReferenceNLP(
+        cfg, horizon, margin, unconstrained=unconstrained, kernel=kernel, substeps=substeps, tol=tol, max_iter=max_iter
     )
-    # initial guess: the clipped discounted-LQR rollout of the plant, projected into the box
-    _, K = terminal_lqr(cfg)
-    Xg, Ug = np.empty((T + 1, 2)), np.empty(T)
-    Xg[0] = x_init
-    for t in range(T):
-        Ug[t] = np.clip(-(K @ Xg[t])[0], -u_bar, u_bar)
-        Xg[t + 1] = np.asarray(F(Xg[t], Ug[t])).ravel()
-    z0 = np.concatenate([np.clip(Xg.ravel(), lbx[:nx], ubx[:nx]), Ug])
-    sol = solver(x0=z0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
-    status = solver.stats()["return_status"]
-    z = np.asarray(sol["x"]).ravel()
-    states = z[:nx].reshape(T + 1, 2)
-    inputs = z[nx:]
-    return {
-        "discounted_cost": float(sol["f"]),
-        "states": states,
-        "inputs": inputs,
-        "max_abs_psi": float(np.max(np.abs(states[:, 0]))),
-        "min_psi": float(np.min(states[:, 0])),
-        "solve_seconds": time.perf_counter() - t_start,
-        "status": status,
-        "success": status in _OK,
-    }
+    out = nlp.solve(cfg.problem.x0 if x0 is None else x0)
+    return {**out, "solve_seconds": time.perf_counter() - t_start}
