@@ -123,13 +123,27 @@ class Actor(_Scaled):
     construction, and u(0) = 0, so the origin stays an equilibrium of the nominal closed loop whatever the
     weights (without it a 16-unit actor leaves a steady-state offset of about 0.02 rad).
 
+    With ``odd``, u(x) = u_bar * tanh((net(x) - net(-x)) / 2): odd by construction, u(-x) = -u(x), the law of
+    an odd plant's optimum (f(-x, -u) = -f(x, u), as the AUV's) and zero at the origin without the centring.
+
     x: (B, n) -> u: (B, m).
     """
 
-    def __init__(self, x_scale: torch.Tensor, bound: torch.Tensor, hidden: list[int], activation: str = "relu"):
+    def __init__(
+        self,
+        x_scale: torch.Tensor,
+        bound: torch.Tensor,
+        hidden: list[int],
+        activation: str = "relu",
+        *,
+        odd: bool = False,
+    ):
         super().__init__(x_scale)
         self.register_buffer("bound", bound.to(torch.get_default_dtype()))
         self.net = mlp(x_scale.numel(), hidden, bound.numel(), activation)
+        self.odd = odd
+        if odd:
+            self.centred = False
 
     centred = True
     _offset: tuple[torch.Tensor, bool] | None = None  # (net(0), grad mode it was computed in), in offset_once
@@ -151,6 +165,10 @@ class Actor(_Scaled):
 
     def preactivation(self, x):
         """The output before the saturation, (B, m)."""
+        if self.odd:  # (net(z) - net(-z)) / 2 in one call of the net
+            z = x / self.scale
+            y = self.net(torch.cat([z, -z]))
+            return 0.5 * (y[: x.shape[0]] - y[x.shape[0] :])
         y = self.net(x / self.scale)
         if self.centred:
             shared = self._offset

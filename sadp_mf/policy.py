@@ -123,28 +123,49 @@ class DeployedPolicy:
         return u
 
 
+def _odd_layers(linears) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(W, b) per layer of one MLP computing (net(z) - net(-z)) / 2: the net and its mirror side by side (first
+    layers stacked [W; -W], deeper ones block-diagonal, the output [W, -W] / 2 without bias, which cancels)."""
+    Ws = [lin.weight.detach().double().numpy() for lin in linears]
+    bs = [lin.bias.detach().double().numpy() for lin in linears]
+    if len(Ws) == 1:  # no hidden layer: net is affine, its odd part linear
+        return [(Ws[0].copy(), np.zeros_like(bs[0]))]
+    out = [(np.concatenate([Ws[0], -Ws[0]]), np.concatenate([bs[0], bs[0]]))]
+    for W, b in zip(Ws[1:-1], bs[1:-1], strict=True):
+        zero = np.zeros_like(W)
+        out.append((np.block([[W, zero], [zero, W]]), np.concatenate([b, b])))
+    out.append((0.5 * np.concatenate([Ws[-1], -Ws[-1]], 1), np.zeros_like(bs[-1])))
+    return out
+
+
 def export_module(module, kind: str) -> tuple[dict[str, np.ndarray], dict[str, str]]:
-    """Tensors and metadata of an Actor/Disturbance module (torch), with the centring folded in."""
+    """Tensors and metadata of an Actor/Disturbance module (torch), with the centring (or, for an odd actor, the
+    mirror image) folded in: the deployed policy is one plain MLP either way."""
     import torch
 
     linears = [m for m in module.net if isinstance(m, torch.nn.Linear)]
     tensors: dict[str, np.ndarray] = {}
+    if getattr(module, "odd", False):
+        for k, (W, b) in enumerate(_odd_layers(linears)):
+            tensors[f"W{k}"], tensors[f"b{k}"] = W, b
+        linears = None
     with torch.no_grad():
         offset = module.net(torch.zeros(1, module.scale.numel(), dtype=module.scale.dtype))[0]
         if not getattr(module, "centred", False):
             offset = torch.zeros_like(offset)
-        for k, lin in enumerate(linears):
+        for k, lin in enumerate(linears or []):
             tensors[f"W{k}"] = lin.weight.double().numpy().copy()
             b = lin.bias.double()
             tensors[f"b{k}"] = (b - offset.double() if k == len(linears) - 1 else b).numpy().copy()
         tensors["scale"] = module.scale.double().numpy().copy()
         tensors["bound"] = module.bound.double().numpy().copy()
+    n_layers = sum(isinstance(m, torch.nn.Linear) for m in module.net)
     act = (
         next(type(m).__name__.lower() for m in module.net if not isinstance(m, torch.nn.Linear))
-        if len(linears) > 1
+        if n_layers > 1
         else "tanh"
     )
-    meta = {"kind": kind, "activation": act, "layers": str(len(linears)), "format": "sadp-mf-policy-1"}
+    meta = {"kind": kind, "activation": act, "layers": str(n_layers), "format": "sadp-mf-policy-1"}
     return tensors, meta
 
 
