@@ -155,6 +155,9 @@ class NetworksConfig(_Section):
     """Hidden widths of the actor u(x), eq. (46)."""
     actor_activation: Literal["tanh", "relu", "elu", "softplus"] = "relu"
     """Hidden activation of the actor (paper: ReLU); the output is u_bar * tanh."""
+    actor_odd: bool = False
+    """The actor odd by construction, u(-x) = -u(x) (nets.Actor): for a plant with f(-x, -u) = -f(x, u) (the AUV's,
+    whose optimal law is odd); not for a plant without that symmetry."""
     disturbance: list[PositiveInt] = [16]
     """Hidden widths of the disturbance policy w(x), eq. (60)."""
     constraint: list[PositiveInt] = [64, 64]
@@ -338,10 +341,10 @@ class PIMConfig(_Section):
 
 
 class RefineConfig(_Section):
-    """Refinement of the returned policy from x0 after the policy iteration (beyond the paper; off by default):
-    the cost from x0 minimised directly through the learner's model (eq. (67) model-based, the learned ensemble
-    model-free), with the constraint states' J_c, by N_c-step rollouts through the same model, kept at their
-    bounds by a penalty (see sadp/refine.py)."""
+    """Refinement of the returned policy after the policy iteration (beyond the paper; off by default): the
+    expected cost over many initial states, each relative to SADP's, minimised directly through the learner's model
+    (eq. (67) model-based, the learned ensemble model-free), with the constraint states' J_c, by N_c-step rollouts
+    through the same model, kept at their bounds by a penalty (see sadp/refine.py)."""
 
     steps: Annotated[int, Field(ge=0)] = 0
     """Loss evaluations (a forward and backward pass each: Adam's steps, L-BFGS's evaluations including its line
@@ -360,8 +363,7 @@ class RefineConfig(_Section):
     dtype: Literal["float32", "float64"] = "float32"
     """Precision of the refinement's rollouts (the actor, the model, the adversaries); the refined actor is
     returned in the learner's precision, and the report's costs and constraint states are the learner's own
-    model's in its own (the proximal term's random shrink factors are drawn in it too, so the two precisions
-    refine from different anchors). float32 ran the J_c rollouts 1.7 times faster; its error (1e-7) is far below the
+    model's in its own. float32 ran the J_c rollouts 1.7 times faster; its error (1e-7) is far below the
     constraint's resolution."""
     reselect: PositiveInt = 10
     """The penalised states are re-chosen every ``reselect`` Adam steps, or L-BFGS iterations (a round of at
@@ -371,16 +373,12 @@ class RefineConfig(_Section):
     lr: PositiveFloat = 1e-3
     """Adam's learning rate (optimizer: adam)."""
     horizon: PositiveInt = 150
-    """Steps of the model rollout from x0 whose discounted cost is minimised (gamma^150 ~ 5e-4 at 0.95)."""
-    proximal: Annotated[float, Field(ge=0)] = 1.0
-    """Weight of the mean squared difference of the refined actions from SADP's, each divided by its state's size
-    |x / x_scale| (+ 0.01), over ``proximal_states`` buffer states inside the box shrunk towards the origin
-    (sadp/refine.py), added to the loss: the cost from x0 weighs only its path, and the utility's gradient
-    vanishes near the origin, so nothing else holds the policy off the path and SADP's gain near the origin
-    (without it, or with a plain difference, refined policies held |psi| 0.009-0.19 after 300 steps, measured;
-    a tail of the rollout with its discount restarted did not prevent it); 0: none."""
-    proximal_states: PositiveInt = 2048
-    """States of the proximal term (a fixed draw of the buffer's states inside the box)."""
+    """Steps of the model rollouts whose discounted cost is minimised (gamma^150 ~ 5e-4 at 0.95)."""
+    starts: PositiveInt = 1024
+    """Initial states of the objective: drawn from the constraint states, every second one shrunk towards the
+    origin (sadp/refine.py, start_states)."""
+    states_file: str | None = None
+    """A .npy file of initial states (N, n) to refine over instead (a user's own operating states)."""
     active: PositiveFloat = 0.03
     """Only the constraint states with J_c above bound - active are penalised, re-chosen as ``reselect``
     says (the others add no gradient while they stay below their bound); between the rounds that look at every
@@ -452,6 +450,10 @@ class TrainingConfig(_Section):
     """Width (h units) of the boundary layer of pool_edge_fraction."""
     initial_fit_steps: PositiveInt = 800
     """Adam steps fitting the actor to the initial policy."""
+    initial_fit_clip: PositiveFloat | None = None
+    """The initial fit's pre-saturation target -K x / u_bar clipped to +-clip (sadp/initial.py): the saturated
+    states then sit at tanh(clip), where the PIM can still move their actions; None: unclipped (deep in the tanh,
+    where the initial brake stays frozen)."""
 
     @model_validator(mode="after")
     def _screen_needs_selection(self):
@@ -473,6 +475,20 @@ class MPCConfig(_Section):
     """Initialise each solve with the previous solution shifted by one step."""
     tol: PositiveFloat = 1e-8
     """IPOPT tolerance."""
+
+
+def _check_states_file(path: str, n: int) -> None:
+    """refine.states_file must be a .npy of finite states (N, n), N >= 1, read without pickles."""
+    import numpy as np
+
+    try:
+        x = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"refine.states_file {path!r}: not a readable .npy array ({e})") from None
+    if x.ndim != 2 or x.shape[0] < 1 or x.shape[1] != n or not np.issubdtype(x.dtype, np.number):
+        raise ValueError(f"refine.states_file {path!r}: needs a numeric array (N, {n}), got {x.dtype} {x.shape}")
+    if not np.isfinite(x).all():
+        raise ValueError(f"refine.states_file {path!r}: holds non-finite states")
 
 
 class Config(_Section):
@@ -503,11 +519,14 @@ class Config(_Section):
     training: TrainingConfig = TrainingConfig()
     """The PI loop."""
     refine: RefineConfig = RefineConfig()
-    """Refinement of the returned policy from x0 (beyond the paper; both modes, through the learner's model)."""
+    """Refinement of the returned policy over initial states (beyond the paper; both modes, the learner's model)."""
     mpc: MPCConfig = MPCConfig()
     """The MPC baseline (used by experiments/auv_mpc.yaml and the comparisons)."""
     eval_steps: PositiveInt = 300
     """Control steps of the closed-loop evaluation from x0."""
+    eval_gap_states: Annotated[int, Field(ge=0)] = 32
+    """Initial states of the optimality gap in metrics.json (sadp_mf.optimality; `verify --optimality N` for
+    more); 0: none."""
 
     @model_validator(mode="after")
     def _refine_through_a_model(self):
@@ -518,6 +537,8 @@ class Config(_Section):
                 "(eq. 67) or model_free with training.targets: learned_dynamics (monte_carlo has no differentiable "
                 "model)"
             )
+        if self.refine.states_file is not None:
+            _check_states_file(self.refine.states_file, len(self.problem.Q))
         return self
 
     @model_validator(mode="after")

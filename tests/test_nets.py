@@ -3,6 +3,7 @@
 import copy
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 import torch
 
@@ -169,3 +170,19 @@ def test_ensemble_mean_is_the_ensembles_prediction_as_one_wide_net(hidden):
     single = model.mean_model(torch.float32)(x.float(), u.float(), w.float())
     assert single.dtype == torch.float32 and float((single.double() - exact).detach().abs().max()) < 1e-5
     assert not any(W.requires_grad for W in wide.hidden_weights + [wide.out_weight])  # a snapshot, fixed
+
+
+@pytest.mark.parametrize("hidden", [[16], [32, 32], []])
+def test_the_odd_actor_is_odd_and_deploys_as_one_mlp(hidden, tmp_path):
+    from sadp_mf.policy import load_file_policy, save_module
+
+    torch.manual_seed(0)
+    actor = Actor(torch.tensor([0.348, 0.348]), torch.tensor([0.79]), hidden, "relu", odd=True).double()
+    x = (torch.rand(500, 2, dtype=torch.float64) - 0.5) * 0.7
+    with torch.no_grad():
+        u = actor(x)
+        assert torch.equal(u, -actor(-x)) and float(u.abs().max()) > 1e-3
+    save_module(actor, tmp_path / "p.safetensors", "actor")
+    deployed = load_file_policy(tmp_path / "p.safetensors")
+    np.testing.assert_allclose(deployed(x.numpy()), u.numpy(), atol=1e-14)
+    np.testing.assert_allclose(deployed(x.numpy()[:1]), u.numpy()[:1], atol=1e-14)  # the batch-1 path

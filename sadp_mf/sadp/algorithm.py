@@ -83,7 +83,7 @@ class SADP:
         in_scale = torch.cat([x_scale, self.u_bound, self.w_bound])
         with torch.random.fork_rng():  # network initialisation from the seed; every later draw uses self.gen
             torch.manual_seed(cfg.seed)
-            self.actor = Actor(x_scale, self.u_bound, net.actor, net.actor_activation).to(DTYPE)
+            self.actor = Actor(x_scale, self.u_bound, net.actor, net.actor_activation, odd=net.actor_odd).to(DTYPE)
             self.disturbance = Disturbance(x_scale, self.w_bound, net.disturbance, "tanh").to(DTYPE)
             self.critic = Critic(in_scale, net.critic, net.critic_activation, net.critic_features).to(DTYPE)
             self.jc_net = constraint_cost_net(cfg, in_scale, self.box)
@@ -151,7 +151,13 @@ class SADP:
         self._start_worker()  # it boots while the initial policy is fitted
         K = initial_gain(cfg, self.data, self.box)
         rms = fit_initial_actor(
-            self.actor, K, self.inside_states, self.u_bound, cfg.training.initial_fit_steps, self.gen
+            self.actor,
+            K,
+            self.inside_states,
+            self.u_bound,
+            cfg.training.initial_fit_steps,
+            self.gen,
+            cfg.training.initial_fit_clip,
         )
         pool = self._draw_pool()
 
