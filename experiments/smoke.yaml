@@ -8,6 +8,7 @@ data:
   parallel: 200
   threads: 1
 eval_steps: 60
+eval_gap_states: 0        # the gap over states (NLP references, the kernel) is tested on its own
 dynamics: {steps: 200, batch: 256}
 pev: {max_iters: 3, steps_per_iter: 20, minibatch: 256}
 constraint: {steps: 40, warmup_steps: 100}

@@ -238,10 +238,10 @@ def train(cfg: Config, data, plant, *, out: Path | None = None, resume: bool = F
 
 
 def refine(cfg: Config, plant, sadp, out: Path, *, progress: bool = False) -> dict:
-    """Refine the returned policy from x0 (refine.steps > 0, see sadp/refine.py): SADP's own policy is kept as
-    DIR/policy_sadp.safetensors and evaluated nominally from x0 on the plant, the refined actor replaces the
+    """Refine the returned policy over initial states (refine.steps > 0, see sadp/refine.py): SADP's own policy is
+    kept as DIR/policy_sadp.safetensors and evaluated nominally from x0 on the plant, the refined actor replaces the
     learner's. Returns the report for metrics.json."""
-    from sadp_mf.sadp.refine import refine_from_x0
+    from sadp_mf.sadp.refine import refine_policy
 
     save_module(sadp.actor, out / SADP_POLICY_FILE, "actor")
     own = closed_loop(
@@ -253,7 +253,7 @@ def refine(cfg: Config, plant, sadp, out: Path, *, progress: bool = False) -> di
         disturbance=make_process(DisturbanceSpec(kind="none"), None),
         rng=np.random.default_rng(cfg.seed),
     )
-    sadp.actor, report = refine_from_x0(sadp, cfg, torch.Generator().manual_seed(cfg.seed + 2), progress=progress)
+    sadp.actor, report = refine_policy(sadp, cfg, torch.Generator().manual_seed(cfg.seed + 2), progress=progress)
     own_metrics = metrics(own, cfg)
     return {
         **report,
@@ -297,6 +297,23 @@ def evaluate_run(cfg: Config, plant, out: Path, sadp=None) -> dict:
     return {n: metrics(t, cfg) for n, t in runs.items()}
 
 
+def optimality(cfg: Config, plant, out: Path, refined: bool) -> dict:
+    """The gap to each state's optimum over eval_gap_states kernel states (sadp_mf.optimality) of the deployed
+    policy and, when refined, of SADP's own; {} with eval_gap_states 0."""
+    if not cfg.eval_gap_states:
+        return {}
+    from sadp_mf.optimality import optimality_report, public
+
+    def report(path: Path) -> dict:
+        rep = public(optimality_report(cfg, load_file_policy(path), cfg.eval_gap_states, plant=plant, kernel_cache=out))
+        return {k: v for k, v in rep.items() if k != "worst"}  # verify --optimality lists the worst states
+
+    result = {"optimality": report(out / POLICY_FILE)}
+    if refined:
+        result["optimality_sadp"] = report(out / SADP_POLICY_FILE)
+    return result
+
+
 def run_experiment(
     cfg: Config, out: Path, *, force: bool = False, resume: bool = False, progress: bool = False
 ) -> dict:
@@ -317,6 +334,7 @@ def run_experiment(
             writer.writeheader()
             writer.writerows(sadp.log)
         ev = evaluate_run(cfg, plant, out, sadp)
+        gap = optimality(cfg, plant, out, refined is not None)
     finally:
         plant.close()
     per_iter = [r["seconds"] for r in sadp.log]
@@ -332,6 +350,7 @@ def run_experiment(
         "initial_policy": info["initial_policy"],
         "dynamics_model": info["dynamics"],
         "refine": refined,  # refine.steps > 0: the refinement's report and SADP's own policy's figures
+        **gap,  # the optimality gap over eval_gap_states initial states (and SADP's own, when refined)
     }
     from sadp_mf.atomic import atomic_write
 

@@ -1,4 +1,4 @@
-"""The refinement from x0 after the policy iteration (sadp/refine.py), on the smoke problem, in both modes."""
+"""The refinement over initial states after the policy iteration (sadp/refine.py), on the smoke problem, both modes."""
 
 import json
 
@@ -8,7 +8,7 @@ import torch
 
 from sadp_mf.config import load_config
 from sadp_mf.errors import UserError
-from sadp_mf.sadp.refine import distil, refine_from_x0
+from sadp_mf.sadp.refine import distil, refine_policy, start_states
 
 from .conftest import SMOKE, smoke_learner
 
@@ -31,8 +31,9 @@ def test_distilled_actor_reproduces_the_actor_on_held_out_states(learner):
 
 def _refine(learner, *overrides):
     mode = learner.cfg.mode
-    cfg = load_config(SMOKE, [f"mode={mode}", "refine.steps=60", "refine.lr=3e-3", *overrides])
-    return refine_from_x0(learner, cfg, torch.Generator().manual_seed(0))
+    base = [f"mode={mode}", "refine.steps=60", "refine.lr=3e-3", "refine.starts=128", "refine.horizon=60"]
+    cfg = load_config(SMOKE, [*base, *overrides])
+    return refine_policy(learner, cfg, torch.Generator().manual_seed(0))
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +42,7 @@ def model_free_learner():
 
 
 @pytest.mark.parametrize("mode", ["model_based", "model_free"])
-def test_refinement_lowers_the_cost_from_x0_and_keeps_the_constraint_states(
+def test_refinement_lowers_the_cost_over_its_starts_and_keeps_the_constraint_states(
     learner, model_free_learner, mode, monkeypatch
 ):
     learner = learner if mode == "model_based" else model_free_learner
@@ -53,7 +54,8 @@ def test_refinement_lowers_the_cost_from_x0_and_keeps_the_constraint_states(
         monkeypatch.setattr(learner.jc_net, "forward", boom)
     before = [p.detach().clone() for p in learner.actor.parameters()]
     actor, report = _refine(learner)
-    assert report["model_cost_after"] < report["model_cost_before"] - 1e-3, report
+    assert report["model_relative_cost_after"] < report["model_relative_cost_before"] - 1e-3, report
+    assert report["model_relative_cost_before"] == pytest.approx(1.0, abs=1e-6)  # no hidden: SADP's actor itself
     tol = learner.cfg.constraint.tolerance
     with torch.no_grad():  # the report's own figure, recomputed by rollouts through the learner's model
         bound = learner._model_safe_cost(learner.cstates, learner.actor).clamp(min=tol)
@@ -66,16 +68,21 @@ def test_refinement_lowers_the_cost_from_x0_and_keeps_the_constraint_states(
 
 
 def test_the_refinements_own_tolerance_sets_its_bound(model_free_learner):
-    _, default = _refine(model_free_learner)
-    _, tighter = _refine(model_free_learner, "refine.tolerance=-0.05")
-    assert default["tolerance"] == model_free_learner.cfg.constraint.tolerance and tighter["tolerance"] == -0.05
-    assert tighter["model_cost_after"] > default["model_cost_after"], (tighter, default)
+    learner = model_free_learner
+    _, default = _refine(learner)
+    actor, tighter = _refine(learner, "refine.tolerance=-0.05")
+    assert default["tolerance"] == learner.cfg.constraint.tolerance and tighter["tolerance"] == -0.05
+    with torch.no_grad():  # the tighter box's J_c (level -0.05) is what the refined policy keeps at its bound
+        level = -0.05
+        bound = learner._model_safe_cost(learner.cstates, learner.actor, level=level).clamp(min=level)
+        excess = learner._model_safe_cost(learner.cstates, actor, level=level) - bound
+    assert float(excess.max()) == pytest.approx(tighter["max_excess"]) and tighter["max_excess"] < 5e-3
 
 
 def test_without_the_penalty_the_refinement_leaves_the_constraint_states(learner):
     _, kept = _refine(learner)
     _, free = _refine(learner, "refine.penalty=1e-9")
-    assert free["model_cost_after"] < kept["model_cost_after"]
+    assert free["model_relative_cost_after"] < kept["model_relative_cost_after"]
     assert free["states_above_bound"] > kept["states_above_bound"] and free["max_excess"] > 10 * max(
         kept["max_excess"], 1e-4
     ), (free, kept)
@@ -94,9 +101,13 @@ def test_run_with_refinement_keeps_sadps_policy_and_reports_both(tmp_path):
     from sadp_mf.policy import load_file_policy
     from sadp_mf.run import run_experiment
 
-    cfg = load_config(SMOKE, ["mode=model_based", "refine.steps=20", "refine.hidden=[24]", "refine.distil_steps=300"])
+    sets = ["mode=model_based", "refine.steps=20", "refine.hidden=[24]", "refine.distil_steps=300"]
+    cfg = load_config(SMOKE, [*sets, "eval_gap_states=4"])
     m = run_experiment(cfg, tmp_path / "run")
     r = m["refine"]
+    for key in ("optimality", "optimality_sadp"):  # the gap over states of both policies, in metrics.json
+        assert m[key]["states"] == 4 and m[key]["unsolved"] == 0, m[key]
+        assert np.isfinite(m[key]["gap_mean"]) or m[key]["violating"] == 4, m[key]
     assert r["steps"] == 20 and r["hidden"] == [24] and r["sadp_policy"] == "policy_sadp.safetensors"
     assert json.loads((tmp_path / "run" / "metrics.json").read_text())["refine"] == r
     x = np.random.default_rng(0).uniform(-0.3, 0.3, (64, 2))
@@ -120,33 +131,37 @@ def test_a_refinement_that_diverges_stops_with_a_divergence_error(learner, monke
 
 
 def test_adam_and_float64_refine_too(learner):
-    """The other optimiser and precision: both lower the cost from x0 and keep the constraint states; the
-    precision changes nothing of the start (its report is the learner's own model's, in float64)."""
+    """The other optimiser and precision: both lower the cost over the starts and keep the constraint states."""
     _, lbfgs = _refine(learner)
     for sets in (["refine.optimizer=adam"], ["refine.dtype=float64"]):
         _, other = _refine(learner, *sets)
-        assert other["model_cost_after"] < other["model_cost_before"] - 1e-3 and other["max_excess"] < 5e-3, other
-        assert other["model_cost_before"] == pytest.approx(lbfgs["model_cost_before"], abs=1e-6)
+        assert other["model_relative_cost_after"] < other["model_relative_cost_before"] - 1e-3, other
+        assert other["max_excess"] < 5e-3, other
     assert lbfgs["evaluations"] >= 60 and lbfgs["optimizer"] == "lbfgs" and lbfgs["dtype"] == "float32"
 
 
-def test_the_proximal_term_holds_the_policy_away_from_the_path(learner):
-    """refine.proximal keeps the refined actions near SADP's over the states inside the box (the cost from x0
-    gives the states off its path no weight)."""
-    states = learner.inside_states
-
-    def moved(*sets):
-        actor, _ = _refine(learner, "refine.hidden=[24]", "refine.distil_steps=300", *sets)
-        with torch.no_grad():
-            return float((actor(states) - learner.actor(states)).pow(2).mean().sqrt())
-
-    free, held = moved("refine.proximal=0"), moved("refine.proximal=1000")
-    assert held < 0.5 * free, (held, free)
+def test_the_starts_are_viable_states_and_their_shrunk_copies_or_a_users_list(learner, tmp_path):
+    x = start_states(learner, 64, torch.Generator().manual_seed(0))
+    assert x.shape == (64, 2)
+    pool = {tuple(row) for row in learner.cstates.tolist()}
+    assert all(tuple(row) in pool for row in x[0::2].tolist())  # constraint states
+    ratio = x[1::2].norm(dim=1) / learner.cstates.norm(dim=1).max()
+    assert float(ratio.min()) < 0.1  # and copies shrunk towards the origin
+    path = tmp_path / "states.npy"
+    mine = np.random.default_rng(0).uniform(-0.1, 0.1, (7, 2))
+    np.save(path, mine)
+    assert np.array_equal(start_states(learner, 64, torch.Generator(), str(path)).numpy(), mine)
+    _, report = _refine(learner, f"refine.states_file={path}")
+    assert report["starts"] == 7
+    np.save(path, np.ones((3, 3)))
+    with pytest.raises(UserError, match=r"refine.states_file .* needs a numeric array \(N, 2\)"):
+        load_config(SMOKE, [f"refine.states_file={path}"])
 
 
 def test_the_refined_policy_keeps_sadps_gain_near_the_origin(learner):
-    """The proximal term is relative to the state's size: near the origin, where the utility's gradient vanishes,
-    the refined actions keep SADP's sign and size (a dead zone or a reversed gain would hold a small state)."""
+    """The objective is relative to SADP's cost from each start, and half the starts are shrunk towards the
+    origin: near it, where the utility's gradient vanishes, the refined actions keep SADP's sign and size (a dead
+    zone or a reversed gain would hold a small state)."""
     actor, _ = _refine(learner, "refine.hidden=[24]", "refine.distil_steps=300")
     s = learner.actor.scale
     x = torch.stack([torch.linspace(-0.02, 0.02, 9), torch.zeros(9)], 1).to(torch.float64) * s / s.max()

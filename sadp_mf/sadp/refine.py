@@ -1,37 +1,32 @@
-"""Refinement of the returned policy from x0 after the policy iteration (beyond the paper; both modes).
+"""Refinement of the returned policy over a distribution of initial states after the policy iteration (beyond
+the paper; both modes).
 
-The policy iteration improves the actor on the critic over a distribution of states; its fixed point stays above
-the cost from x0 that its own constraint set admits (README, "Where the gap is not"). The refinement minimises
-that cost itself, through the learner's model, and keeps the learner's constraint by a penalty:
+A controller is a law for every state, so the refinement minimises the expected cost over many initial states,
+each relative to the cost of SADP's own policy from it, through the learner's model, and keeps the learner's
+constraint by a penalty:
 
-    min_theta  sum_{t < T} gamma^t U(x_t, u_theta(x_t), 0)  +  penalty * sum_x relu(J_c(x) - bound(x))^2
+    min_theta  mean_{x_0 in S} J_theta(x_0) / J_SADP(x_0)  +  penalty * sum_x relu(J_c(x) - bound(x))^2,
+    J(x_0) = sum_{t < T} gamma^t U(x_t, u(x_t), 0)   (eq. (3), discounted as eq. (2)),
 
-x_{t+1} = f(x_t, u_t, 0) from problem.x0 (eq. (3), discounted as eq. (2)), f the learner's model: eq. (67)
-model-based, the ensemble learned from D_M model-free (the analytic model is never called there); x over the
-constraint states, J_c(x) the robust safe cost of eq. (64) by N_c-step rollouts through the same f (the max over
-the adversaries), bound(x) = max(tolerance, J_c of the returned policy): no state may end worse than the policy
-iteration left it. Model-free, J_c is not the J_c network: that is fitted to the closed loop of the policy
-iteration's last policy and does not follow a refined one (a prototype that refitted it along the refinement
-chased its refit noise, README); the rollouts through the learned model follow any policy exactly as the model
-does. Optionally on a wider actor distilled from SADP's first (``refine.hidden``): SADP's 2-16-1 actor cannot
-bend its path at the box's edge and keep its brake next to it (README). A penalty leaves the few active states
-a hair above their bound (the run reports how many and by how much); ``sadp-mf verify`` checks the result on
-the plant.
+x_{t+1} = f(x_t, u_t, 0), f the learner's model: eq. (67) model-based, the ensemble learned from D_M model-free
+(the analytic model is never called there). S: the constraint states (the states the initial policy keeps,
+by the learner's own model or J_c), every second one shrunk towards the origin (``start_states``), or a user's
+own list. The relative form weighs a small state as much as a large one, so the gain near the origin is held
+where the utility's gradient vanishes. x in the penalty runs over the constraint states, J_c(x) the robust safe
+cost of eq. (64) by N_c-step rollouts through the same f (the max over the adversaries), bound(x) =
+max(tolerance, J_c of the returned policy): no state may end worse than the policy iteration left it.
+Model-free, J_c is not the J_c network: that is fitted to the closed loop of the policy iteration's last policy
+and does not follow a refined one; the rollouts through the learned model follow any policy exactly as the model
+does. Optionally on a wider actor distilled from SADP's first (``refine.hidden``). A penalty leaves the few
+active states a hair above their bound (the run reports how many and by how much); ``sadp-mf verify`` checks
+the result on the plant.
 
-The objective is deterministic, so L-BFGS (strong-Wolfe line search) is the default optimiser: it reached the
-model cost of 1000 Adam steps in 472 evaluations (seed 0, float64, README). Its history is kept while the
-penalised states are re-chosen every ``refine.reselect`` iterations and restarted when a round makes no
-progress (the history of the earlier states then misleads it: one seed stalled 2 % above its later cost,
-measured). The rollouts run in
-``refine.dtype`` (float32 by default) through the learned ensemble's mean folded into one wide net
-(nets.EnsembleMean); the report's figures are the learner's own rollout model's (the one its policy iteration
-used: eq. (67), or the ensemble's mean in the ensemble's precision), with float64 states.
-
-The cost from x0 weighs only its own path, by gamma^t, and the utility's gradient vanishes near the origin, so
-nothing in it holds the policy elsewhere: refined policies stopped at |psi| 0.009-0.19 after 300 steps (a dead
-zone, or a gain of the wrong sign, next to the origin). A proximal term holds SADP's actions at buffer states
-shrunk towards the origin, the difference divided by the state's size (``refine.proximal``), which keeps SADP's
-gain near the origin as firmly as its actions at the box's edge.
+The objective is deterministic, so L-BFGS (strong-Wolfe line search) is the default optimiser. Its history is
+kept while the penalised states are re-chosen every ``refine.reselect`` iterations and restarted when a round
+makes no progress (the history of the earlier states then misleads it). The rollouts run in ``refine.dtype``
+(float32 by default) through the learned ensemble's mean folded into one wide net (nets.EnsembleMean); the
+report's figures are the learner's own rollout model's (the one its policy iteration used: eq. (67), or the
+ensemble's mean in the ensemble's precision), with float64 states.
 """
 
 from __future__ import annotations
@@ -51,15 +46,23 @@ from sadp_mf.sadp.rollout import model_safe_cost, rollout_model
 
 
 def distil(
-    actor: Actor, hidden: list[int], activation: str, states: torch.Tensor, steps: int, gen: torch.Generator
+    actor: Actor,
+    hidden: list[int],
+    activation: str,
+    states: torch.Tensor,
+    steps: int,
+    gen: torch.Generator,
+    *,
+    odd: bool | None = None,
 ) -> tuple[Actor, float]:
-    """A new actor with the given hidden widths fitted to ``actor`` on ``states`` (N, n) by Adam on the squared
-    difference of their actions, in the actor's dtype. Returns (actor, rms of the last minibatch, rad)."""
+    """A new actor with the given hidden widths (odd by construction with ``odd``; None: as ``actor``) fitted to
+    ``actor`` on ``states`` (N, n) by Adam on the squared difference of their actions, in the actor's dtype.
+    Returns (actor, rms of the last minibatch, rad)."""
     dtype = next(actor.parameters()).dtype
     states = states.to(dtype)
     with torch.random.fork_rng():  # initial weights from the run's generator, global RNG untouched
         torch.manual_seed(int(torch.randint(2**31 - 1, (1,), generator=gen)))
-        new = Actor(actor.scale, actor.bound, hidden, activation).to(dtype)
+        new = Actor(actor.scale, actor.bound, hidden, activation, odd=actor.odd if odd is None else odd).to(dtype)
     opt = torch.optim.Adam(new.parameters(), lr=3e-3)
     with torch.no_grad():
         target = actor(states)
@@ -73,10 +76,10 @@ def distil(
     return new, float(loss.detach().sqrt())
 
 
-def cost_from_x0(actor: Actor, model, utility, x0: torch.Tensor, w_dim: int, horizon: int, gamma: float):
-    """sum_{t < T} gamma^t U(x_t, u(x_t), 0) from x0 (1, n) through ``model`` f(x, u, w) with w = 0, T =
-    ``horizon`` (eq. (3), discounted as eq. (2)), in x0's dtype; differentiable in the actor. A scalar."""
-    calm = torch.zeros(1, w_dim, dtype=x0.dtype)
+def discounted_costs(actor: Actor, model, utility, x0: torch.Tensor, w_dim: int, horizon: int, gamma: float):
+    """sum_{t < T} gamma^t U(x_t, u(x_t), 0) from each start x0 (B, n) through ``model`` f(x, u, w) with w = 0,
+    T = ``horizon`` (eq. (3), discounted as eq. (2)), in x0's dtype; differentiable in the actor. (B,)."""
+    calm = torch.zeros(x0.shape[0], w_dim, dtype=x0.dtype)
     x, xs, us = x0, [], []
     with actor.offset_once():
         for _ in range(horizon):
@@ -84,15 +87,32 @@ def cost_from_x0(actor: Actor, model, utility, x0: torch.Tensor, w_dim: int, hor
             xs.append(x)
             us.append(u)
             x = model(x, u, calm)  # eq. (67), or the learned model
-    U = utility(torch.cat(xs), torch.cat(us), calm)  # eq. (3) at x_0 .. x_{T-1}, in one call
-    return U @ gamma ** torch.arange(horizon, dtype=x0.dtype)  # eq. (2), discounted
+    U = utility(torch.cat(xs), torch.cat(us), calm.repeat(horizon, 1))  # eq. (3) at x_0 .. x_{T-1}, in one call
+    return gamma ** torch.arange(horizon, dtype=x0.dtype) @ U.reshape(horizon, -1)  # eq. (2), discounted
 
 
-def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = False) -> tuple[Actor, dict]:
+def start_states(learner, n: int, gen: torch.Generator, states_file: str | None = None) -> torch.Tensor:
+    """The refinement's initial states, (n', n): a user's own list (``states_file``, a .npy of (N, n)), or n of the
+    constraint states (the states the initial policy keeps by the learner's own model or J_c: learner-viable),
+    every second one shrunk towards the origin by a log-uniform factor in [0.01, 1] (the objective is relative,
+    so these hold the policy's gain near the origin as firmly as its braking at the edge)."""
+    dtype = learner.cstates.dtype
+    if states_file is not None:
+        import numpy as np
+
+        return torch.as_tensor(np.load(states_file, allow_pickle=False), dtype=dtype)
+    pool = learner.cstates
+    x = pool[torch.randperm(pool.shape[0], generator=gen)[:n]].clone()
+    shrink = torch.exp(torch.rand(x.shape[0] // 2, 1, generator=gen, dtype=dtype) * math.log(0.01))
+    x[1::2] = x[1::2] * shrink[: x[1::2].shape[0]]
+    return x
+
+
+def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = False) -> tuple[Actor, dict]:
     """Refine ``learner.actor`` (the returned policy) as the module docstring says; returns the refined actor (a new
-    module in the learner's dtype; the learner's is untouched) and a report: model cost from x0 before and after,
-    the constraint states penalised and those left above their bound (by the learner's own model, in its dtype),
-    seconds."""
+    module in the learner's dtype; the learner's is untouched) and a report: the mean over the starts of the model
+    cost relative to SADP's, before and after, the constraint states penalised and those left above their bound
+    (by the learner's own model, in its dtype), seconds."""
     r, c, p = cfg.refine, cfg.constraint, cfg.problem
     t0 = time.perf_counter()
     model_name = "eq. (67)" if cfg.mode == "model_based" else "the learned model"
@@ -106,10 +126,13 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
     actor, distil_rms = sadp_actor, None
     if r.hidden is not None:
         hidden, act = list(r.hidden), cfg.networks.actor_activation
-        actor, distil_rms = distil(sadp_actor, hidden, act, learner.inside_states, r.distil_steps, gen)
+        actor, distil_rms = distil(
+            sadp_actor, hidden, act, learner.inside_states, r.distil_steps, gen, odd=cfg.networks.actor_odd
+        )
     else:
         actor = copy.deepcopy(sadp_actor)
-    x0 = torch.tensor([p.x0], dtype=dtype)
+    starts_own = start_states(learner, r.starts, gen, r.states_file)
+    starts = starts_own.to(dtype)
     cstates = learner.cstates.to(dtype)
 
     def safe_cost(x: torch.Tensor, actor: Actor) -> torch.Tensor:
@@ -120,31 +143,19 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
             x, actor, model, advs, learner.box, n_c=c.n_c, gamma_c=c.gamma_c, tau=c.temperature, level=tolerance
         )
 
-    def cost(actor: Actor) -> torch.Tensor:
-        return cost_from_x0(actor, model, learner.utility, x0, w_dim, r.horizon, p.gamma)
+    def costs(actor: Actor) -> torch.Tensor:
+        return discounted_costs(actor, model, learner.utility, starts, w_dim, r.horizon, p.gamma)
 
     with torch.no_grad():
         bound = torch.clamp(safe_cost(cstates, sadp_actor), min=tolerance)
+        reference = costs(sadp_actor).clamp(min=1e-12)  # SADP's cost from each start: the objective is relative
     start_actor = copy.deepcopy(actor).to(own_dtype)  # for the report: the start, in the learner's model
     near = torch.zeros(0, dtype=torch.long)
 
-    # the proximal term's states: a fixed draw of the buffer's states inside the box, each scaled towards the
-    # origin by a log-uniform factor in [0.01, 1], and SADP's actions there; the difference is taken relative to
-    # the state's size, so that SADP's gain near the origin is held as firmly as its actions at the box's edge
-    inside = learner.inside_states
-    anchor = inside[torch.randperm(inside.shape[0], generator=gen)[: r.proximal_states]].to(dtype)
-    shrink = torch.exp(torch.rand(anchor.shape[0], 1, generator=gen, dtype=dtype) * math.log(0.01))  # in dtype
-    anchor = anchor * shrink
-    size = (anchor / sadp_actor.scale).norm(dim=-1, keepdim=True) + 0.01  # |x / x_scale|, floored
-    with torch.no_grad():
-        anchor_u = sadp_actor(anchor)
-
     def loss_fn() -> torch.Tensor:
         excess = safe_cost(cstates[near], actor) - bound[near] if near.numel() else torch.zeros(0, dtype=dtype)
-        loss = cost(actor) + r.penalty * (torch.relu(excess) ** 2).sum()
-        if r.proximal > 0:  # SADP's policy away from the path from x0, where the cost gives no weight
-            loss = loss + r.proximal * (((actor(anchor) - anchor_u) / size) ** 2).sum(-1).mean()
-        return loss
+        # the expected cost over the starts, each relative to SADP's from it, and the constraint's penalty
+        return (costs(actor) / reference).mean() + r.penalty * (torch.relu(excess) ** 2).sum()
 
     rounds, candidates = 0, torch.arange(cstates.shape[0])
 
@@ -215,19 +226,17 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
     refined = actor.to(own_dtype)
     own_model = learner.source.model  # the learner's rollout model, as its J_c (_model_safe_cost) uses it
     with torch.no_grad():  # the report, by the learner's own rollout model in its own dtype
-        x0_own = x0.to(own_dtype)
+        x0 = torch.tensor([p.x0], dtype=own_dtype)
 
-        def own_cost(a: Actor) -> float:
-            return float(cost_from_x0(a, own_model, learner.utility, x0_own, w_dim, r.horizon, p.gamma))
+        def own_costs(a: Actor, x: torch.Tensor) -> torch.Tensor:
+            return discounted_costs(a, own_model, learner.utility, x, w_dim, r.horizon, p.gamma)
 
         own_jc = learner._model_safe_cost(learner.cstates, learner.actor, level=tolerance)
         own_bound = torch.clamp(own_jc, min=tolerance)
         excess = learner._model_safe_cost(learner.cstates, refined, level=tolerance) - own_bound
-        sadp_cost, before, after = own_cost(learner.actor), own_cost(start_actor), own_cost(refined)
-        x = x0_own
-        calm = torch.zeros(1, w_dim, dtype=own_dtype)
-        for _ in range(cfg.eval_steps):  # where the learner's model puts the refined closed loop at the end
-            x = own_model(x, refined(x), calm)
+        ref = own_costs(learner.actor, starts_own)
+        before, after = own_costs(start_actor, starts_own) / ref, own_costs(refined, starts_own) / ref
+        x0_costs = [float(own_costs(a, x0)[0]) for a in (learner.actor, refined)]
     report = {
         "steps": r.steps,
         "optimizer": r.optimizer,
@@ -235,10 +244,13 @@ def refine_from_x0(learner, cfg: Config, gen: torch.Generator, progress: bool = 
         "dtype": r.dtype,
         "hidden": list(r.hidden) if r.hidden is not None else None,
         "distil_rms": distil_rms,
-        "model_cost_sadp": sadp_cost,  # SADP's actor
-        "model_cost_before": before,  # the actor refined (distilled, with hidden) before its first step
-        "model_cost_after": after,
-        "model_final_state": x[0].tolist(),  # after eval_steps (the evaluation's |x| < 0.01 at the end)
+        "starts": int(starts.shape[0]),
+        # the objective: the mean over the starts of the model cost relative to SADP's actor (1.0 = SADP's)
+        "model_relative_cost_before": float(before.mean()),  # the actor refined (distilled) before its first step
+        "model_relative_cost_after": float(after.mean()),
+        "model_relative_cost_worst": float(after.max()),
+        "model_cost_x0_sadp": x0_costs[0],  # for reference only: x0 is not the objective
+        "model_cost_x0_after": x0_costs[1],
         "tolerance": tolerance,
         "constraint": f"J_c by N_c-step rollouts through {model_name}",
         "constraint_states": int(cstates.shape[0]),
