@@ -450,10 +450,6 @@ class TrainingConfig(_Section):
     """Width (h units) of the boundary layer of pool_edge_fraction."""
     initial_fit_steps: PositiveInt = 800
     """Adam steps fitting the actor to the initial policy."""
-    initial_fit_clip: PositiveFloat | None = None
-    """The initial fit's pre-saturation target -K x / u_bar clipped to +-clip (sadp/initial.py): the saturated
-    states then sit at tanh(clip), where the PIM can still move their actions; None: unclipped (deep in the tanh,
-    where the initial brake stays frozen)."""
 
     @model_validator(mode="after")
     def _screen_needs_selection(self):

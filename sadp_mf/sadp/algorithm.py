@@ -157,7 +157,6 @@ class SADP:
             self.u_bound,
             cfg.training.initial_fit_steps,
             self.gen,
-            cfg.training.initial_fit_clip,
         )
         pool = self._draw_pool()
 

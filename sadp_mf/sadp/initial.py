@@ -51,19 +51,15 @@ def fit_initial_actor(
     bound: torch.Tensor,
     steps: int,
     gen: torch.Generator,
-    clip: float | None = None,
 ) -> float:
     """Fit the actor to u = u_bar tanh(-K x / u_bar), a smooth saturation of the LQR law.
 
     The regression is on the actor's pre-saturation output (-K x / u_bar, unbounded), so that states where the
     law saturates sit deep in the tanh: there u has almost no sensitivity to the weights, and later PIM steps
-    cannot loosen the full braking that keeps those states safe; ``clip`` bounds the target at +-clip, where they
-    can. Returns the RMS error of u (rad).
+    cannot loosen the full braking that keeps those states safe. Returns the RMS error of u (rad).
     """
     Kt = torch.as_tensor(K, dtype=states.dtype)
     pre = -(states @ Kt.T) / bound
-    if clip is not None:
-        pre = pre.clamp(-clip, clip)
     target = bound * torch.tanh(pre)
     opt = torch.optim.Adam(actor.parameters(), lr=1e-2, fused=True)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
