@@ -461,18 +461,20 @@ class TrainingConfig(_Section):
 
 
 class MPCConfig(_Section):
-    """The nonlinear MPC baseline (CasADi + IPOPT) with the prediction model eq. (67)."""
+    """The nonlinear MPC baseline (CasADi; IPOPT or real-time iteration) with the prediction model eq. (67)."""
 
+    solver: Literal["ipopt", "rti"] = "ipopt"
+    """ipopt: each step's NLP solved to tolerance; rti: real-time iteration, one SQP step (CasADi sqpmethod, qrqp)."""
     horizon: PositiveInt = 60
     """Prediction horizon N in control steps."""
     terminal_cost: Literal["none", "lqr"] = "lqr"
     """Terminal cost: none, or the discounted LQR value x'Px of the linearised eq. (67)."""
     max_iter: PositiveInt = 200
-    """IPOPT iteration limit per control step."""
+    """IPOPT iteration limit per control step (solver ipopt)."""
     warm_start: bool = True
     """Initialise each solve with the previous solution shifted by one step."""
     tol: PositiveFloat = 1e-8
-    """IPOPT tolerance."""
+    """IPOPT tolerance (solver ipopt)."""
 
 
 class Config(_Section):

@@ -1,9 +1,11 @@
-"""Nonlinear MPC on eq. (67) and the reference optimum of the plant eq. (66), both with CasADi + IPOPT.
+"""Nonlinear MPC on eq. (67) and the reference optimum of the plant eq. (66), both with CasADi.
 
 * :class:`MPCController`: receding-horizon control with the paper's discrete model eq. (67) as prediction model,
   the discounted utility eq. (3) (disturbance zero in the prediction), hard input and state bounds and an optional
   discounted-LQR terminal cost. The NLP is built once, parameterised by the current state, and warm-started from
-  the shifted previous solution.
+  the shifted previous solution; each step solves it with IPOPT to tolerance (``mpc.solver: ipopt``) or takes one
+  SQP step of it, the real-time iteration (``mpc.solver: rti``: CasADi's sqpmethod, one iteration, exact Hessian,
+  no line search, the sparse active-set QP solver qrqp).
 * :func:`reference_optimum`: the true constrained open-loop optimum from x0 on the *plant*, an accurate RK4
   integration of the ODE eq. (66) whose constants are read from the MuJoCo model (so overrides are honoured).
 
@@ -25,6 +27,11 @@ from sadp_mf.plants import auv_model
 from sadp_mf.plants.auv import control_period, load_model
 
 _OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+# sqpmethod's statuses after its single iteration (the step was small enough to count as converged, or not)
+_RTI_OK = ("Solve_Succeeded", "Maximum_Iterations_Exceeded")
+# a QP step that leaves the variable bounds by more than this is a failed QP: qrqp declares convergence on partial
+# steps measured up to 2e-4 outside an active state bound; a failed QP (an infeasible state) left them by 0.45
+_RTI_FEAS_TOL = 1e-3
 _SOFT_L1 = 1e3  # exact-penalty weight of the slack of the soft fallback (per unit of state-bound violation)
 _SOFT_L2 = 1e4  # quadratic part of the slack penalty (keeps the fallback strictly convex in the slacks)
 
@@ -72,6 +79,22 @@ def _eq67(x: ca.SX, u: ca.SX) -> ca.SX:
     )
 
 
+def _rti_options() -> dict:
+    """sqpmethod as a real-time iteration: one full SQP step (no line search), quiet, never raising."""
+    return {
+        "max_iter": 1,
+        "max_iter_ls": 0,
+        "hessian_approximation": "exact",
+        "qpsol": "qrqp",  # measured fastest here: 0.42 ms per step at N = 60, qpOASES 7-11 ms, OSQP 0.65-0.98 ms
+        "qpsol_options": {"print_iter": False, "print_header": False, "error_on_fail": False},
+        "print_header": False,
+        "print_iteration": False,
+        "print_status": False,
+        "print_time": False,
+        "error_on_fail": False,
+    }
+
+
 def _ipopt_options(max_iter: int, tol: float) -> dict:
     return {
         "ipopt.print_level": 0,
@@ -98,9 +121,12 @@ class MPCController:
         s.t. x_{k+1} = f_67(x_k, u_k, 0),  |u_k| <= u_bar,  |x_{k,i}| <= b_i for k = 1..N (hard i)
 
     and applies u_0. The NLP is built once; successive solves are warm-started from the shifted previous solution
-    (primal and dual). If the hard problem fails (an infeasible state, or IPOPT gives up), a soft-constrained copy
-    with penalised slacks on the state bounds is solved instead, and the step is counted in ``infeasible_steps``;
-    if that fails too, the best available input (the iterate's, or the LQR input) is used. It never raises.
+    (primal and dual). ``cfg.mpc.solver`` picks how each step solves it: ``ipopt`` to tolerance, or ``rti``, the
+    real-time iteration: one SQP step from the shifted guess (sqpmethod with qrqp), whose QP is accepted if its new
+    iterate is finite and inside the variable bounds (to 1e-3). If the hard problem fails (an infeasible state, or
+    the solver gives up), a soft-constrained copy with penalised slacks on the state bounds is solved instead (by
+    IPOPT, whatever the solver), and the step is counted in ``infeasible_steps``; if that fails too, the best
+    available input (the iterate's, or the LQR input) is used. It never raises.
 
     Args:
         cfg: the experiment config; uses ``cfg.mpc`` and ``cfg.problem``.
@@ -110,8 +136,9 @@ class MPCController:
         P: (2, 2) terminal weight (zeros if ``terminal_cost == 'none'``); K: (1, 2) the LQR gain.
         infeasible_steps: calls in which the hard-constrained NLP failed and a fallback was used.
         calls: number of calls since construction.
-        last_status: IPOPT return status of the last call (prefixed ``soft:`` / ``lqr`` for fallbacks).
-        last_iterations: IPOPT iterations of the last call (summed over the fallback).
+        solver: ``cfg.mpc.solver``.
+        last_status: the solver's return status of the last call (prefixed ``soft:`` / ``lqr`` for fallbacks).
+        last_iterations: solver iterations of the last call (summed over the fallback, which is always IPOPT).
     """
 
     def __init__(self, cfg: Config):
@@ -127,6 +154,7 @@ class MPCController:
         P, self.K = terminal_lqr(cfg)
         self.P = P if cfg.mpc.terminal_cost == "lqr" else np.zeros((2, 2))
         self.warm_start = cfg.mpc.warm_start
+        self.solver = cfg.mpc.solver
         self._nx, self._nu = 2 * (N + 1), N
         self._hard = self._build(soft=False)
         self._soft: dict | None = None  # built on first need
@@ -172,6 +200,10 @@ class MPCController:
                 ubx[2 * 1 + i : self._nx : 2] = b
         z = ca.vertcat(ca.vec(X), ca.vec(U), ca.vec(S))
         nlp = {"x": z, "p": p, "f": J, "g": ca.vertcat(*g)}
+        lbg, ubg = np.array(lbg), np.array(ubg)
+        if self.solver == "rti" and not soft:  # the soft fallback is solved by IPOPT to tolerance
+            solver = ca.nlpsol("mpc_rti", "sqpmethod", nlp, _rti_options())
+            return {"solver": solver, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg, "nh": nh}
         opts = _ipopt_options(self.cfg.mpc.max_iter, self.cfg.mpc.tol)
         if self.warm_start and not soft:  # the soft fallback starts without duals
             opts.update(
@@ -183,7 +215,7 @@ class MPCController:
                 }
             )
         solver = ca.nlpsol("mpc_soft" if soft else "mpc", "ipopt", nlp, opts)
-        return {"solver": solver, "lbx": lbx, "ubx": ubx, "lbg": np.array(lbg), "ubg": np.array(ubg), "nh": nh}
+        return {"solver": solver, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg, "nh": nh}
 
     # -- guesses -----------------------------------------------------------------------------------------------
 
@@ -254,7 +286,12 @@ class MPCController:
         status = stats["return_status"]
         self.last_iterations = int(stats.get("iter_count", 0))
         z = np.asarray(sol["x"]).ravel()
-        if status in _OK and np.all(np.isfinite(z)):
+        if self.solver == "rti":  # one SQP step: a failed QP shows as an iterate outside the bounds
+            inside = np.all(z >= H["lbx"] - _RTI_FEAS_TOL) and np.all(z <= H["ubx"] + _RTI_FEAS_TOL)
+            ok = status in _RTI_OK and bool(inside)
+        else:
+            ok = status in _OK
+        if ok and np.all(np.isfinite(z)):
             self.last_status = status
             self._z, self._lam_x, self._lam_g = z, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
             return np.array([np.clip(z[self._nx], -self.u_bar, self.u_bar)])
