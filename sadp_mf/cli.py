@@ -186,6 +186,22 @@ def compare(
     typer.echo(f"wrote {len(result['rows'])} rows to {out}: {files}")
 
 
+@app.command()
+def export(
+    directory: Annotated[Path, typer.Argument(metavar="DIR", help="finished run directory")],
+    fmt: Annotated[str, typer.Option("--format", help="c (NAME.c and NAME.h, dependency-free) or onnx (NAME.onnx)")],
+    out: Annotated[Path, typer.Option("--out", help="file to write: NAME.c (its header beside it) or NAME.onnx")],
+    force: Annotated[bool, typer.Option("--force", help="overwrite existing output files")] = False,
+) -> None:
+    """Export the run's deployed policy as dependency-free C or as ONNX (checked with onnxruntime where it is
+    installed); both carry the run's config digest and the policy's input/output conventions."""
+    from sadp_mf.export import export_policy
+
+    summary = export_policy(directory, fmt, out, force=force)
+    typer.echo(json.dumps(summary))
+    typer.echo(f"wrote {', '.join(summary['files'])}")
+
+
 def _click_exceptions():
     """The click exception types typer uses (typer >= 0.25 vendors click as typer._click)."""
     try:

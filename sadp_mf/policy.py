@@ -69,6 +69,17 @@ class DeployedPolicy:
         self.bound = bound.copy()
         self.activation = activation
 
+    @property
+    def layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The weights as evaluated, per layer (W' (in, out), b (out,)), the input scaling folded into the first
+        layer's W' and the centring into the last b; read-only views (``sadp_mf.export`` writes them out)."""
+        views = []
+        for Wt, b in self._layers:
+            Wt, b = Wt.view(), b.view()
+            Wt.flags.writeable = b.flags.writeable = False
+            views.append((Wt, b))
+        return views
+
     def __getstate__(self) -> dict:  # copies and pickles leave the per-thread buffers behind
         state = self.__dict__.copy()
         del state["_local"]
