@@ -57,17 +57,99 @@ def run_benchmarks(
     return {k: f() for k, f in parts.items() if only is None or k.startswith(only)}
 
 
-def bench_latency(cfg: Config, calls: int = 20000, mpc_steps: int = 100) -> dict:
-    """Per-step cost of computing the control at batch 1: the deployed actor (numpy, load_policy) and the MPC
-    baseline, side by side in one process; medians and p99 in microseconds."""
+# The C benchmark harness: `calls` calls of the exported policy per repeat on 1024 states of the box (cycled, so
+# the call cannot be hoisted; the output summed into a volatile), one line "ns per call" per repeat.
+C_HARNESS = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+#include "sadp_policy.h"
+
+int main(int argc, char **argv)
+{
+    static double xs[1024][SADP_POLICY_N_IN];
+    double u[SADP_POLICY_N_OUT];
+    volatile double sink = 0.0;
+    long calls = argc > 1 ? atol(argv[1]) : 100000, c;
+    int repeats = argc > 2 ? atoi(argv[2]) : 11, k, i, r;
+    for (k = 0; k < 1024; ++k)
+        for (i = 0; i < SADP_POLICY_N_IN; ++i)
+            xs[k][i] = BOX * (2.0 * (double)((k * 37 + i * 511) % 1024) / 1023.0 - 1.0);
+    for (r = 0; r < repeats; ++r) {
+        struct timespec t0, t1;
+        clock_gettime(CLOCK_MONOTONIC, &t0);
+        for (c = 0; c < calls; ++c) {
+            sadp_policy(xs[c & 1023], u);
+            sink += u[0];
+        }
+        clock_gettime(CLOCK_MONOTONIC, &t1);
+        printf("%.3f\n", ((double)(t1.tv_sec - t0.tv_sec) * 1e9 + (double)(t1.tv_nsec - t0.tv_nsec)) / (double)calls);
+    }
+    return 0;
+}
+"""
+C_BUILDS = {"c_loop": ("-O2",), "c_loop_native": ("-O3", "-march=native")}  # portable, and tuned to this CPU
+
+
+def bench_c_loop(source: Path, box: float, flags: tuple[str, ...], calls: int, repeats: int) -> list[float]:
+    """ns per call of the exported C policy in a C loop (one figure per repeat), the harness built with ``flags``
+    beside ``source`` (NAME.c with its sadp_policy.h)."""
+    import subprocess
+
+    from sadp_mf.export import compile_c
+
+    main = source.parent / "bench_main.c"
+    main.write_text(f"#define BOX {box!r}\n{C_HARNESS}")
+    exe = compile_c([main, source], source.parent / ("bench_" + "_".join(f.strip("-=") for f in flags)), flags=flags)
+    done = subprocess.run([str(exe), str(calls), str(repeats)], capture_output=True, text=True, check=True)
+    return [float(v) for v in done.stdout.split()]
+
+
+def _per_call_ns(fn, x, calls: int, warmup: int = 1000) -> np.ndarray:
+    """ns of each of ``calls`` calls fn(x), after ``warmup`` untimed ones."""
+    for _ in range(warmup):
+        fn(x)
+    ns = np.empty(calls)
+    for k in range(calls):
+        t0 = time.perf_counter_ns()
+        fn(x)
+        ns[k] = time.perf_counter_ns() - t0
+    return ns
+
+
+def _mpc_ns(cfg: Config, solver: str, steps: int) -> np.ndarray:
+    """ns per control step of the MPC (``solver``) in a closed loop of eq. (67) from x0, starting cold."""
+    from sadp_mf.baselines.mpc import MPCController
+    from sadp_mf.plants.auv_model import eq67
+
+    mpc = MPCController(cfg.model_copy(update={"mpc": cfg.mpc.model_copy(update={"solver": solver})}))
+    x = np.array(cfg.problem.x0, dtype=float)
+    ns = np.empty(steps)
+    for k in range(steps):
+        t0 = time.perf_counter_ns()
+        u = mpc(x)
+        ns[k] = time.perf_counter_ns() - t0
+        x = eq67(x, np.asarray(u).reshape(1), np.zeros(1))
+    return ns
+
+
+def bench_latency(
+    cfg: Config, calls: int = 20000, mpc_steps: int = 100, c_calls: int = 200_000, c_repeats: int = 21
+) -> dict:
+    """Per-step cost of computing the control at batch 1, side by side in one sitting: the deployed actor (of the
+    experiment's widths, randomly initialised) as exported C in a C loop (ns per call, median of ``c_repeats``
+    loops of ``c_calls`` calls; built -O2 and -O3 -march=native) and through ctypes, as numpy (``load_policy``),
+    through ONNX Runtime; the MPC with IPOPT and with RTI (``mpc.solver``), ``mpc_steps`` closed-loop steps of
+    eq. (67) from x0. Medians and p99 in microseconds, and each one's ratio to the C loop (-O2). A case whose
+    tool is missing (no C compiler, no onnxruntime) is listed under ``skipped`` with the reason."""
     import tempfile
 
     import torch
 
-    from sadp_mf.baselines.mpc import MPCController
+    from sadp_mf.config import write_resolved
+    from sadp_mf.export import CPolicy, compile_c, onnx_bytes, onnx_session, read_source, write_c
     from sadp_mf.nets import Actor
-    from sadp_mf.plants.auv_model import eq67
-    from sadp_mf.policy import POLICY_FILE, load_policy, save_module
+    from sadp_mf.policy import POLICY_FILE, save_module
 
     torch.manual_seed(0)
     # the experiment's deployed actor: the refined one's widths where the experiment refines, else SADP's
@@ -78,34 +160,55 @@ def bench_latency(cfg: Config, calls: int = 20000, mpc_steps: int = 100) -> dict
         hidden,
         cfg.networks.actor_activation,
     ).double()
+    x = np.array([[0.3, -0.3]])
+    ns: dict[str, np.ndarray | list[float]] = {}
+    skipped: dict[str, str] = {}
     with tempfile.TemporaryDirectory() as d:
         save_module(actor, Path(d) / POLICY_FILE, "actor")
-        policy = load_policy(d)
-    x = np.array([[0.3, -0.3]])
-    for _ in range(1000):
-        policy(x)
-    ns = np.empty(calls)
-    for k in range(calls):
-        t0 = time.perf_counter_ns()
-        policy(x)
-        ns[k] = time.perf_counter_ns() - t0
-    mpc = MPCController(cfg)
-    xm = np.array(cfg.problem.x0, dtype=float)
-    mpc_ns = np.empty(mpc_steps)
-    for k in range(mpc_steps):
-        t0 = time.perf_counter_ns()
-        u = mpc(xm)
-        mpc_ns[k] = time.perf_counter_ns() - t0
-        xm = eq67(xm, np.asarray(u).reshape(1), np.zeros(1))
-    sadp_us, mpc_us = float(np.median(ns)) / 1e3, float(np.median(mpc_ns)) / 1e3
+        write_resolved(cfg, d)
+        src = read_source(d)
+        policy = src.policy
+        source = write_c(src, Path(d) / "sadp_policy.c")[0]
+        box = float(np.max(np.abs(np.concatenate([src.box_low, src.box_high]))))
+        for name, flags in C_BUILDS.items():
+            try:
+                ns[name] = bench_c_loop(source, box, flags, c_calls, c_repeats)
+            except (RuntimeError, OSError) as e:  # no compiler, or a flag it does not take
+                skipped[name] = str(e).splitlines()[0]
+        try:
+            lib = compile_c([source], Path(d) / "libsadp_policy.so", shared=True)
+            c_policy = CPolicy(lib, 2, 1)
+            ns["c_ctypes"] = _per_call_ns(c_policy.one, x[0], calls)
+        except (RuntimeError, OSError) as e:
+            skipped["c_ctypes"] = str(e).splitlines()[0]
+        ns["numpy"] = _per_call_ns(policy, x, calls)
+        try:
+            session = onnx_session(onnx_bytes(src))
+            ns["onnxruntime"] = _per_call_ns(lambda z: session.run(["u"], {"x": z}), x, calls)
+        except ImportError as e:
+            skipped["onnxruntime"] = f"the [onnx] extra is not installed ({e})"
+    ns["mpc_ipopt"] = _mpc_ns(cfg, "ipopt", mpc_steps)
+    ns["mpc_rti"] = _mpc_ns(cfg, "rti", mpc_steps)
+    median_us = {k: float(np.median(v)) / 1e3 for k, v in ns.items()}
+    p99_us = {k: float(np.percentile(v, 99)) / 1e3 for k, v in ns.items() if not k.startswith("c_loop")}
+    ref = median_us.get("c_loop")
+    sadp_us, mpc_us = median_us["numpy"], median_us["mpc_ipopt"]
     return {
         "sadp_policy": "2-" + "-".join(str(h) for h in hidden) + "-1",
         "sadp_policy_us_median": round(sadp_us, 2),
-        "sadp_policy_us_p99": round(float(np.percentile(ns, 99)) / 1e3, 2),
+        "sadp_policy_us_p99": round(p99_us["numpy"], 2),
         "mpc_us_median": round(mpc_us, 1),
-        "mpc_us_p99": round(float(np.percentile(mpc_ns, 99)) / 1e3, 1),
+        "mpc_us_p99": round(p99_us["mpc_ipopt"], 1),
         "mpc_horizon": cfg.mpc.horizon,
         "ratio_mpc_over_sadp": round(mpc_us / sadp_us, 1),
+        "us_median": {k: round(v, 4 if k.startswith("c_") else 2) for k, v in median_us.items()},
+        "us_p99": {k: round(v, 2) for k, v in p99_us.items()},
+        "c_loop_ns_range": {k: [round(min(ns[k])), round(max(ns[k]))] for k in C_BUILDS if k in ns},
+        "c_flags": {k: " ".join(f) for k, f in C_BUILDS.items()},
+        "ratio_to_c_loop": None if ref is None else {k: round(v / ref, 1) for k, v in median_us.items()},
+        "ratio_mpc_rti_over_c_loop": None if ref is None else round(median_us["mpc_rti"] / ref, 1),
+        "ratio_mpc_ipopt_over_mpc_rti": round(mpc_us / median_us["mpc_rti"], 1),
+        "skipped": skipped,
     }
 
 

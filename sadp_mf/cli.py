@@ -136,8 +136,9 @@ def bench(
     only: Annotated[str | None, typer.Option(help="run one benchmark: collection, latency or pi_iteration")] = None,
     sets: SetOpt = None,
 ) -> None:
-    """Benchmarks (printed as JSON): collection throughput, control latency of the deployed policy vs MPC at
-    batch 1, seconds per PI iteration model-based vs model-free (--set overrides its experiments' keys)."""
+    """Benchmarks (printed as JSON): collection throughput, control latency at batch 1 (the deployed policy as C
+    in a C loop and through ctypes, numpy, ONNX Runtime; MPC with IPOPT and with RTI), seconds per PI iteration
+    model-based vs model-free (--set overrides its experiments' keys)."""
     from sadp_mf.bench import run_benchmarks
 
     if repeats < 1 or transitions < 1:

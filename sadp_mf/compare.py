@@ -3,7 +3,8 @@
 For each experiment YAML the trained controllers (SADP, ADHDP = ``pim.method: gradient``) are run with
 :func:`sadp_mf.run.run_experiment` into ``DIR/<name>``, or a finished run directory of the same ``name`` is reused
 (``--reuse``). The MPC baseline (:func:`is_mpc`) is not trained: :class:`~sadp_mf.baselines.mpc.MPCController`
-runs in closed loop on the MuJoCo plant from x0 for ``eval_steps`` steps with no disturbance.
+(``mpc.solver``: IPOPT, or the real-time iteration, experiments/auv_mpc_rti.yaml) runs in closed loop on the
+MuJoCo plant from x0 for ``eval_steps`` steps with no disturbance.
 
 Per controller (one row) the closed-loop figures are, with T = eval_steps and the utility U of eq. (3),
 
@@ -258,7 +259,8 @@ def _row(entry: Entry, m: dict, latency_s: np.ndarray) -> dict:
     """One row of compare.json; ``m`` is metrics.json (trained) or the MPC's evaluate.metrics."""
     us = np.asarray(latency_s) * 1e6
     trained = entry.kind != "mpc"
-    mode = "mpc" if not trained else m.get("mode", entry.cfg.mode)
+    mpc = "mpc" if entry.cfg.mpc.solver == "ipopt" else f"mpc/{entry.cfg.mpc.solver}"
+    mode = mpc if not trained else m.get("mode", entry.cfg.mode)
     if entry.kind == "adhdp":
         mode = f"adhdp/{mode}"
     return {

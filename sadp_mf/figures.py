@@ -341,7 +341,8 @@ def fig7(rows: list[Row], out: Path) -> Path | None:
     for row in picks:
         us = lat[row.name]
         med[row.kind] = float(np.median(us))
-        label = f"{'SADP policy (numpy, load_policy)' if row.kind != 'mpc' else 'MPC (CasADi/IPOPT)'}: {row.name}"
+        what = "SADP policy (numpy, load_policy)" if row.kind != "mpc" else f"MPC (CasADi, {row.cfg.mpc.solver})"
+        label = f"{what}: {row.name}"
         ax.plot(np.arange(len(us)), us, ".", ms=3, color=colors[row.kind], alpha=0.6, label=label)
         ax.axhline(med[row.kind], color=colors[row.kind], lw=1.5)
         p99 = float(np.percentile(us, 99))

@@ -171,3 +171,27 @@ def test_onnx_export_agrees_with_load_policy(runs, states, name, tmp_path):
         assert u.shape == (x.shape[0], 1) and u.dtype == np.float64
         assert np.max(np.abs(u - policy(x))) <= 1e-6
     assert session.run(["u"], {"x": states[0][:1]})[0].shape == (1, 1)  # batch 1
+
+
+def test_deployed_policy_layers_are_read_only_views(runs):
+    policy = load_policy(runs["relu-64-64"])
+    (W0, b0), *_ = policy.layers
+    assert W0.shape == (2, 64) and b0.shape == (64,)
+    with pytest.raises(ValueError):
+        W0[0, 0] = 1.0
+
+
+@needs_cc
+def test_bench_latency_table_side_by_side():
+    from sadp_mf.bench import bench_latency
+    from sadp_mf.config import MPCConfig, NetworksConfig
+
+    cfg = Config(networks=NetworksConfig(actor=[16]), mpc=MPCConfig(horizon=10))
+    out = bench_latency(cfg, calls=200, mpc_steps=5, c_calls=2000, c_repeats=3)
+    cases = {"c_loop", "c_loop_native", "c_ctypes", "numpy", "mpc_ipopt", "mpc_rti"}
+    assert cases <= set(out["us_median"]) and set(out["us_median"]) == set(out["ratio_to_c_loop"])
+    assert ("onnxruntime" in out["us_median"]) == _has_onnx()
+    assert all(v > 0 for v in out["us_median"].values()) and out["ratio_to_c_loop"]["c_loop"] == 1.0
+    assert out["sadp_policy"] == "2-16-1" and out["c_flags"]["c_loop"] == "-O2"
+    # an NLP per step against a 2-16-1 network in a C loop: orders of magnitude, whatever the machine's load
+    assert out["ratio_mpc_rti_over_c_loop"] > 10

@@ -45,3 +45,14 @@ def test_rti_experiment_is_the_mpc_experiment_with_the_solver_switched():
     b = load_config(ROOT / "experiments" / "auv_mpc_rti.yaml").model_dump()
     assert b["mpc"].pop("solver") == "rti" and a["mpc"].pop("solver") == "ipopt"
     assert {k: v for k, v in a.items() if k != "name"} == {k: v for k, v in b.items() if k != "name"}
+
+
+def test_compare_evaluates_the_rti_mpc_as_its_own_row():
+    from sadp_mf.compare import Entry, _row, mpc_evaluation
+
+    cfg = Config(name="rti", mpc=MPCConfig(horizon=15, solver="rti"), eval_steps=30)
+    m, latency = mpc_evaluation(cfg)
+    assert latency.shape == (30,) and np.all(latency > 0)
+    assert m["violations"] == 0 and m["infeasible_steps"] == 0 and m["closed_loop_discounted"] > 0
+    row = _row(Entry("rti", Path("rti.yaml"), cfg, "mpc", None), m, latency)
+    assert row["mode"] == "mpc/rti" and row["latency_us_median"] == float(np.median(latency) * 1e6)
