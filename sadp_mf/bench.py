@@ -117,20 +117,23 @@ def _per_call_ns(fn, x, calls: int, warmup: int = 1000) -> np.ndarray:
     return ns
 
 
-def _mpc_ns(cfg: Config, solver: str, steps: int) -> np.ndarray:
-    """ns per control step of the MPC (``solver``) in a closed loop of eq. (67) from x0, starting cold."""
+def _mpc_ns(cfg: Config, solver: str, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """ns per control step of the MPC (``solver``) in a closed loop of eq. (67) from x0, starting cold: the call
+    (what a Python control loop pays) and the time inside the solver (CasADi's own timer, without the call's
+    conversions between numpy and CasADi)."""
     from sadp_mf.baselines.mpc import MPCController
     from sadp_mf.plants.auv_model import eq67
 
     mpc = MPCController(cfg.model_copy(update={"mpc": cfg.mpc.model_copy(update={"solver": solver})}))
     x = np.array(cfg.problem.x0, dtype=float)
-    ns = np.empty(steps)
+    ns, inside = np.empty(steps), np.empty(steps)
     for k in range(steps):
         t0 = time.perf_counter_ns()
         u = mpc(x)
         ns[k] = time.perf_counter_ns() - t0
+        inside[k] = mpc.last_solver_seconds * 1e9
         x = eq67(x, np.asarray(u).reshape(1), np.zeros(1))
-    return ns
+    return ns, inside
 
 
 def bench_latency(
@@ -140,8 +143,9 @@ def bench_latency(
     experiment's widths, randomly initialised) as exported C in a C loop (ns per call, median of ``c_repeats``
     loops of ``c_calls`` calls; built -O2 and -O3 -march=native) and through ctypes, as numpy (``load_policy``),
     through ONNX Runtime; the MPC with IPOPT and with RTI (``mpc.solver``), ``mpc_steps`` closed-loop steps of
-    eq. (67) from x0. Medians and p99 in microseconds, and each one's ratio to the C loop (-O2). A case whose
-    tool is missing (no C compiler, no onnxruntime) is listed under ``skipped`` with the reason."""
+    eq. (67) from x0 (the call from Python, and ``*_in_solver``: the time inside CasADi's solver). Medians and
+    p99 in microseconds, and each one's ratio to the C loop (-O2). A case whose tool is missing (no C compiler, no
+    onnxruntime) is listed under ``skipped`` with the reason."""
     import tempfile
 
     import torch
@@ -187,8 +191,8 @@ def bench_latency(
             ns["onnxruntime"] = _per_call_ns(lambda z: session.run(["u"], {"x": z}), x, calls)
         except ImportError as e:
             skipped["onnxruntime"] = f"the [onnx] extra is not installed ({e})"
-    ns["mpc_ipopt"] = _mpc_ns(cfg, "ipopt", mpc_steps)
-    ns["mpc_rti"] = _mpc_ns(cfg, "rti", mpc_steps)
+    ns["mpc_ipopt"], ns["mpc_ipopt_in_solver"] = _mpc_ns(cfg, "ipopt", mpc_steps)
+    ns["mpc_rti"], ns["mpc_rti_in_solver"] = _mpc_ns(cfg, "rti", mpc_steps)
     median_us = {k: float(np.median(v)) / 1e3 for k, v in ns.items()}
     p99_us = {k: float(np.percentile(v, 99)) / 1e3 for k, v in ns.items() if not k.startswith("c_loop")}
     ref = median_us.get("c_loop")
@@ -207,6 +211,7 @@ def bench_latency(
         "c_flags": {k: " ".join(f) for k, f in C_BUILDS.items()},
         "ratio_to_c_loop": None if ref is None else {k: round(v / ref, 1) for k, v in median_us.items()},
         "ratio_mpc_rti_over_c_loop": None if ref is None else round(median_us["mpc_rti"] / ref, 1),
+        "ratio_mpc_rti_in_solver_over_c_loop": None if ref is None else round(median_us["mpc_rti_in_solver"] / ref, 1),
         "ratio_mpc_ipopt_over_mpc_rti": round(mpc_us / median_us["mpc_rti"], 1),
         "skipped": skipped,
     }

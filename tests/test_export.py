@@ -188,10 +188,12 @@ def test_bench_latency_table_side_by_side():
 
     cfg = Config(networks=NetworksConfig(actor=[16]), mpc=MPCConfig(horizon=10))
     out = bench_latency(cfg, calls=200, mpc_steps=5, c_calls=2000, c_repeats=3)
-    cases = {"c_loop", "c_loop_native", "c_ctypes", "numpy", "mpc_ipopt", "mpc_rti"}
+    cases = {"c_loop", "c_loop_native", "c_ctypes", "numpy", "mpc_ipopt", "mpc_rti", "mpc_rti_in_solver"}
     assert cases <= set(out["us_median"]) and set(out["us_median"]) == set(out["ratio_to_c_loop"])
     assert ("onnxruntime" in out["us_median"]) == _has_onnx()
     assert all(v > 0 for v in out["us_median"].values()) and out["ratio_to_c_loop"]["c_loop"] == 1.0
     assert out["sadp_policy"] == "2-16-1" and out["c_flags"]["c_loop"] == "-O2"
     # an NLP per step against a 2-16-1 network in a C loop: orders of magnitude, whatever the machine's load
     assert out["ratio_mpc_rti_over_c_loop"] > 10
+    for solver in ("ipopt", "rti"):  # the solver's own time is part of the call's
+        assert out["us_median"][f"mpc_{solver}_in_solver"] < out["us_median"][f"mpc_{solver}"]

@@ -91,6 +91,7 @@ def _rti_options() -> dict:
         "print_iteration": False,
         "print_status": False,
         "print_time": False,
+        "record_time": True,  # stats()["t_wall_total"]: the solver's own time, without the call's conversions
         "error_on_fail": False,
     }
 
@@ -100,6 +101,7 @@ def _ipopt_options(max_iter: int, tol: float) -> dict:
         "ipopt.print_level": 0,
         "ipopt.sb": "yes",
         "print_time": False,
+        "record_time": True,  # stats()["t_wall_total"]: the solver's own time, without the call's conversions
         "error_on_fail": False,
         "ipopt.max_iter": max_iter,
         "ipopt.tol": tol,
@@ -139,6 +141,8 @@ class MPCController:
         solver: ``cfg.mpc.solver``.
         last_status: the solver's return status of the last call (prefixed ``soft:`` / ``lqr`` for fallbacks).
         last_iterations: solver iterations of the last call (summed over the fallback, which is always IPOPT).
+        last_solver_seconds: wall time inside the solver of the last call's hard NLP (CasADi's ``t_wall_total``:
+            without Python's conversions of the arguments and results).
     """
 
     def __init__(self, cfg: Config):
@@ -162,6 +166,7 @@ class MPCController:
         self.calls = 0
         self.last_status = ""
         self.last_iterations = 0
+        self.last_solver_seconds = float("nan")
         self.reset()
 
     # -- construction ------------------------------------------------------------------------------------------
@@ -203,7 +208,7 @@ class MPCController:
         lbg, ubg = np.array(lbg), np.array(ubg)
         if self.solver == "rti" and not soft:  # the soft fallback is solved by IPOPT to tolerance
             solver = ca.nlpsol("mpc_rti", "sqpmethod", nlp, _rti_options())
-            return {"solver": solver, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg, "nh": nh}
+            return self._problem(solver, lbx, ubx, lbg, ubg, nh)
         opts = _ipopt_options(self.cfg.mpc.max_iter, self.cfg.mpc.tol)
         if self.warm_start and not soft:  # the soft fallback starts without duals
             opts.update(
@@ -215,7 +220,14 @@ class MPCController:
                 }
             )
         solver = ca.nlpsol("mpc_soft" if soft else "mpc", "ipopt", nlp, opts)
-        return {"solver": solver, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg, "nh": nh}
+        return self._problem(solver, lbx, ubx, lbg, ubg, nh)
+
+    @staticmethod
+    def _problem(solver, lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray, ubg: np.ndarray, nh: int) -> dict:
+        """A built NLP: its solver, bounds (numpy) and the bounds as CasADi matrices, converted once (numpy's
+        conversion on every call cost 0.1-0.2 ms of a 0.45 ms real-time iteration, measured)."""
+        bounds = {"lbx": ca.DM(lbx), "ubx": ca.DM(ubx), "lbg": ca.DM(lbg), "ubg": ca.DM(ubg)}
+        return {"solver": solver, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg, "nh": nh, "bounds": bounds}
 
     # -- guesses -----------------------------------------------------------------------------------------------
 
@@ -281,10 +293,11 @@ class MPCController:
         if warm:
             args["lam_x0"], args["lam_g0"] = self._shift_duals(self._lam_x, self._lam_g)
         H = self._hard
-        sol = H["solver"](lbx=H["lbx"], ubx=H["ubx"], lbg=H["lbg"], ubg=H["ubg"], **args)
+        sol = H["solver"](**H["bounds"], **args)
         stats = H["solver"].stats()
         status = stats["return_status"]
         self.last_iterations = int(stats.get("iter_count", 0))
+        self.last_solver_seconds = float(stats.get("t_wall_total", np.nan))
         z = np.asarray(sol["x"]).ravel()
         if self.solver == "rti":  # one SQP step: a failed QP shows as an iterate outside the bounds
             inside = np.all(z >= H["lbx"] - _RTI_FEAS_TOL) and np.all(z <= H["ubx"] + _RTI_FEAS_TOL)
