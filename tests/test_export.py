@@ -1,6 +1,7 @@
 """sadp-mf export: the C and ONNX exports reproduce load_policy (policies built from random actors, no training)."""
 
 import re
+import shutil
 import subprocess
 import sys
 
@@ -91,6 +92,9 @@ def test_c_export_agrees_with_load_policy(runs, states, name, tmp_path):
     for x in inside[:20]:  # the batch-1 path of the deployed policy too
         assert np.max(np.abs(one.one(x) - policy(x[None])[0])) <= 1e-12
     assert abs(one.one(np.zeros(2))[0]) <= 1e-15  # u(0) = 0: the centring is folded in
+    bad = np.array([[np.nan, 0.1], [0.1, np.nan]])  # a NaN state gives NaN, as in numpy (not a finite input)
+    with np.errstate(invalid="ignore"):
+        assert np.all(np.isnan(policy(bad))) and np.all(np.isnan(one(bad)))
 
 
 def test_c_files_carry_digest_and_conventions_and_allocate_nothing(runs, tmp_path):
@@ -111,6 +115,11 @@ def test_c_files_carry_digest_and_conventions_and_allocate_nothing(runs, tmp_pat
     assert statics and all(s.startswith("const ") for s in statics)
     assert len(re.findall(r"^static const double ", source, re.M)) == 7  # W0-2, B0-2, BOUND
     assert len(re.findall(r"^static const float ", source, re.M)) == 7
+    cxx = shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")
+    if cxx:  # the same files compile as C++ (a C++ control loop includes them as they are)
+        cmd = [cxx, "-x", "c++", "-std=c++11", "-Wall", "-Wextra", "-pedantic", "-Werror", "-fsyntax-only"]
+        res = subprocess.run([*cmd, str(tmp_path / "ctl.c")], capture_output=True, text=True)
+        assert res.returncode == 0, res.stderr
 
 
 def test_export_user_mistakes(runs, tmp_path):
