@@ -8,6 +8,7 @@ from sadp_mf.baselines.mpc import MPCController
 from sadp_mf.compare import roll
 from sadp_mf.config import Config, MPCConfig, load_config
 from sadp_mf.evaluate import metrics
+from sadp_mf.plants.auv_model import eq67
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -56,3 +57,30 @@ def test_compare_evaluates_the_rti_mpc_as_its_own_row():
     assert m["violations"] == 0 and m["infeasible_steps"] == 0 and m["closed_loop_discounted"] > 0
     row = _row(Entry("rti", Path("rti.yaml"), cfg, "mpc", None), m, latency)
     assert row["mode"] == "mpc/rti" and row["latency_us_median"] == float(np.median(latency) * 1e6)
+
+
+def _numpy_shift(mpc: MPCController, z, lam_x, lam_g, x):
+    """The warm start written out in numpy: the solution shifted one step, x_0 = x, extended by clipped LQR."""
+    N, nx = mpc.horizon, 2 * (mpc.horizon + 1)
+    X, U = z[:nx].reshape(N + 1, 2), z[nx:]
+    u_last = float(np.clip(-(mpc.K @ X[-1])[0], -mpc.u_bar, mpc.u_bar))
+    Xs = np.vstack([x, X[2:], eq67(X[-1], np.array([u_last]), np.zeros(1))])
+    Lx, Lu = lam_x[:nx].reshape(N + 1, 2), lam_x[nx:]
+    Lxs = np.vstack([np.zeros(2), Lx[2:], Lx[-1:]])
+    G = lam_g.reshape(N + 1, 2)
+    Gs = np.vstack([G[:1], G[2:], G[-1:]])
+    return (
+        np.concatenate([Xs.ravel(), U[1:], [u_last]]),
+        np.concatenate([Lxs.ravel(), Lu[1:], Lu[-1:]]),
+        Gs.ravel(),
+    )
+
+
+def test_warm_start_shift_is_the_previous_solution_one_step_on(rng):
+    mpc = MPCController(Config(mpc=MPCConfig(horizon=12, solver="rti")))
+    N, nx = 12, 26
+    for scale in (0.1, 3.0):  # inside the input bound, and clipped by it
+        z, lam_x, lam_g, x = (scale * rng.standard_normal(n) for n in (nx + N, nx + N, nx, 2))
+        got = [np.asarray(v).ravel() for v in mpc._shift(z, lam_x, lam_g, x)]
+        for a, b in zip(got, _numpy_shift(mpc, z, lam_x, lam_g, x), strict=True):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-15)

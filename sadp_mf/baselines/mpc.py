@@ -161,6 +161,7 @@ class MPCController:
         self.solver = cfg.mpc.solver
         self._nx, self._nu = 2 * (N + 1), N
         self._hard = self._build(soft=False)
+        self._shift = self._build_shift()
         self._soft: dict | None = None  # built on first need
         self.infeasible_steps = 0
         self.calls = 0
@@ -247,37 +248,29 @@ class MPCController:
             X[k + 1] = self._step67(X[k], U[k])
         return np.concatenate([X.ravel(), U])
 
-    def _shift(self, z: np.ndarray, x: np.ndarray) -> np.ndarray:
-        """The previous solution shifted by one step, x_0 replaced by the measurement, extended by clipped LQR."""
-        N = self.horizon
-        X = z[: self._nx].reshape(N + 1, 2)
-        U = z[self._nx : self._nx + N]
-        u_last = self._lqr_input(X[-1])
-        Xs = np.vstack([X[1:], self._step67(X[-1], u_last)])
-        Xs[0] = x
-        Us = np.append(U[1:], u_last)
-        return np.concatenate([Xs.ravel(), Us])
-
-    def _shift_duals(self, lam_x: np.ndarray, lam_g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        N = self.horizon
-        lx = lam_x.copy()
-        Xl = lx[: self._nx].reshape(N + 1, 2)
-        Xl[:-1] = Xl[1:].copy()
-        Xl[0] = 0.0  # x_0 has no bounds
-        Ul = lx[self._nx : self._nx + N]
-        Ul[:-1] = Ul[1:].copy()
-        lg = lam_g.copy()
-        Gl = lg[: self._nx].reshape(N + 1, 2)
-        Gl[1:-1] = Gl[2:].copy()
-        return lx, lg
+    def _build_shift(self) -> ca.Function:
+        """The next step's warm start as one CasADi function (z, lam_x, lam_g, x) -> (z0, lam_x0, lam_g0), on the
+        hard problem's layout: the previous solution shifted by one step, x_0 replaced by the measurement x and
+        extended by the clipped-LQR input and its eq. (67) step; the bound duals shifted (x_0's zero), the last ones
+        repeated; the dynamics duals shifted after x_0's. CasADi matrices in and out: no numpy round trip (its
+        conversions were most of a real-time iteration's call)."""
+        N, nx = self.horizon, self._nx
+        z, lam_x, lam_g = ca.SX.sym("z", nx + N), ca.SX.sym("lam_x", nx + N), ca.SX.sym("lam_g", nx)
+        x = ca.SX.sym("x", 2)
+        x_last = z[2 * N : nx]
+        u_last = ca.fmin(ca.fmax(-(self.K[0, 0] * x_last[0] + self.K[0, 1] * x_last[1]), -self.u_bar), self.u_bar)
+        z0 = ca.vertcat(x, z[4:nx], _eq67(x_last, u_last), z[nx + 1 :], u_last)
+        lam_x0 = ca.vertcat(ca.DM.zeros(2), lam_x[4:nx], lam_x[2 * N : nx], lam_x[nx + 1 :], lam_x[nx + N - 1])
+        lam_g0 = ca.vertcat(lam_g[:2], lam_g[4:nx], lam_g[2 * N : nx])
+        return ca.Function("mpc_shift", [z, lam_x, lam_g, x], [z0, lam_x0, lam_g0])
 
     # -- public ------------------------------------------------------------------------------------------------
 
     def reset(self) -> None:
         """Forget the warm start (the next call starts from a clipped-LQR rollout)."""
-        self._z: np.ndarray | None = None
-        self._lam_x: np.ndarray | None = None
-        self._lam_g: np.ndarray | None = None
+        self._z: np.ndarray | ca.DM | None = None  # the last solution and its duals (CasADi's after a hard solve)
+        self._lam_x: np.ndarray | ca.DM | None = None
+        self._lam_g: np.ndarray | ca.DM | None = None
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """The MPC input for the state x: (2,) or (1, 2). Returns u: (1,), clipped to |u| <= u_bar."""
@@ -287,18 +280,19 @@ class MPCController:
             self.infeasible_steps += 1
             self.last_status, self.last_iterations = "nonfinite_state", 0
             return np.zeros(1)
-        warm = self.warm_start and self._z is not None
-        z0 = self._shift(self._z, x) if warm else self._cold_guess(x)
-        args = {"x0": z0, "p": x}
-        if warm:
-            args["lam_x0"], args["lam_g0"] = self._shift_duals(self._lam_x, self._lam_g)
+        if self.warm_start and self._z is not None:
+            z0, lam_x0, lam_g0 = self._shift(self._z, self._lam_x, self._lam_g, x)
+            args = {"x0": z0, "p": x, "lam_x0": lam_x0, "lam_g0": lam_g0}
+        else:
+            z0 = self._cold_guess(x)
+            args = {"x0": z0, "p": x}
         H = self._hard
         sol = H["solver"](**H["bounds"], **args)
         stats = H["solver"].stats()
         status = stats["return_status"]
         self.last_iterations = int(stats.get("iter_count", 0))
         self.last_solver_seconds = float(stats.get("t_wall_total", np.nan))
-        z = np.asarray(sol["x"]).ravel()
+        z = sol["x"].full().ravel()
         if self.solver == "rti":  # one SQP step: a failed QP shows as an iterate outside the bounds
             inside = np.all(z >= H["lbx"] - _RTI_FEAS_TOL) and np.all(z <= H["ubx"] + _RTI_FEAS_TOL)
             ok = status in _RTI_OK and bool(inside)
@@ -306,9 +300,9 @@ class MPCController:
             ok = status in _OK
         if ok and np.all(np.isfinite(z)):
             self.last_status = status
-            self._z, self._lam_x, self._lam_g = z, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
+            self._z, self._lam_x, self._lam_g = sol["x"], sol["lam_x"], sol["lam_g"]
             return np.array([np.clip(z[self._nx], -self.u_bar, self.u_bar)])
-        return self._fallback(x, z0, status)
+        return self._fallback(x, np.asarray(z0, dtype=float).ravel(), status)
 
     def _fallback(self, x: np.ndarray, z0: np.ndarray, hard_status: str) -> np.ndarray:
         """Soft-constrained solve after a failed hard one; then the iterate or the LQR input. Never raises."""
