@@ -28,12 +28,17 @@ import shutil
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from sadp_mf.atomic import atomic_write
 from sadp_mf.errors import UserError
 from sadp_mf.policy import POLICY_FILE, DeployedPolicy, load_file_policy
+
+if TYPE_CHECKING:  # torch and onnxruntime are imported where used
+    import onnxruntime
+    import torch
 
 FORMATS = ("c", "onnx")
 C_FUNCTION = "sadp_policy"  # the double variant; the float variant is C_FUNCTION + "_f"
@@ -259,7 +264,7 @@ class CPolicy:
     """The exported C policy through ctypes: a callable (B, n_in) -> (B, n_out) like ``load_policy``'s, one C
     call per state; ``precision`` picks ``sadp_policy`` (double) or ``sadp_policy_f`` (float)."""
 
-    def __init__(self, library: Path, n_in: int, n_out: int, precision: str = "double"):
+    def __init__(self, library: Path, n_in: int, n_out: int, precision: str = "double") -> None:
         self._lib = ctypes.CDLL(str(library))
         ctype = {"double": ctypes.c_double, "float": ctypes.c_float}[precision]
         self._fn = getattr(self._lib, C_FUNCTION if precision == "double" else f"{C_FUNCTION}_f")
@@ -286,7 +291,7 @@ class CPolicy:
 # ONNX
 
 
-def torch_module(src: Source):
+def torch_module(src: Source) -> torch.nn.Module:
     """The deployed policy as a float64 torch module (B, n_in) -> (B, n_out), built from the folded weights, with
     each activation in the primitive operators onnxruntime implements in double (Elu and Softplus it does not)."""
     import torch
@@ -366,7 +371,7 @@ def onnx_bytes(src: Source) -> bytes:
     return model.SerializeToString()
 
 
-def onnx_session(model: bytes | Path):
+def onnx_session(model: bytes | Path) -> onnxruntime.InferenceSession:
     """An onnxruntime session of a model (CPU, one thread: a control loop's setting)."""
     import onnxruntime as ort
 
