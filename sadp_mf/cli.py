@@ -136,8 +136,9 @@ def bench(
     only: Annotated[str | None, typer.Option(help="run one benchmark: collection, latency or pi_iteration")] = None,
     sets: SetOpt = None,
 ) -> None:
-    """Benchmarks (printed as JSON): collection throughput, control latency of the deployed policy vs MPC at
-    batch 1, seconds per PI iteration model-based vs model-free (--set overrides its experiments' keys)."""
+    """Benchmarks (printed as JSON): collection throughput, control latency at batch 1 (the deployed policy as C
+    in a C loop and through ctypes, numpy, ONNX Runtime; MPC with IPOPT and with RTI), seconds per PI iteration
+    model-based vs model-free (--set overrides its experiments' keys)."""
     from sadp_mf.bench import run_benchmarks
 
     if repeats < 1 or transitions < 1:
@@ -194,6 +195,22 @@ def compare(
     typer.echo((out / "compare.md").read_text().rstrip())
     files = "compare.json, compare.md, robustness.md, table2.md, fig3-7.png"
     typer.echo(f"wrote {len(result['rows'])} rows to {out}: {files}")
+
+
+@app.command()
+def export(
+    directory: Annotated[Path, typer.Argument(metavar="DIR", help="finished run directory")],
+    fmt: Annotated[str, typer.Option("--format", help="c (NAME.c and NAME.h, dependency-free) or onnx (NAME.onnx)")],
+    out: Annotated[Path, typer.Option("--out", help="file to write: NAME.c (its header beside it) or NAME.onnx")],
+    force: Annotated[bool, typer.Option("--force", help="overwrite existing output files")] = False,
+) -> None:
+    """Export the run's deployed policy as dependency-free C or as ONNX (checked with onnxruntime where it is
+    installed); both carry the run's config digest and the policy's input/output conventions."""
+    from sadp_mf.export import export_policy
+
+    summary = export_policy(directory, fmt, out, force=force)
+    typer.echo(json.dumps(summary))
+    typer.echo(f"wrote {', '.join(summary['files'])}")
 
 
 def _click_exceptions():

@@ -1,9 +1,11 @@
-"""Nonlinear MPC on eq. (67) and the reference optimum of the plant eq. (66), both with CasADi + IPOPT.
+"""Nonlinear MPC on eq. (67) and the reference optimum of the plant eq. (66), both with CasADi.
 
 * :class:`MPCController`: receding-horizon control with the paper's discrete model eq. (67) as prediction model,
   the discounted utility eq. (3) (disturbance zero in the prediction), hard input and state bounds and an optional
   discounted-LQR terminal cost. The NLP is built once, parameterised by the current state, and warm-started from
-  the shifted previous solution.
+  the shifted previous solution; each step solves it with IPOPT to tolerance (``mpc.solver: ipopt``) or takes one
+  SQP step of it, the real-time iteration (``mpc.solver: rti``: CasADi's sqpmethod, one iteration, exact Hessian,
+  no line search, the sparse active-set QP solver qrqp).
 * :func:`reference_optimum`: the true constrained open-loop optimum from x0 on the *plant*, an accurate RK4
   integration of the ODE eq. (66) whose constants are read from the MuJoCo model (so overrides are honoured).
 
@@ -25,6 +27,11 @@ from sadp_mf.plants import auv_model
 from sadp_mf.plants.auv import control_period, load_model
 
 _OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+# sqpmethod's statuses after its single iteration (the step was small enough to count as converged, or not)
+_RTI_OK = ("Solve_Succeeded", "Maximum_Iterations_Exceeded")
+# a QP step that leaves the variable bounds by more than this is a failed QP: qrqp declares convergence on partial
+# steps measured up to 2e-4 outside an active state bound; a failed QP (an infeasible state) left them by 0.45
+_RTI_FEAS_TOL = 1e-3
 _SOFT_L1 = 1e3  # exact-penalty weight of the slack of the soft fallback (per unit of state-bound violation)
 _SOFT_L2 = 1e4  # quadratic part of the slack penalty (keeps the fallback strictly convex in the slacks)
 
@@ -72,11 +79,29 @@ def _eq67(x: ca.SX, u: ca.SX) -> ca.SX:
     )
 
 
+def _rti_options() -> dict:
+    """sqpmethod as a real-time iteration: one full SQP step (no line search), quiet, never raising."""
+    return {
+        "max_iter": 1,
+        "max_iter_ls": 0,
+        "hessian_approximation": "exact",
+        "qpsol": "qrqp",  # measured fastest here: 0.42 ms per step at N = 60, qpOASES 7-11 ms, OSQP 0.65-0.98 ms
+        "qpsol_options": {"print_iter": False, "print_header": False, "error_on_fail": False},
+        "print_header": False,
+        "print_iteration": False,
+        "print_status": False,
+        "print_time": False,
+        "record_time": True,  # stats()["t_wall_total"]: the solver's own time, without the call's conversions
+        "error_on_fail": False,
+    }
+
+
 def _ipopt_options(max_iter: int, tol: float) -> dict:
     return {
         "ipopt.print_level": 0,
         "ipopt.sb": "yes",
         "print_time": False,
+        "record_time": True,  # stats()["t_wall_total"]: the solver's own time, without the call's conversions
         "error_on_fail": False,
         "ipopt.max_iter": max_iter,
         "ipopt.tol": tol,
@@ -98,9 +123,12 @@ class MPCController:
         s.t. x_{k+1} = f_67(x_k, u_k, 0),  |u_k| <= u_bar,  |x_{k,i}| <= b_i for k = 1..N (hard i)
 
     and applies u_0. The NLP is built once; successive solves are warm-started from the shifted previous solution
-    (primal and dual). If the hard problem fails (an infeasible state, or IPOPT gives up), a soft-constrained copy
-    with penalised slacks on the state bounds is solved instead, and the step is counted in ``infeasible_steps``;
-    if that fails too, the best available input (the iterate's, or the LQR input) is used. It never raises.
+    (primal and dual). ``cfg.mpc.solver`` picks how each step solves it: ``ipopt`` to tolerance, or ``rti``, the
+    real-time iteration: one SQP step from the shifted guess (sqpmethod with qrqp), whose QP is accepted if its new
+    iterate is finite and inside the variable bounds (to 1e-3). If the hard problem fails (an infeasible state, or
+    the solver gives up), a soft-constrained copy with penalised slacks on the state bounds is solved instead (by
+    IPOPT, whatever the solver), and the step is counted in ``infeasible_steps``; if that fails too, the best
+    available input (the iterate's, or the LQR input) is used. It never raises.
 
     Args:
         cfg: the experiment config; uses ``cfg.mpc`` and ``cfg.problem``.
@@ -110,8 +138,11 @@ class MPCController:
         P: (2, 2) terminal weight (zeros if ``terminal_cost == 'none'``); K: (1, 2) the LQR gain.
         infeasible_steps: calls in which the hard-constrained NLP failed and a fallback was used.
         calls: number of calls since construction.
-        last_status: IPOPT return status of the last call (prefixed ``soft:`` / ``lqr`` for fallbacks).
-        last_iterations: IPOPT iterations of the last call (summed over the fallback).
+        solver: ``cfg.mpc.solver``.
+        last_status: the solver's return status of the last call (prefixed ``soft:`` / ``lqr`` for fallbacks).
+        last_iterations: solver iterations of the last call (summed over the fallback, which is always IPOPT).
+        last_solver_seconds: wall time inside the solver of the last call's hard NLP (CasADi's ``t_wall_total``:
+            without Python's conversions of the arguments and results).
     """
 
     def __init__(self, cfg: Config):
@@ -127,13 +158,16 @@ class MPCController:
         P, self.K = terminal_lqr(cfg)
         self.P = P if cfg.mpc.terminal_cost == "lqr" else np.zeros((2, 2))
         self.warm_start = cfg.mpc.warm_start
+        self.solver = cfg.mpc.solver
         self._nx, self._nu = 2 * (N + 1), N
         self._hard = self._build(soft=False)
+        self._shift = self._build_shift()
         self._soft: dict | None = None  # built on first need
         self.infeasible_steps = 0
         self.calls = 0
         self.last_status = ""
         self.last_iterations = 0
+        self.last_solver_seconds = float("nan")
         self.reset()
 
     # -- construction ------------------------------------------------------------------------------------------
@@ -172,6 +206,10 @@ class MPCController:
                 ubx[2 * 1 + i : self._nx : 2] = b
         z = ca.vertcat(ca.vec(X), ca.vec(U), ca.vec(S))
         nlp = {"x": z, "p": p, "f": J, "g": ca.vertcat(*g)}
+        lbg, ubg = np.array(lbg), np.array(ubg)
+        if self.solver == "rti" and not soft:  # the soft fallback is solved by IPOPT to tolerance
+            solver = ca.nlpsol("mpc_rti", "sqpmethod", nlp, _rti_options())
+            return self._problem(solver, lbx, ubx, lbg, ubg, nh)
         opts = _ipopt_options(self.cfg.mpc.max_iter, self.cfg.mpc.tol)
         if self.warm_start and not soft:  # the soft fallback starts without duals
             opts.update(
@@ -183,7 +221,14 @@ class MPCController:
                 }
             )
         solver = ca.nlpsol("mpc_soft" if soft else "mpc", "ipopt", nlp, opts)
-        return {"solver": solver, "lbx": lbx, "ubx": ubx, "lbg": np.array(lbg), "ubg": np.array(ubg), "nh": nh}
+        return self._problem(solver, lbx, ubx, lbg, ubg, nh)
+
+    @staticmethod
+    def _problem(solver, lbx: np.ndarray, ubx: np.ndarray, lbg: np.ndarray, ubg: np.ndarray, nh: int) -> dict:
+        """A built NLP: its solver, bounds (numpy) and the bounds as CasADi matrices, converted once (numpy's
+        conversion on every call cost 0.1-0.2 ms of a 0.45 ms real-time iteration, measured)."""
+        bounds = {"lbx": ca.DM(lbx), "ubx": ca.DM(ubx), "lbg": ca.DM(lbg), "ubg": ca.DM(ubg)}
+        return {"solver": solver, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg, "nh": nh, "bounds": bounds}
 
     # -- guesses -----------------------------------------------------------------------------------------------
 
@@ -203,37 +248,29 @@ class MPCController:
             X[k + 1] = self._step67(X[k], U[k])
         return np.concatenate([X.ravel(), U])
 
-    def _shift(self, z: np.ndarray, x: np.ndarray) -> np.ndarray:
-        """The previous solution shifted by one step, x_0 replaced by the measurement, extended by clipped LQR."""
-        N = self.horizon
-        X = z[: self._nx].reshape(N + 1, 2)
-        U = z[self._nx : self._nx + N]
-        u_last = self._lqr_input(X[-1])
-        Xs = np.vstack([X[1:], self._step67(X[-1], u_last)])
-        Xs[0] = x
-        Us = np.append(U[1:], u_last)
-        return np.concatenate([Xs.ravel(), Us])
-
-    def _shift_duals(self, lam_x: np.ndarray, lam_g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        N = self.horizon
-        lx = lam_x.copy()
-        Xl = lx[: self._nx].reshape(N + 1, 2)
-        Xl[:-1] = Xl[1:].copy()
-        Xl[0] = 0.0  # x_0 has no bounds
-        Ul = lx[self._nx : self._nx + N]
-        Ul[:-1] = Ul[1:].copy()
-        lg = lam_g.copy()
-        Gl = lg[: self._nx].reshape(N + 1, 2)
-        Gl[1:-1] = Gl[2:].copy()
-        return lx, lg
+    def _build_shift(self) -> ca.Function:
+        """The next step's warm start as one CasADi function (z, lam_x, lam_g, x) -> (z0, lam_x0, lam_g0), on the
+        hard problem's layout: the previous solution shifted by one step, x_0 replaced by the measurement x and
+        extended by the clipped-LQR input and its eq. (67) step; the bound duals shifted (x_0's zero), the last ones
+        repeated; the dynamics duals shifted after x_0's. CasADi matrices in and out: no numpy round trip (its
+        conversions were most of a real-time iteration's call)."""
+        N, nx = self.horizon, self._nx
+        z, lam_x, lam_g = ca.SX.sym("z", nx + N), ca.SX.sym("lam_x", nx + N), ca.SX.sym("lam_g", nx)
+        x = ca.SX.sym("x", 2)
+        x_last = z[2 * N : nx]
+        u_last = ca.fmin(ca.fmax(-(self.K[0, 0] * x_last[0] + self.K[0, 1] * x_last[1]), -self.u_bar), self.u_bar)
+        z0 = ca.vertcat(x, z[4:nx], _eq67(x_last, u_last), z[nx + 1 :], u_last)
+        lam_x0 = ca.vertcat(ca.DM.zeros(2), lam_x[4:nx], lam_x[2 * N : nx], lam_x[nx + 1 :], lam_x[nx + N - 1])
+        lam_g0 = ca.vertcat(lam_g[:2], lam_g[4:nx], lam_g[2 * N : nx])
+        return ca.Function("mpc_shift", [z, lam_x, lam_g, x], [z0, lam_x0, lam_g0])
 
     # -- public ------------------------------------------------------------------------------------------------
 
     def reset(self) -> None:
         """Forget the warm start (the next call starts from a clipped-LQR rollout)."""
-        self._z: np.ndarray | None = None
-        self._lam_x: np.ndarray | None = None
-        self._lam_g: np.ndarray | None = None
+        self._z: np.ndarray | ca.DM | None = None  # the last solution and its duals (CasADi's after a hard solve)
+        self._lam_x: np.ndarray | ca.DM | None = None
+        self._lam_g: np.ndarray | ca.DM | None = None
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """The MPC input for the state x: (2,) or (1, 2). Returns u: (1,), clipped to |u| <= u_bar."""
@@ -243,22 +280,29 @@ class MPCController:
             self.infeasible_steps += 1
             self.last_status, self.last_iterations = "nonfinite_state", 0
             return np.zeros(1)
-        warm = self.warm_start and self._z is not None
-        z0 = self._shift(self._z, x) if warm else self._cold_guess(x)
-        args = {"x0": z0, "p": x}
-        if warm:
-            args["lam_x0"], args["lam_g0"] = self._shift_duals(self._lam_x, self._lam_g)
+        if self.warm_start and self._z is not None:
+            z0, lam_x0, lam_g0 = self._shift(self._z, self._lam_x, self._lam_g, x)
+            args = {"x0": z0, "p": x, "lam_x0": lam_x0, "lam_g0": lam_g0}
+        else:
+            z0 = self._cold_guess(x)
+            args = {"x0": z0, "p": x}
         H = self._hard
-        sol = H["solver"](lbx=H["lbx"], ubx=H["ubx"], lbg=H["lbg"], ubg=H["ubg"], **args)
+        sol = H["solver"](**H["bounds"], **args)
         stats = H["solver"].stats()
         status = stats["return_status"]
         self.last_iterations = int(stats.get("iter_count", 0))
-        z = np.asarray(sol["x"]).ravel()
-        if status in _OK and np.all(np.isfinite(z)):
+        self.last_solver_seconds = float(stats.get("t_wall_total", np.nan))
+        z = sol["x"].full().ravel()
+        if self.solver == "rti":  # one SQP step: a failed QP shows as an iterate outside the bounds
+            inside = np.all(z >= H["lbx"] - _RTI_FEAS_TOL) and np.all(z <= H["ubx"] + _RTI_FEAS_TOL)
+            ok = status in _RTI_OK and bool(inside)
+        else:
+            ok = status in _OK
+        if ok and np.all(np.isfinite(z)):
             self.last_status = status
-            self._z, self._lam_x, self._lam_g = z, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
+            self._z, self._lam_x, self._lam_g = sol["x"], sol["lam_x"], sol["lam_g"]
             return np.array([np.clip(z[self._nx], -self.u_bar, self.u_bar)])
-        return self._fallback(x, z0, status)
+        return self._fallback(x, np.asarray(z0, dtype=float).ravel(), status)
 
     def _fallback(self, x: np.ndarray, z0: np.ndarray, hard_status: str) -> np.ndarray:
         """Soft-constrained solve after a failed hard one; then the iterate or the LQR input. Never raises."""
