@@ -30,19 +30,15 @@ data:
 
 eval_steps: 300
 
-training:
-  select: model_cost       # return the iterate with the lowest predicted cost from x0 (the iterates oscillate)
-
 pim:
-  initial_share: 0.5       # half the mass of the PIM's states on the trajectory from x0 (weights gamma^t): the
-                           # state distribution of the cost from x0, which the evaluation judges
   constraint_margin: 0.02  # J_c through eq. (67) is exact for the model: steps along the active pieces aim 0.02 inside
 refine:
-  # Beyond the paper: after SADP, the cost from x0 minimised through eq. (67), the constraint states' J_c by its
-  # rollouts kept at their bounds (sadp/refine.py), on a 2-64-64-1 actor distilled from SADP's: 300 L-BFGS
-  # evaluations (under a minute), horizon 150 (the default). Figures: README, "The experiments as they
-  # run".
+  # Beyond the paper: after SADP, the mean cost over 512 viable initial states (each relative to SADP's)
+  # minimised through eq. (67), the constraint states' J_c by its rollouts kept at their bounds (sadp/refine.py),
+  # on a 2-64-64-1 actor distilled from SADP's; figures: docs/results.md.
   steps: 300
   hidden: [64, 64]
-  tolerance: -0.01         # a margin for the plant's difference from eq. (67) (0.0 left 2 of 4000 failing per seed)
+  tolerance: TOL
+  temperature: 0.0005      # the max over the horizon nearly exact (0.002 is the J_c network's smoothing)
+  gamma_c: 1.0             # no CBF approach rate: the optimum rides the bound (model-free: 1.5 % against 2.2 %)
   active: 0.01

@@ -47,16 +47,15 @@ constraint:
   admission: 0.02
   ratchet_slack: 0.002
 pim:
-  initial_share: 0.5       # half the mass of the PIM's states on the trajectory from x0 (weights gamma^t): the
-                           # state distribution of the cost from x0, which the evaluation judges
   max_infeasible: 20
   cut_rounds: 2             # pieces that rise above their bound outside the bundle join it (the pool is large)
 refine:
-  # Beyond the paper: after SADP, the cost from x0 minimised through the learned model (never eq. 67), the
-  # constraint states' J_c by its rollouts kept at their bounds (sadp/refine.py), on a 2-64-64-1 actor distilled
-  # from SADP's: 300 L-BFGS evaluations (about a minute), horizon 150 (the default). Figures: README, "The
-  # experiments as they run".
+  # Beyond the paper: after SADP, the mean cost over 512 viable initial states (each relative to SADP's)
+  # minimised through the learned model (never eq. 67), the constraint states' J_c by its rollouts kept at their
+  # bounds (sadp/refine.py), on a 2-64-64-1 actor distilled from SADP's; figures: docs/results.md.
   steps: 300
   hidden: [64, 64]
-  tolerance: -0.01         # the rollouts need no margin for the J_c network's error, half of constraint.tolerance's
+  tolerance: 0.0           # the rollouts need no margin for a network's error (-0.005: +2.9 % mean gap, 0: +2.2 %)
+  temperature: 0.0005      # the max over the horizon nearly exact (0.002 is the J_c network's smoothing)
+  gamma_c: 1.0             # no CBF approach rate: the optimum rides the bound (mean gap 1.5 % against 2.2 % at 0.3)
   active: 0.01

@@ -48,6 +48,7 @@ ROW_KEYS = (
     "closed_loop_discounted",
     "violations",
     "max_abs_psi",
+    "gap_over_states",
     "train_seconds",
     "seconds_per_pi_iteration",
     "latency_us_median",
@@ -270,6 +271,8 @@ def _row(entry: Entry, m: dict, latency_s: np.ndarray) -> dict:
         "closed_loop_discounted": float(m["closed_loop_discounted"]),
         "violations": int(m["violations"]),
         "max_abs_psi": float(m["max_abs_psi"]),
+        # the mean gap to each state's optimum over the run's eval_gap_states kernel states (sadp_mf.optimality)
+        "gap_over_states": (m.get("optimality") or {}).get("gap_mean") if trained else None,
         "train_seconds": float(m["train_seconds"]) if trained and m.get("train_seconds") is not None else None,
         "seconds_per_pi_iteration": (
             float(m["seconds_per_pi_iteration"]) if trained and m.get("seconds_per_pi_iteration") is not None else None
@@ -361,8 +364,10 @@ def compare_markdown(rows: Sequence[dict], entries: Sequence[Entry], refs: dict[
         "# Comparison: closed loop from x0 on the MuJoCo plant, no disturbance",
         "",
         "closed_loop_cost = sum_t U_t and closed_loop_discounted = sum_t gamma^t U_t over eval_steps steps "
-        "(eq. C1, utility eq. 3); violations = violating steps; latency = computing the control at batch 1 per "
-        "closed-loop step (us); '-' = not applicable (MPC is not trained).",
+        "(eq. C1, utility eq. 3); violations = violating steps; gap_over_states = the mean of J_pi(x) / J*(x) - 1 "
+        "over the run's eval_gap_states initial states in the robust viability kernel, each against its own "
+        "optimum (sadp_mf.optimality; `sadp-mf verify DIR --optimality N` for more); latency = computing the "
+        "control at batch 1 per closed-loop step (us); '-' = not applicable (MPC is not trained).",
         "",
         markdown_table(rows, ROW_KEYS),
         "",

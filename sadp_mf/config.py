@@ -335,7 +335,8 @@ class PIMConfig(_Section):
     on-policy trajectory from problem.x0 (through the mode's source, under the disturbance policy), step t with
     weight gamma^t: the discounted state distribution of the cost from x0, for which the objective's gradient is
     the deterministic policy gradient of that cost. The rest is uniform over the buffer and rollout states. 0:
-    those only. The disturbance update (61) sees the same states, unweighted."""
+    those only. The disturbance update (61) sees the same states, unweighted. It weighs one trajectory: 0.5 gave
+    +9.8 % mean gap over 200 kernel states against +8.6 % at 0 (model-based seed 0, SADP alone)."""
     initial_horizon: Annotated[int, Field(ge=2)] = 100
     """Steps of that trajectory (gamma^100 = 0.006 at gamma 0.95)."""
 
@@ -372,9 +373,9 @@ class RefineConfig(_Section):
     """L-BFGS's history size."""
     lr: PositiveFloat = 1e-3
     """Adam's learning rate (optimizer: adam)."""
-    horizon: PositiveInt = 150
-    """Steps of the model rollouts whose discounted cost is minimised (gamma^150 ~ 5e-4 at 0.95)."""
-    starts: PositiveInt = 1024
+    horizon: PositiveInt = 100
+    """Steps of the model rollouts whose discounted cost is minimised (gamma^100 ~ 6e-3 at 0.95)."""
+    starts: PositiveInt = 512
     """Initial states of the objective: drawn from the constraint states, every second one shrunk towards the
     origin (sadp/refine.py, start_states)."""
     states_file: str | None = None
@@ -384,6 +385,12 @@ class RefineConfig(_Section):
     says (the others add no gradient while they stay below their bound); between the rounds that look at every
     state (each fifth), only the states found within 4 * active of their bound then are looked at. The report
     counts the states above their bound over all of them."""
+    gamma_c: Annotated[float, Field(gt=0, le=1)] | None = None
+    """The CBF decay of the refinement's J_c (constraint.py; 1: every step of the horizon in the tightened box, no
+    approach rate); None: constraint.gamma_c."""
+    temperature: PositiveFloat | None = None
+    """The log-sum-exp temperature of the refinement's J_c (constraint.py; it exceeds the max over the horizon by
+    at most temperature * log N_c, a margin in h units); None: constraint.temperature."""
     tolerance: Annotated[float, Field(le=0)] | None = None
     """The refinement's tightened box: its J_c is written for h <= tolerance (constraint.py) and bounded by it
     where the returned policy's own J_c is below it; None: constraint.tolerance. Model-free, constraint.tolerance

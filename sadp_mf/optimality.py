@@ -143,12 +143,12 @@ def optimality_report(
     kernel_cache: Path | None = None,
     progress: bool = False,
 ) -> dict:
-    """The gap J_pi(x) / J*(x) - 1 over n kernel states (module docstring). Returns a dict: ``states``, ``steps``,
-    ``gap_mean`` / ``gap_median`` / ``gap_p90`` / ``gap_max`` / ``gap_min`` (fractions, over the states whose
-    reference solved and whose nominal run kept the box), ``violating`` (states whose nominal run left the box),
-    ``unsolved`` (references IPOPT did not solve), ``worst`` (the largest gaps: state, J_pi, J*),
-    ``gain_at_origin``, ``odd_error``; and, under ``_arrays``, the states (n, 2), gaps (n,) and the kernel for a
-    figure (not JSON)."""
+    """The gap J_pi(x) / J*(x) - 1 over n kernel states (module docstring). Returns a dict: ``states``,
+    ``steps``, ``gap_mean`` / ``gap_median`` / ``gap_p90`` / ``gap_max`` / ``gap_min`` (fractions, over the states
+    whose reference solved and whose nominal run kept the box; None if there is none), ``violating`` (states
+    whose nominal run left the box), ``unsolved`` (references IPOPT did not solve), ``worst`` (the largest gaps:
+    state, J_pi, J*), ``gain_at_origin``, ``odd_error``; and, under ``_arrays``, the states (n, 2), gaps (n,) and
+    the kernel for a figure (not JSON)."""
     from sadp_mf.plants.auv import make_plant
 
     steps = cfg.eval_steps if steps is None else steps
@@ -180,11 +180,11 @@ def optimality_report(
         "steps": int(steps),
         "seed": int(seed),
         "reference": "constrained open-loop optimum on the plant ODE (IPOPT), per state, no disturbance",
-        "gap_mean": float(g.mean()) if g.size else float("nan"),
-        "gap_median": float(np.median(g)) if g.size else float("nan"),
-        "gap_p90": float(np.quantile(g, 0.9)) if g.size else float("nan"),
-        "gap_max": float(g.max()) if g.size else float("nan"),
-        "gap_min": float(g.min()) if g.size else float("nan"),
+        "gap_mean": float(g.mean()) if g.size else None,
+        "gap_median": float(np.median(g)) if g.size else None,
+        "gap_p90": float(np.quantile(g, 0.9)) if g.size else None,
+        "gap_max": float(g.max()) if g.size else None,
+        "gap_min": float(g.min()) if g.size else None,
         "violating": int((~kept).sum()),
         "unsolved": int((~solved).sum()),
         "worst": [
@@ -217,7 +217,9 @@ def plot_gap_map(report: dict, path: str | Path, title: str = "") -> Path:
     ax.plot(kernel.upper[keep], rows[keep], "k-", lw=0.8)
     ax.set_xlabel("psi (rad)")
     ax.set_ylabel("r (rad/s)")
-    ax.set_title(title or f"mean {100 * report['gap_mean']:.2f} %, p90 {100 * report['gap_p90']:.2f} %")
+    if not title and report["gap_mean"] is not None:
+        title = f"mean {100 * report['gap_mean']:.2f} %, p90 {100 * report['gap_p90']:.2f} %"
+    ax.set_title(title or "no state kept the box")
     if (~good).any():
         ax.legend(loc="lower left", fontsize=8)
     fig.tight_layout()

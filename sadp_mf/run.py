@@ -318,6 +318,7 @@ def run_experiment(
     cfg: Config, out: Path, *, force: bool = False, resume: bool = False, progress: bool = False
 ) -> dict:
     """The whole pipeline; returns metrics.json's content."""
+    t_start = time.perf_counter()
     _prepare_dir(out, force, resume, cfg)
     if not resume:
         write_resolved(cfg, out)
@@ -351,6 +352,7 @@ def run_experiment(
         "dynamics_model": info["dynamics"],
         "refine": refined,  # refine.steps > 0: the refinement's report and SADP's own policy's figures
         **gap,  # the optimality gap over eval_gap_states initial states (and SADP's own, when refined)
+        "run_seconds": time.perf_counter() - t_start,  # this call's wall time: collection to evaluation
     }
     from sadp_mf.atomic import atomic_write
 

@@ -5,10 +5,13 @@ import sys
 
 import h5py
 import numpy as np
+import pytest
 
 from sadp_mf.plants.auv_model import eq67
 
 from .conftest import SMOKE
+
+pytestmark = pytest.mark.slow  # trains smoke runs
 
 
 def _cli(*args, cwd=None):

@@ -5,6 +5,8 @@ import torch
 
 from .conftest import smoke_learner
 
+pytestmark = pytest.mark.slow  # trains smoke runs
+
 WORKER_SETS = ["mode=model_free", "training.batch=256", "constraint.steps=40"]
 
 

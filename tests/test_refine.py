@@ -12,6 +12,8 @@ from sadp_mf.sadp.refine import distil, refine_policy, start_states
 
 from .conftest import SMOKE, smoke_learner
 
+pytestmark = pytest.mark.slow  # trains smoke runs
+
 
 @pytest.fixture(scope="module")
 def learner():
@@ -101,13 +103,13 @@ def test_run_with_refinement_keeps_sadps_policy_and_reports_both(tmp_path):
     from sadp_mf.policy import load_file_policy
     from sadp_mf.run import run_experiment
 
-    sets = ["mode=model_based", "refine.steps=20", "refine.hidden=[24]", "refine.distil_steps=300"]
+    sets = ["mode=model_based", "refine.steps=20", "refine.hidden=[24]", "refine.distil_steps=300", "refine.starts=64"]
     cfg = load_config(SMOKE, [*sets, "eval_gap_states=4"])
     m = run_experiment(cfg, tmp_path / "run")
     r = m["refine"]
     for key in ("optimality", "optimality_sadp"):  # the gap over states of both policies, in metrics.json
         assert m[key]["states"] == 4 and m[key]["unsolved"] == 0, m[key]
-        assert np.isfinite(m[key]["gap_mean"]) or m[key]["violating"] == 4, m[key]
+        assert (m[key]["gap_mean"] is None) == (m[key]["violating"] == 4), m[key]
     assert r["steps"] == 20 and r["hidden"] == [24] and r["sadp_policy"] == "policy_sadp.safetensors"
     assert json.loads((tmp_path / "run" / "metrics.json").read_text())["refine"] == r
     x = np.random.default_rng(0).uniform(-0.3, 0.3, (64, 2))

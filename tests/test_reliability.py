@@ -17,6 +17,8 @@ from sadp_mf.sadp.checkpoint import CHECKPOINT, load_checkpoint
 
 from .conftest import SMOKE, smoke_learner
 
+pytestmark = pytest.mark.slow  # trains smoke runs
+
 SETS = ["--set", "training.pi_iterations=8"]
 
 

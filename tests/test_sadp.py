@@ -17,6 +17,8 @@ from sadp_mf.run import run_experiment
 
 from .conftest import SMOKE, smoke_learner
 
+pytestmark = pytest.mark.slow  # trains smoke runs
+
 
 def _forbid_analytic_model(monkeypatch):
     def boom(*a, **k):

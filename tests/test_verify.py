@@ -15,6 +15,8 @@ from sadp_mf.viability import monotonicity_gap, viable_kernel
 
 from .conftest import SMOKE
 
+pytestmark = pytest.mark.slow  # trains smoke runs
+
 BOX = 0.348
 U_BAR = 0.79
 GRID = 241  # r nodes in the tests (the default 1201 is ~5x slower and 1 % larger in area)

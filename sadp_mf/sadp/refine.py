@@ -117,6 +117,8 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
     t0 = time.perf_counter()
     model_name = "eq. (67)" if cfg.mode == "model_based" else "the learned model"
     tolerance = c.tolerance if r.tolerance is None else r.tolerance
+    tau = c.temperature if r.temperature is None else r.temperature
+    gamma_c = c.gamma_c if r.gamma_c is None else r.gamma_c
     dtype, own_dtype = getattr(torch, r.dtype), next(learner.actor.parameters()).dtype
     # the refinement's copies, in refine.dtype: the model (the ensemble's mean as one wide net), the adversaries
     model = rollout_model(learner.dynamics, dtype)
@@ -139,9 +141,7 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
         """eq. (64) through the refinement's model, differentiable in the actor, for the box tightened to the
         refinement's tolerance (constraint.py: J_c <= tolerance then keeps h <= tolerance)."""
         advs = adversaries(c.adversary, actor, disturbance, w_bound)
-        return model_safe_cost(
-            x, actor, model, advs, learner.box, n_c=c.n_c, gamma_c=c.gamma_c, tau=c.temperature, level=tolerance
-        )
+        return model_safe_cost(x, actor, model, advs, learner.box, n_c=c.n_c, gamma_c=gamma_c, tau=tau, level=tolerance)
 
     def costs(actor: Actor) -> torch.Tensor:
         return discounted_costs(actor, model, learner.utility, starts, w_dim, r.horizon, p.gamma)
@@ -231,9 +231,11 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
         def own_costs(a: Actor, x: torch.Tensor) -> torch.Tensor:
             return discounted_costs(a, own_model, learner.utility, x, w_dim, r.horizon, p.gamma)
 
-        own_jc = learner._model_safe_cost(learner.cstates, learner.actor, level=tolerance)
+        own_jc = learner._model_safe_cost(learner.cstates, learner.actor, level=tolerance, tau=tau, gamma_c=gamma_c)
         own_bound = torch.clamp(own_jc, min=tolerance)
-        excess = learner._model_safe_cost(learner.cstates, refined, level=tolerance) - own_bound
+        excess = (
+            learner._model_safe_cost(learner.cstates, refined, level=tolerance, tau=tau, gamma_c=gamma_c) - own_bound
+        )
         ref = own_costs(learner.actor, starts_own)
         before, after = own_costs(start_actor, starts_own) / ref, own_costs(refined, starts_own) / ref
         x0_costs = [float(own_costs(a, x0)[0]) for a in (learner.actor, refined)]
