@@ -38,7 +38,7 @@ refine:
   # on a 2-64-64-1 actor distilled from SADP's; figures: docs/results.md.
   steps: 300
   hidden: [64, 64]
-  tolerance: TOL
+  tolerance: -0.01         # a margin for the plant's difference from eq. (67) (its disturbance gain 0.01, the plant's 0.014)
   temperature: 0.0005      # the max over the horizon nearly exact (0.002 is the J_c network's smoothing)
   gamma_c: 1.0             # no CBF approach rate: the optimum rides the bound (model-free: 1.5 % against 2.2 %)
   active: 0.01
