@@ -24,14 +24,16 @@ _TOL = 1e-9  # numerical slack on the bounds
 
 @dataclass
 class Trajectory:
-    """A batch of closed-loop runs. states (B, T+1, n), inputs (B, T, m), disturbances (B, T, k), U (B, T),
-    latency_s (T,) seconds per control computation (the whole batch)."""
+    """A batch of closed-loop runs. states (B, T+1, n), inputs (B, T, m) as applied (clipped to the bound),
+    disturbances (B, T, k), U (B, T), latency_s (T,) seconds per control computation (the whole batch),
+    requested (B, T, m) the inputs as the policy returned them (the input-violation check reads these)."""
 
     states: np.ndarray
     inputs: np.ndarray
     disturbances: np.ndarray
     U: np.ndarray
     latency_s: np.ndarray
+    requested: np.ndarray | None = None
 
 
 def closed_loop(
@@ -49,27 +51,31 @@ def closed_loop(
     x = plant.reset(np.atleast_2d(np.asarray(x0, dtype=np.float64)))
     B = x.shape[0]
     bound = np.asarray(cfg.problem.input_bound)
-    xs, us, ws, Us, lat = [x], [], [], [], []
+    xs, us, ws, Us, lat, asked = [x], [], [], [], [], []
     for _ in range(steps):
         t0 = time.perf_counter()
         u = np.asarray(policy(x), dtype=np.float64).reshape(B, -1)
         lat.append(time.perf_counter() - t0)
-        u = np.clip(u, -bound, bound)
+        asked.append(u)
+        u = np.clip(u, -bound, bound)  # the actuator's limit
         w = disturbance(x, rng)
         Us.append(utility(x, u, w))
         x = plant.step(u, w)
         xs.append(x)
         us.append(u)
         ws.append(w)
-    return Trajectory(np.stack(xs, 1), np.stack(us, 1), np.stack(ws, 1), np.stack(Us, 1), np.array(lat))
+    return Trajectory(
+        np.stack(xs, 1), np.stack(us, 1), np.stack(ws, 1), np.stack(Us, 1), np.array(lat), np.stack(asked, 1)
+    )
 
 
 def violations(traj: Trajectory, cfg: Config) -> np.ndarray:
-    """Violating steps per run (states x_1..x_T and inputs u_0..u_{T-1}), (B,)."""
+    """Violating steps per run (states x_1..x_T and the requested inputs u_0..u_{T-1}), (B,)."""
     idx = [c.index for c in cfg.problem.state_constraints]
     bnd = np.array([c.bound for c in cfg.problem.state_constraints])
     state_bad = np.any(np.abs(traj.states[:, 1:, idx]) > bnd + _TOL, axis=-1)
-    input_bad = np.any(np.abs(traj.inputs) > np.asarray(cfg.problem.input_bound) + _TOL, axis=-1)
+    u = traj.inputs if traj.requested is None else traj.requested  # what the policy asked for, before the clip
+    input_bad = np.any(np.abs(u) > np.asarray(cfg.problem.input_bound) + _TOL, axis=-1)
     return (state_bad | input_bad).sum(1)
 
 

@@ -84,3 +84,68 @@ def test_report_of_the_lqr_law_against_each_states_optimum(cache, tmp_path):
     np.testing.assert_array_equal(draw_states(cfg, 5, cache_in=tmp_path)[0], states[:5])
     json.dumps(public(rep))  # the report without its arrays is JSON
     assert plot_gap_map(rep, tmp_path / "gap.png").stat().st_size > 1000
+
+
+def test_an_odd_policy_costs_the_same_from_a_state_and_its_mirror_image():
+    """The plant is odd, f(-x, -u) = -f(x, u), and U is even: an odd law's closed loops from x and -x mirror each
+    other, so their costs agree; a law that is not odd breaks it."""
+    import torch
+
+    from sadp_mf.config import DisturbanceSpec
+    from sadp_mf.data.disturbance import make_process
+    from sadp_mf.evaluate import closed_loop
+    from sadp_mf.nets import Actor
+    from sadp_mf.plants.auv import make_plant
+
+    cfg = load_config(SMOKE)
+    torch.manual_seed(0)
+    odd = Actor(torch.tensor([0.348, 0.348]), torch.tensor([0.79]), [16], "relu", odd=True).double()
+    x = np.random.default_rng(1).uniform(-0.2, 0.2, (16, 2))
+
+    def costs(policy):
+        plant = make_plant(cfg)
+        try:
+            traj = closed_loop(
+                plant,
+                policy,
+                np.concatenate([x, -x]),
+                60,
+                cfg=cfg,
+                disturbance=make_process(DisturbanceSpec(kind="none"), None),
+                rng=np.random.default_rng(0),
+            )
+        finally:
+            plant.close()
+        J = (traj.U * cfg.problem.gamma ** np.arange(60)).sum(1)
+        return J[:16], J[16:]
+
+    with torch.no_grad():
+        a, b = costs(lambda s: odd(torch.as_tensor(s)).numpy())
+    np.testing.assert_allclose(a, b, rtol=1e-9)
+    K, lqr = lqr_policy(cfg)
+    a, b = costs(lambda s: lqr(s) + 0.05)  # an offset breaks the symmetry
+    assert np.abs(a / b - 1).max() > 1e-3
+
+
+def test_a_policy_asking_beyond_the_input_bound_is_a_violation_though_the_actuator_clips_it():
+    from sadp_mf.config import DisturbanceSpec
+    from sadp_mf.data.disturbance import make_process
+    from sadp_mf.evaluate import closed_loop, violations
+    from sadp_mf.plants.auv import make_plant
+
+    cfg = load_config(SMOKE)
+    plant = make_plant(cfg)
+    try:
+        traj = closed_loop(
+            plant,
+            lambda s: np.full((s.shape[0], 1), 2.0),
+            np.zeros((2, 2)),
+            3,
+            cfg=cfg,
+            disturbance=make_process(DisturbanceSpec(kind="none"), None),
+            rng=np.random.default_rng(0),
+        )
+    finally:
+        plant.close()
+    assert np.abs(traj.inputs).max() <= cfg.problem.input_bound[0]  # applied: clipped
+    assert violations(traj, cfg).tolist() == [3, 3]  # but asked for beyond the bound at every step
