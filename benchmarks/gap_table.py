@@ -4,7 +4,8 @@
     python benchmarks/gap_table.py RUNDIR... [--states 200] [--safety 4000] [--out docs/results.md]
 
 Each run is checked by ``sadp-mf verify DIR --optimality N --states M`` (uniform +-0.05 for the safety runs; the
-references are cached, so a second table is fast). With --out, the table replaces the block between the markers
+gap over the run's eval_steps, as the gap from x0; the references are cached, so a second table is fast). With
+--out, the table replaces the block between the markers
 ``<!-- gap-table -->`` and ``<!-- /gap-table -->`` of that file (appended if there is none).
 """
 
@@ -53,7 +54,7 @@ def row(run: Path, states: int, safety: int) -> dict:
 
 
 def markdown(rows: list[dict], states: int) -> str:
-    pct = lambda v: f"{100 * v:+.2f} %"  # noqa: E731
+    pct = lambda v: "-" if v is None else f"{100 * v:+.2f} %"  # noqa: E731 (None: no state kept the box)
     lines = [
         f"| run | mode | seed | from x0 | mean over {states} states | median | p90 | max | failing (uniform +-0.05) "
         "| SADP's own, mean | gain at 0 | odd error |",

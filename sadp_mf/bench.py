@@ -163,6 +163,7 @@ def bench_latency(
         torch.tensor(cfg.problem.input_bound),
         hidden,
         cfg.networks.actor_activation,
+        odd=cfg.networks.actor_odd,  # an odd actor deploys at twice the width
     ).double()
     x = np.array([[0.3, -0.3]])
     ns: dict[str, np.ndarray | list[float]] = {}

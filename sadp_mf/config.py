@@ -359,7 +359,7 @@ class RefineConfig(_Section):
     """Weight of sum_x relu(J_c(x) - bound(x))^2 over the constraint states."""
     optimizer: Literal["lbfgs", "adam"] = "lbfgs"
     """The refinement's optimiser. ``lbfgs``: L-BFGS with a strong-Wolfe line search (the objective is
-    deterministic; model-free seed 0, float64: the model cost of 1000 Adam steps in 472 evaluations, README);
+    deterministic; model-free seed 0, float64: the model cost of 1000 Adam steps in 472 evaluations, docs/history.md);
     ``adam``: Adam at ``lr``."""
     dtype: Literal["float32", "float64"] = "float32"
     """Precision of the refinement's rollouts (the actor, the model, the adversaries); the refined actor is
@@ -395,7 +395,7 @@ class RefineConfig(_Section):
     """The refinement's tightened box: its J_c is written for h <= tolerance (constraint.py) and bounded by it
     where the returned policy's own J_c is below it; None: constraint.tolerance. Model-free, constraint.tolerance
     is a margin for the J_c network's error; the refinement's J_c is the learned model's rollouts themselves,
-    which may need less (-0.01 measured, README)."""
+    which may need less (0 in the experiments, docs/results.md)."""
 
 
 class TrainingConfig(_Section):
@@ -429,7 +429,7 @@ class TrainingConfig(_Section):
     for bit the same as without the worker (every random number is drawn by the learner). No effect with
     targets: monte_carlo (the fit's rollouts are on the plant, which the worker has not), model-based or with
     pim.method: gradient (no J_c network is fitted). On in the model-free experiment. What it gains depends on
-    what the second core adds: on the README's 2-vCPU machine on 2026-12-16 two processes ran at 1.9 times
+    what the second core adds: on the project's 2-vCPU machine on 2026-12-16 two processes ran at 1.9 times
     one's throughput and the worker took the iteration from 1.73 to 1.08 s (``sadp-mf bench --only
     pi_iteration``); on earlier days the same machine gave 1.2 times and the worker nothing (1.29 against
     1.20 s). Left out of the config digest (RESULT_NEUTRAL): a run can be resumed, or reused by compare, with
@@ -488,10 +488,12 @@ def _check_states_file(path: str, n: int) -> None:
 
     try:
         x = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as e:
-        raise ValueError(f"refine.states_file {path!r}: not a readable .npy array ({e})") from None
-    if x.ndim != 2 or x.shape[0] < 1 or x.shape[1] != n or not np.issubdtype(x.dtype, np.number):
-        raise ValueError(f"refine.states_file {path!r}: needs a numeric array (N, {n}), got {x.dtype} {x.shape}")
+    except Exception as e:  # noqa: BLE001 - any unreadable file is the same user mistake
+        raise ValueError(f"refine.states_file {path!r}: not a readable .npy array ({type(e).__name__})") from None
+    real = isinstance(x, np.ndarray) and (np.issubdtype(x.dtype, np.floating) or np.issubdtype(x.dtype, np.integer))
+    if not real or x.ndim != 2 or x.shape[0] < 1 or x.shape[1] != n:
+        got = f"{x.dtype} {x.shape}" if isinstance(x, np.ndarray) else type(x).__name__
+        raise ValueError(f"refine.states_file {path!r}: needs a real array (N, {n}), got {got}")
     if not np.isfinite(x).all():
         raise ValueError(f"refine.states_file {path!r}: holds non-finite states")
 

@@ -54,7 +54,7 @@ def closed_loop(
     xs, us, ws, Us, lat, asked = [x], [], [], [], [], []
     for _ in range(steps):
         t0 = time.perf_counter()
-        u = np.asarray(policy(x), dtype=np.float64).reshape(B, -1)
+        u = np.array(policy(x), dtype=np.float64).reshape(B, -1)  # a copy: a policy may reuse its output buffer
         lat.append(time.perf_counter() - t0)
         asked.append(u)
         u = np.clip(u, -bound, bound)  # the actuator's limit

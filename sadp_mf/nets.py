@@ -46,7 +46,7 @@ class Critic(_Scaled):
 
     With ``features="quadratic"`` the hidden layer sees the scaled inputs and their pairwise products: values of a
     quadratic cost on a nearly linear plant are nearly quadratic, and this makes a 16-unit critic accurate to
-    about 1 % instead of about 10 % (measured on the AUV; see the README).
+    about 1 % instead of about 10 % (measured on the AUV; docs/history.md).
     """
 
     def __init__(self, scale: torch.Tensor, hidden: list[int], activation: str = "tanh", features: str = "linear"):

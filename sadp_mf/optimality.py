@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -31,7 +32,7 @@ from sadp_mf.data.disturbance import make_process
 from sadp_mf.evaluate import PolicyFn, closed_loop, violations
 
 _FORMAT = "sadp-mf-optimum-1"
-_DRAW = 4096  # states drawn at once, so that a smaller N is a prefix of a larger one (and of its cache)
+_DRAW = 4096  # states drawn per chunk of a fixed sequence, so that a smaller N is a prefix of a larger one
 WORST = 10  # states with the largest gaps listed in the report
 
 
@@ -52,6 +53,7 @@ def reference_key(cfg: Config, horizon: int) -> str:
         "plant": _xml_digest(xml, cfg.plant.overrides),
         "problem": cfg.problem.model_dump(mode="json", exclude={"x0"}),
         "horizon": int(horizon),
+        "nlp": {"substeps": 8, "tol": 1e-10, "max_iter": 1000},  # ReferenceNLP's defaults, as reference_costs uses
     }
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
@@ -62,7 +64,7 @@ def _load(path: Path, key: str) -> dict[bytes, tuple[float, bool]]:
             if str(f["key"]) != key:
                 return {}
             return {s.tobytes(): (float(c), bool(k)) for s, c, k in zip(f["states"], f["costs"], f["ok"], strict=True)}
-    except (OSError, ValueError, KeyError):
+    except Exception:  # a missing, empty, truncated or foreign file is no cache: recompute
         return {}
 
 
@@ -111,11 +113,14 @@ def reference_costs(
 
 def draw_states(cfg: Config, n: int, seed: int = 0, *, cache_in: Path | None = None, threads: int = 2):
     """n initial states uniform in the robust viability kernel for |w| <= problem.omega_max; the first n of one
-    fixed draw, so a smaller n is a prefix of a larger one. Returns the states (n, 2) and the kernel."""
+    fixed sequence (drawn in chunks of 4096), so a smaller n is a prefix of a larger one. Returns the states
+    (n, 2) and the kernel."""
     from sadp_mf.viability import viable_kernel
 
     kernel = viable_kernel(cfg, cfg.problem.omega_max, cache_dir=cache_in, threads=threads)
-    return kernel.sample(max(n, _DRAW), np.random.default_rng(seed))[:n], kernel
+    rng = np.random.default_rng(seed)
+    chunks = [kernel.sample(_DRAW, rng) for _ in range(max(1, math.ceil(n / _DRAW)))]
+    return np.concatenate(chunks)[:n], kernel
 
 
 def origin_gain(policy: PolicyFn, eps: float = 1e-4) -> list[float]:
@@ -170,7 +175,7 @@ def optimality_report(
         if own:
             plant.close()
     j_pi = (traj.U * cfg.problem.gamma ** np.arange(steps)).sum(1)
-    kept = violations(traj, cfg) == 0
+    kept = (violations(traj, cfg) == 0) & np.isfinite(traj.states).all(axis=(1, 2))  # a NaN state never keeps it
     gap = j_pi / j_star - 1.0
     use = kept & solved
     g = gap[use]

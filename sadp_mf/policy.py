@@ -52,7 +52,12 @@ class DeployedPolicy:
     """
 
     def __init__(
-        self, layers: list[tuple[np.ndarray, np.ndarray]], activation: str, scale: np.ndarray, bound: np.ndarray
+        self,
+        layers: list[tuple[np.ndarray, np.ndarray]],
+        activation: str,
+        scale: np.ndarray,
+        bound: np.ndarray,
+        kind: str = "actor",
     ):
         if activation not in _ACTS:
             raise UserError(f"policy: unknown activation {activation!r}")
@@ -68,6 +73,7 @@ class DeployedPolicy:
         self._local = threading.local()  # the batch-1 path's buffers, one set per thread
         self.bound = bound.copy()
         self.activation = activation
+        self.kind = kind  # "actor" (the controller) or "disturbance", as the file says
 
     @property
     def layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -218,7 +224,7 @@ def load_file_policy(path: str | Path) -> DeployedPolicy:
             raise UserError(f"{path}: inconsistent layer shapes at layer {k}")
     if layers[-1][0].shape[0] != t["bound"].size or not all(np.isfinite(a).all() for a in t.values()):
         raise UserError(f"{path}: output size or values are invalid")
-    return DeployedPolicy(layers, meta.get("activation", "relu"), t["scale"], t["bound"])
+    return DeployedPolicy(layers, meta.get("activation", "relu"), t["scale"], t["bound"], meta.get("kind", "actor"))
 
 
 def load_policy(directory: str | Path) -> DeployedPolicy:

@@ -29,6 +29,7 @@ from sadp_mf.data.disturbance import make_process, parse_spec
 from sadp_mf.errors import UserError
 
 MAX_FAILING = 50  # failing initial states listed in the output
+RETIRED_REFINE_KEYS = ("proximal", "proximal_states")  # the refinement from x0's, before 2026-12-18
 GAUSS_SDS = 3.0  # kernel amplitude for gauss:VAR, in standard deviations
 
 
@@ -77,6 +78,12 @@ def load_run_config(directory: Path) -> Config:
         raise UserError(f"{path}: malformed YAML: {str(e).splitlines()[0]}") from None
     if not isinstance(raw, dict):
         raise UserError(f"{path}: the top level must be a mapping of keys")
+    refine = raw.get("refine")
+    if isinstance(refine, dict):  # keys of earlier versions' refinement (from x0) that no longer exist
+        refine = {k: v for k, v in refine.items() if k not in RETIRED_REFINE_KEYS}
+        if refine.get("states_file") is not None and not Path(str(refine["states_file"])).is_file():
+            refine["states_file"] = None  # the states it was refined over are not needed to verify its policy
+        raw = {**raw, "refine": refine}
     data = raw.get("data")
     if isinstance(data, dict) and data.get("buffer") is not None and not Path(str(data["buffer"])).is_file():
         # the buffer the run was trained on is not needed to verify its policy, and may have moved
@@ -111,19 +118,22 @@ def verify_run(
         threads: threads of the MuJoCo rollout pool.
         cache: keep the kernel in DIR/viability-<key>.npz and reuse it.
         kernel: plant | model (see the module docstring; model only for a model-based run).
-        optimality: N > 0 adds the optimality gap over N kernel states (``sadp_mf.optimality``) under
-            ``optimality`` and writes DIR/optimality.png (the gap over the (psi, r) plane).
-        policy_file: a policy file in DIR to check instead of policy.safetensors (e.g. policy_sadp.safetensors).
+        optimality: N > 0 adds the optimality gap over N kernel states (``sadp_mf.optimality``, over the run's
+            eval_steps, from the first N states of the seed's fixed draw) under ``optimality`` and writes
+            DIR/optimality.png (the gap over the (psi, r) plane; optimality-STEM.png for another policy file).
+        policy_file: a policy file in DIR to check instead of policy.safetensors (e.g. policy_sadp.safetensors or
+            iterates/policy_012.safetensors).
 
     Returns:
         dict with ``states``, ``violations`` (runs with any violation), ``violation_rate``,
         ``violation_rate_upper95`` (one-sided Clopper-Pearson), ``max_abs_psi`` (over all runs and steps),
         ``mean_cost`` (mean over runs of sum_t gamma^t U_t, eq. (2) with eq. (3)), ``failing_states`` ([psi, r]
         of failing initial states, at most 50), ``disturbance``, ``steps``, ``seed``, ``viable_fraction`` (of
-        Omega), ``kernel`` (one line).
+        Omega), ``kernel`` (one line); with ``optimality``, the gap report (``sadp_mf.optimality``).
 
     Raises:
-        UserError: states < 1, steps < 1, seed < 0, a bad spec, a bad kernel, a missing or invalid run directory.
+        UserError: states < 1, steps < 1, seed < 0, optimality < 0, a bad spec, a bad kernel, a missing or invalid
+            run directory, a policy file that is not an actor's file in the run directory.
     """
     if states < 1:
         raise UserError(f"--states {states}: must be >= 1")
@@ -140,6 +150,10 @@ def verify_run(
     if not directory.is_dir():
         raise UserError(f"{directory}: run directory not found")
     cfg = load_run_config(directory)
+    if policy_file is not None:  # a file of the run: policy_sadp.safetensors, iterates/policy_NNN.safetensors
+        policy_path = (directory / policy_file).resolve()
+        if not policy_path.is_relative_to(directory.resolve()) or not policy_path.is_file():
+            raise UserError(f"--policy {policy_file!r}: not a file in {directory}")
     if kernel == "model" and cfg.mode != "model_based":
         raise UserError(f"--kernel model: only for a model-based run (its model is eq. (67)); {directory}: {cfg.mode}")
     # imported after the checks above, so that a user mistake is reported without loading torch and MuJoCo
@@ -149,9 +163,9 @@ def verify_run(
     from sadp_mf.viability import viable_kernel
 
     if policy_file is not None:
-        if Path(policy_file).name != policy_file or not (directory / policy_file).is_file():
-            raise UserError(f"--policy {policy_file!r}: not a file in {directory}")
-        policy = load_file_policy(directory / policy_file)
+        policy = load_file_policy(policy_path)
+        if policy.kind != "actor":
+            raise UserError(f"--policy {policy_file}: a {policy.kind} policy, not the controller (an actor)")
     else:
         policy = load_policy(directory)
     worst = load_disturbance(directory) if spec.kind == "policy" else None
@@ -175,7 +189,8 @@ def verify_run(
     if optimality:
         from sadp_mf.optimality import optimality_report, plot_gap_map, public
 
-        rep = optimality_report(cfg, policy, optimality, steps=steps, seed=seed, kernel_cache=cache_dir)
+        # over the evaluation's horizon (eval_steps), as metrics.json's, whatever --steps the safety runs take
+        rep = optimality_report(cfg, policy, optimality, seed=seed, kernel_cache=cache_dir)
         name = "optimality.png" if policy_file is None else f"optimality-{Path(policy_file).stem}.png"
         plot_gap_map(rep, directory / name)
         extra = {"optimality": public(rep)}

@@ -11,8 +11,6 @@ from sadp_mf.plants.auv_model import eq67
 
 from .conftest import SMOKE
 
-pytestmark = pytest.mark.slow  # trains smoke runs
-
 
 def _cli(*args, cwd=None):
     return subprocess.run(
@@ -68,6 +66,7 @@ def test_user_mistakes_exit_2_with_one_line(tmp_path):
         assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
 
 
+@pytest.mark.slow  # trains a smoke run
 def test_run_refuses_a_buffer_of_another_plant(tmp_path):
     # D_M collected on a plant with scaled damping is not data of the nominal plant: refused, exit 2, one line
     buf = tmp_path / "other.h5"

@@ -6,6 +6,7 @@ import time
 import numpy as np
 import pytest
 
+from sadp_mf.baselines.mpc import reference_optimum
 from sadp_mf.config import load_config
 from sadp_mf.lqr import discounted_lqr
 from sadp_mf.optimality import (
@@ -49,8 +50,12 @@ def test_references_are_cached_per_state_and_keyed_by_the_problem(cache):
     assert time.perf_counter() - t0 < 0.2 * cold
     np.testing.assert_array_equal(again, first[::-1])
     # the optimum from x0 is the compare's reference (the same NLP), and a cheaper input makes it cheaper
+    assert first[0] == pytest.approx(reference_optimum(cfg, horizon=100)["discounted_cost"], rel=1e-9)
     other = load_config(SMOKE, ["problem.R=[0.5]"])
     assert reference_key(other, 100) != reference_key(cfg, 100)
+    assert reference_key(cfg, 101) != reference_key(cfg, 100)
+    heavier = load_config(SMOKE, ["plant.overrides.added_mass_scale=1.1"])
+    assert reference_key(heavier, 100) != reference_key(cfg, 100)
     cheaper, _ = reference_costs(other, x, 100)
     assert np.all(cheaper < first)
     assert len(list(cache.glob("optimum-*.npz"))) == 2
@@ -79,9 +84,9 @@ def test_report_of_the_lqr_law_against_each_states_optimum(cache, tmp_path):
         worst["gap"]
     )
     # the states are a prefix of one draw in the kernel, so a smaller report reuses the larger one's references
-    states, kernel = draw_states(cfg, 24, cache_in=tmp_path)
-    assert kernel.contains(states).all()
-    np.testing.assert_array_equal(draw_states(cfg, 5, cache_in=tmp_path)[0], states[:5])
+    states, _ = draw_states(cfg, 5000, cache_in=tmp_path)  # beyond one chunk of the draw
+    for n in (5, 4096):
+        np.testing.assert_array_equal(draw_states(cfg, n, cache_in=tmp_path)[0], states[:n])
     json.dumps(public(rep))  # the report without its arrays is JSON
     assert plot_gap_map(rep, tmp_path / "gap.png").stat().st_size > 1000
 

@@ -109,7 +109,7 @@ def test_run_with_refinement_keeps_sadps_policy_and_reports_both(tmp_path):
     r = m["refine"]
     for key in ("optimality", "optimality_sadp"):  # the gap over states of both policies, in metrics.json
         assert m[key]["states"] == 4 and m[key]["unsolved"] == 0, m[key]
-        assert (m[key]["gap_mean"] is None) == (m[key]["violating"] == 4), m[key]
+        assert m[key]["violating"] == 4 or m[key]["gap_min"] > -1e-3, m[key]  # no policy beats the optimum
     assert r["steps"] == 20 and r["hidden"] == [24] and r["sadp_policy"] == "policy_sadp.safetensors"
     assert json.loads((tmp_path / "run" / "metrics.json").read_text())["refine"] == r
     x = np.random.default_rng(0).uniform(-0.3, 0.3, (64, 2))
@@ -156,7 +156,7 @@ def test_the_starts_are_viable_states_and_their_shrunk_copies_or_a_users_list(le
     _, report = _refine(learner, f"refine.states_file={path}")
     assert report["starts"] == 7
     np.save(path, np.ones((3, 3)))
-    with pytest.raises(UserError, match=r"refine.states_file .* needs a numeric array \(N, 2\)"):
+    with pytest.raises(UserError, match=r"refine.states_file .* needs a real array \(N, 2\)"):
         load_config(SMOKE, [f"refine.states_file={path}"])
 
 

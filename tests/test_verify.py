@@ -15,8 +15,6 @@ from sadp_mf.viability import monotonicity_gap, viable_kernel
 
 from .conftest import SMOKE
 
-pytestmark = pytest.mark.slow  # trains smoke runs
-
 BOX = 0.348
 U_BAR = 0.79
 GRID = 241  # r nodes in the tests (the default 1201 is ~5x slower and 1 % larger in area)
@@ -127,6 +125,7 @@ def test_clopper_pearson_upper_bound():
     assert clopper_pearson_upper(7, 7) == 1.0
 
 
+@pytest.mark.slow  # trains a smoke run
 def test_verify_run_reports_consistent_numbers(run_dir, cfg):
     rep = verify_run(run_dir, 64, "uniform:0.05", 60, 3, grid=GRID)
     assert set(rep) == KEYS
@@ -150,6 +149,7 @@ def test_verify_run_reports_consistent_numbers(run_dir, cfg):
     assert "3 standard deviations" in gauss["kernel"]
 
 
+@pytest.mark.slow  # trains a smoke run
 def test_verify_run_on_the_model_based_learners_kernel(run_dir, cfg, kernel, tmp_path):
     mb = tmp_path / "mb"  # a model-based run directory: verify reads only the config and the policy
     mb.mkdir()
@@ -166,6 +166,7 @@ def test_verify_run_on_the_model_based_learners_kernel(run_dir, cfg, kernel, tmp
         verify_run(mb, 8, "none", 5, 0, grid=GRID, kernel="eq67")
 
 
+@pytest.mark.slow  # trains a smoke run
 def test_verify_run_refuses_user_mistakes(run_dir, tmp_path):
     (tmp_path / "config.yaml").write_text((run_dir / "config.yaml").read_text())  # a config but no policy
     for args, match in (
@@ -178,6 +179,15 @@ def test_verify_run_refuses_user_mistakes(run_dir, tmp_path):
     ):
         with pytest.raises(UserError, match=match):
             verify_run(*args, grid=GRID)
+    with pytest.raises(UserError, match="--optimality -1"):
+        verify_run(run_dir, 5, "none", 10, 0, grid=GRID, optimality=-1)
+    for bad, match in (("../config.yaml", "not a file in"), ("nothing.safetensors", "not a file in")):
+        with pytest.raises(UserError, match=match):
+            verify_run(run_dir, 5, "none", 10, 0, grid=GRID, policy_file=bad)
+    with pytest.raises(UserError, match="a disturbance policy, not the controller"):
+        verify_run(run_dir, 5, "none", 10, 0, grid=GRID, policy_file="disturbance.safetensors")
+    rep = verify_run(run_dir, 5, "none", 10, 0, grid=GRID, policy_file="iterates/policy_000.safetensors")
+    assert rep["states"] == 5  # an iterate of the run, by its path inside the run directory
 
 
 def _cli(*args):
@@ -186,6 +196,7 @@ def _cli(*args):
     )
 
 
+@pytest.mark.slow  # trains a smoke run
 def test_verify_cli(run_dir, tmp_path):
     res = _cli(run_dir, "--states", 16, "--steps", 10, "--disturbance", "worst", "--seed", 1)
     assert res.returncode == 0, res.stderr

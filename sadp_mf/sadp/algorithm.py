@@ -151,12 +151,7 @@ class SADP:
         self._start_worker()  # it boots while the initial policy is fitted
         K = initial_gain(cfg, self.data, self.box)
         rms = fit_initial_actor(
-            self.actor,
-            K,
-            self.inside_states,
-            self.u_bound,
-            cfg.training.initial_fit_steps,
-            self.gen,
+            self.actor, K, self.inside_states, self.u_bound, cfg.training.initial_fit_steps, self.gen
         )
         pool = self._draw_pool()
 

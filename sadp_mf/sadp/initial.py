@@ -45,12 +45,7 @@ def initial_gain(cfg: Config, data: TensorDict, box: StateBox) -> np.ndarray:
 
 
 def fit_initial_actor(
-    actor: nn.Module,
-    K: np.ndarray,
-    states: torch.Tensor,
-    bound: torch.Tensor,
-    steps: int,
-    gen: torch.Generator,
+    actor: nn.Module, K: np.ndarray, states: torch.Tensor, bound: torch.Tensor, steps: int, gen: torch.Generator
 ) -> float:
     """Fit the actor to u = u_bar tanh(-K x / u_bar), a smooth saturation of the LQR law.
 

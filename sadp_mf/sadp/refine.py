@@ -236,7 +236,7 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
         excess = (
             learner._model_safe_cost(learner.cstates, refined, level=tolerance, tau=tau, gamma_c=gamma_c) - own_bound
         )
-        ref = own_costs(learner.actor, starts_own)
+        ref = own_costs(learner.actor, starts_own).clamp(min=1e-12)  # as the objective's reference
         before, after = own_costs(start_actor, starts_own) / ref, own_costs(refined, starts_own) / ref
         x0_costs = [float(own_costs(a, x0)[0]) for a in (learner.actor, refined)]
     report = {
@@ -254,6 +254,8 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
         "model_cost_x0_sadp": x0_costs[0],  # for reference only: x0 is not the objective
         "model_cost_x0_after": x0_costs[1],
         "tolerance": tolerance,
+        "temperature": tau,
+        "gamma_c": gamma_c,
         "constraint": f"J_c by N_c-step rollouts through {model_name}",
         "constraint_states": int(cstates.shape[0]),
         "penalised_states_last": int(near.numel()),
