@@ -22,6 +22,7 @@ def _cli(*args, cwd=None):
     )
 
 
+@pytest.mark.slow  # CLI subprocesses
 def test_collect_and_info(tmp_path):
     out = tmp_path / "d.h5"
     res = _cli("collect", SMOKE, "--out", out, "--transitions", 500, "--seed", 3)
@@ -35,6 +36,7 @@ def test_collect_and_info(tmp_path):
     assert res.returncode == 0 and "transitions  500" in res.stdout
 
 
+@pytest.mark.slow  # CLI subprocesses
 def test_collect_refuses_to_overwrite(tmp_path):
     out = tmp_path / "d.h5"
     assert _cli("collect", SMOKE, "--out", out, "--transitions", 20).returncode == 0
@@ -46,6 +48,7 @@ def test_collect_refuses_to_overwrite(tmp_path):
     assert _cli("collect", SMOKE, "--out", out, "--transitions", 20, "--force", "--seed", 1).returncode == 0
 
 
+@pytest.mark.slow  # CLI subprocesses
 def test_user_mistakes_exit_2_with_one_line(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("problem:\n  gamma: 2\n")

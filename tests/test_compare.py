@@ -40,6 +40,7 @@ def compared(tmp_path_factory) -> tuple[Path, Path, subprocess.CompletedProcess]
     return out, mpc, _cli("compare", SMOKE, mpc, "--out", out)
 
 
+@pytest.mark.slow  # trains smoke runs
 def test_compare_writes_rows_tables_and_figures(compared):
     out, _, res = compared
     assert res.returncode == 0, res.stderr
@@ -59,6 +60,7 @@ def test_compare_writes_rows_tables_and_figures(compared):
     assert (out / "smoke" / "metrics.json").is_file()  # the trained run lives in DIR/<name>
 
 
+@pytest.mark.slow  # trains smoke runs
 def test_compare_reuses_a_run_directory(compared, tmp_path):
     out, _, res = compared
     assert res.returncode == 0, res.stderr
@@ -72,6 +74,7 @@ def test_compare_reuses_a_run_directory(compared, tmp_path):
     assert all((again / f).is_file() for f in FIGURES)  # fig7 without an MPC row: the SADP policy alone
 
 
+@pytest.mark.slow  # trains smoke runs
 def test_compare_user_mistakes_exit_2_with_one_line(compared, tmp_path):
     out, mpc, _ = compared
     bad = tmp_path / "not_a_run"

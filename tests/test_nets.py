@@ -18,6 +18,7 @@ def _tuples(n: int, gen: torch.Generator):
     return x, u, w
 
 
+@pytest.mark.slow  # fits a network
 def test_float32_constraint_cost_keeps_float64_interfaces_and_fits_like_float64():
     torch.manual_seed(0)
     scale = torch.tensor([0.348, 0.348, 0.79, 0.05])
@@ -60,6 +61,7 @@ def test_float32_dynamics_ensemble_predicts_the_float64_next_state():
     assert torch.allclose(model32(x + 1e-12, u, w) - x32, torch.full_like(x, 1e-12), atol=1e-15, rtol=0)
 
 
+@pytest.mark.slow  # fits a network
 def test_expectile_fit_of_the_constraint_cost_converges_to_the_analytic_expectile():
     """Targets 0 or 1 with probability 1/2 whatever the input: the tau-expectile m solves
     tau (1 - m) = (1 - tau) m, i.e. m = tau; least squares (tau = 1/2) gives the mean."""
@@ -78,6 +80,7 @@ def test_expectile_fit_of_the_constraint_cost_converges_to_the_analytic_expectil
         assert abs(float(pred.mean()) - tau) < 0.03, (tau, float(pred.mean()))
 
 
+@pytest.mark.slow  # fits a network
 def test_sequence_head_computes_jc_from_its_h_sequence_and_learns_a_kinked_max():
     """h(x_{t+l}) linear in the inputs with a slope that changes sign over the horizon: the step of the peak moves
     with psi, so J_c (eq. (64), constraint.py) is a max with kinks. The sequence head fits the smooth sequence and

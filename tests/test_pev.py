@@ -42,6 +42,7 @@ def lyapunov_value():
     return scipy.linalg.solve_discrete_lyapunov(np.sqrt(GAMMA) * Acl.T, Q + K.T @ R @ K)
 
 
+@pytest.mark.slow  # fits a critic
 @pytest.mark.parametrize("n_p, mc", [(20, False), (200, True)])
 def test_pev_recovers_the_lqr_value_of_a_linear_policy(n_p, mc):
     torch.manual_seed(0)

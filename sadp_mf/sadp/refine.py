@@ -217,8 +217,12 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
                 # round has at least two iterations, so a round that gained only in its last is judged stalled)
                 if opt.state[first].get("prev_loss", start) < start - 1e-12:
                     fresh = False
-                elif fresh:  # no progress from a fresh history: nothing left to gain
-                    break
+                elif fresh:  # no progress from a fresh history: its line search stuck at a kink of the penalty
+                    # (one seed stopped at 142 of 300 evaluations, 0.98 of SADP's cost); Adam steps move it off
+                    adam = torch.optim.Adam(actor.parameters(), lr=r.lr)
+                    for _ in range(min(r.reselect, r.steps - evals)):
+                        adam.step(closure)
+                    opt = lbfgs()
                 else:  # no progress: the history of the earlier penalised states misleads it; restart it
                     opt, fresh = lbfgs(), True
     finally:
