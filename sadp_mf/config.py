@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import hashlib
 import json
+import reprlib
+import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
 from sadp_mf.errors import UserError
 
@@ -21,8 +23,32 @@ PositiveFloat = Annotated[float, Field(gt=0)]
 PositiveInt = Annotated[int, Field(ge=1)]
 
 
+def _allows_bool(annotation: Any) -> bool:
+    """Whether a field's annotation takes a boolean anywhere (bool itself, in a union, a list or Annotated)."""
+    if annotation is bool:
+        return True
+    return any(_allows_bool(a) for a in typing.get_args(annotation) if a is not type(None))
+
+
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
+    # allow_inf_nan=False: every float field (and every float in a list) must be finite: .inf / .nan are refused
+    # where they would otherwise reach a division (pim.delta), a weight (problem.Q) or a comparison that NaN
+    # silently passes (problem.x0)
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True, allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_bool_for_a_number(cls, value: Any, info: ValidationInfo) -> Any:
+        """pydantic's lax mode reads true as 1 (an int) or 1.0 (a float): refused wherever a bool is not meant."""
+        field = cls.model_fields.get(info.field_name or "")
+        if field is None:
+            return value
+        items = value if isinstance(value, list) else [value]
+        if any(isinstance(v, bool) for v in items) and not _allows_bool(field.annotation):
+            raise ValueError("a boolean is not allowed here (a number or text is meant)")
+        if field.annotation in (bool, bool | None) and not isinstance(value, bool | None):
+            raise ValueError("expected true or false")  # not 1, 0, "yes", "off", which lax mode would read
+        return value
 
 
 class PlantOverrides(_Section):
@@ -528,6 +554,12 @@ class Config(_Section):
             )
         return self
 
+    @model_validator(mode="after")
+    def _seed_fits_the_generators(self):
+        if self.seed >= 2**63:  # torch's generators take seed + 2 as a 64-bit integer
+            raise ValueError(f"seed {self.seed} must be below 2**63")
+        return self
+
     @property
     def state_dim(self) -> int:
         return len(self.problem.Q)
@@ -545,15 +577,24 @@ def _format_loc(loc: tuple[Any, ...]) -> str:
     return ".".join(str(p) for p in loc) if loc else "(top level)"
 
 
+_REPR = reprlib.Repr()  # keyword arguments only from Python 3.12
+_REPR.maxlist, _REPR.maxdict, _REPR.maxstring, _REPR.maxother, _REPR.maxlevel = 6, 6, 60, 60, 1
+
+
+def _short_repr(value: Any) -> str:
+    """repr of a (possibly huge or alias-shared) value, cut short: an error line stays one short line."""
+    return _REPR.repr(value)
+
+
 def _format_error(source: str, err: ValidationError) -> str:
     first = err.errors()[0]
     loc = _format_loc(first["loc"])
     kind = first["type"]
     if kind == "extra_forbidden":
         return f"{source}: unknown key {loc!r}"
-    msg = first["msg"]
+    msg = first["msg"].removeprefix("Value error, ")
     if "input" in first and kind not in ("missing",) and not isinstance(first["input"], dict):
-        msg = f"{msg} (got {first['input']!r})"
+        msg = f"{msg} (got {_short_repr(first['input'])})"
     more = f" (+{len(err.errors()) - 1} more)" if len(err.errors()) > 1 else ""
     return f"{source}: {loc}: {msg}{more}"
 
@@ -598,6 +639,62 @@ def _apply(raw: dict, path: list[str], value: Any, known: type[BaseModel], sourc
         model = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
 
 
+# libyaml's safe loader when PyYAML has it: a 0.8 MB file in 7 s with the pure-Python one (measured), the same
+# YAML 1.1 types and the same refusal of !!python tags
+_SafeLoader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+MAX_CONFIG_BYTES = 1_000_000
+"""A config is a few kB of YAML; a larger file is refused before parsing (PyYAML takes seconds per MB)."""
+
+
+def read_config_file(path: str | Path) -> dict:
+    """The raw mapping of a YAML config file, after checking that it is what it claims: an existing regular file
+    of at most MAX_CONFIG_BYTES of UTF-8 text (no NUL byte) whose top level is a mapping.
+
+    Raises:
+        UserError: naming the file and what is wrong (not found, a directory, too large, binary, not UTF-8,
+            malformed YAML with its line and column, nested too deeply, not a mapping).
+    """
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"{path}: config file not found")
+    if path.is_dir():
+        raise UserError(f"{path}: is a directory, not a config file (give an experiment YAML)")
+    if not path.is_file():
+        raise UserError(f"{path}: not a regular file (a config is a YAML text file)")
+    try:
+        size = path.stat().st_size
+        if size > MAX_CONFIG_BYTES:
+            raise UserError(f"{path}: {size} bytes; a config is YAML text of at most {MAX_CONFIG_BYTES} bytes")
+        with open(path, "rb") as fh:
+            data = fh.read(MAX_CONFIG_BYTES + 1)  # never more, even if the file grows meanwhile
+    except OSError as e:
+        raise UserError(f"{path}: cannot be read ({e.strerror or e})") from None
+    if len(data) > MAX_CONFIG_BYTES:
+        raise UserError(f"{path}: more than {MAX_CONFIG_BYTES} bytes; a config is YAML text of at most that")
+    nul = data.find(b"\0")
+    if nul >= 0:
+        raise UserError(f"{path}: a binary file (NUL byte at offset {nul}), not YAML text")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise UserError(f"{path}: not UTF-8 text (byte 0x{data[e.start]:02x} at offset {e.start})") from None
+    try:
+        raw = yaml.load(text, Loader=_SafeLoader)  # noqa: S506 - a safe loader (no python tags)
+    except yaml.MarkedYAMLError as e:
+        mark = e.problem_mark
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "unknown position"
+        raise UserError(f"{path}: malformed YAML at {where}: {e.problem}") from None
+    except yaml.YAMLError as e:
+        raise UserError(f"{path}: malformed YAML: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+    except RecursionError:
+        raise UserError(f"{path}: YAML nested too deeply to be a config") from None
+    if raw is None:
+        return {}
+    if not isinstance(raw, dict):
+        raise UserError(f"{path}: the top level must be a mapping of keys, got {type(raw).__name__}")
+    return raw
+
+
 def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
     """Load, override and validate an experiment YAML.
 
@@ -610,18 +707,7 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
             out-of-range value; the message names the file and the key.
     """
     path = Path(path)
-    if not path.is_file():
-        raise UserError(f"{path}: config file not found")
-    try:
-        raw = yaml.safe_load(path.read_text()) or {}
-    except yaml.MarkedYAMLError as e:
-        mark = e.problem_mark
-        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "unknown position"
-        raise UserError(f"{path}: malformed YAML at {where}: {e.problem}") from None
-    except yaml.YAMLError as e:
-        raise UserError(f"{path}: malformed YAML: {e}") from None
-    if not isinstance(raw, dict):
-        raise UserError(f"{path}: the top level must be a mapping of keys, got {type(raw).__name__}")
+    raw = read_config_file(path)
     for key, value in parse_overrides(overrides):
         _apply(raw, key, value, Config, str(path))
     return config_from_dict(raw, source=str(path))
@@ -636,6 +722,24 @@ def config_from_dict(raw: dict, source: str = "<config>") -> Config:
     if cfg.data.buffer is not None and not Path(cfg.data.buffer).is_file():
         raise UserError(f"{source}: data.buffer: file {cfg.data.buffer!r} does not exist")
     return cfg
+
+
+def min_transitions(cfg: Config) -> int:
+    """The fewest transitions a run can be trained on: twice the unknowns of the least-squares identification of
+    the initial policy's linear model (x_next on [x, u, w, 1], 5 for the AUV: 10); the dynamics fit's holdout
+    comes out of them. Fewer ended in an IndexError (1) or a "diverged" exit (2) that was the user's mistake."""
+    return 2 * (cfg.state_dim + cfg.action_dim + 1 + 1)
+
+
+def check_trainable(cfg: Config, transitions: int | None = None, source: str = "data.transitions") -> None:
+    """Refuse a buffer too small to train on (``transitions``: a reused buffer's size; default the config's)."""
+    m = cfg.data.transitions if transitions is None else transitions
+    need = min_transitions(cfg)
+    if m < need:
+        raise UserError(
+            f"{source}: {m} transitions; a run needs at least {need} (twice the {need // 2} unknowns of the "
+            "linear identification of the initial policy)"
+        )
 
 
 def config_to_dict(cfg: Config) -> dict:
