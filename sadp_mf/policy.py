@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import threading
+from math import isfinite
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +35,7 @@ def _softplus(z: np.ndarray, out: np.ndarray) -> np.ndarray:
     return np.logaddexp(z, 0.0, out=out)
 
 
+_F64 = np.dtype(np.float64)
 _ACTS = {"relu": _relu, "tanh": _tanh, "elu": _elu, "softplus": _softplus}  # hidden activations, into ``out``
 POLICY_FILE = "policy.safetensors"
 SADP_POLICY_FILE = "policy_sadp.safetensors"  # with refine.steps > 0: SADP's own policy, before the refinement
@@ -64,7 +66,8 @@ class DeployedPolicy:
         self._layers = [(A[:-1], A[-1]) for A in self._augmented]
         self._act = _ACTS[activation]
         self._relu = activation == "relu"  # the batch-1 path calls np.maximum itself: 0.3 us of 8.3 (measured)
-        self._one_shape = (1, self._layers[0][0].shape[0])
+        self._n = self._layers[0][0].shape[0]
+        self._one_shape, self._flat_shape = (1, self._n), (self._n,)
         self._local = threading.local()  # the batch-1 path's buffers, one set per thread
         self.bound = bound.copy()
         self.activation = activation
@@ -87,12 +90,25 @@ class DeployedPolicy:
         return ins[0][:, :-1], hidden, ins[-1], self._augmented[-1]
 
     def __call__(self, x) -> np.ndarray:
-        """x: (B, n) or (n,) -> u: (B, m)."""
-        z = np.asarray(x, dtype=np.float64)
-        if z.ndim == 1:
-            z = z[None]
-        if z.shape == self._one_shape:
+        """x: (B, n) or (n,) real finite numbers -> u: (B, m).
+
+        Raises:
+            ValueError: x is not an array of real numbers (None, text, complex, bool, object), has another shape,
+                or holds NaN or Inf; the message names x, its shape or dtype and what is allowed. The checks of a
+                float64 (1, n) or (n,) ndarray cost about 0.4 us of the call's ~8 (a type, a shape and two
+                math.isfinite); other inputs take a slower path through np.asarray.
+        """
+        z = x if type(x) is np.ndarray and x.dtype is _F64 else self._coerce(x)
+        if z.shape == self._one_shape or z.shape == self._flat_shape:  # a control step
+            if self._n == 2 and isfinite(z.item(0)) and isfinite(z.item(1)):
+                return self._one(z)
+            self._check_finite(z.reshape(1, -1))
             return self._one(z)
+        if z.ndim != 2 or z.shape[1] != self._n:
+            raise ValueError(
+                f"policy: x has shape {z.shape}; expected (B, {self._n}) or ({self._n},) (rows of [psi, r])"
+            )
+        self._check_finite(z)
         last = len(self._layers) - 1
         for k, (Wt, b) in enumerate(self._layers):
             z = z @ Wt
@@ -102,6 +118,31 @@ class DeployedPolicy:
         np.tanh(z, out=z)
         z *= self.bound
         return z
+
+    def _coerce(self, x) -> np.ndarray:
+        """Anything but a float64 ndarray: converted if it is an array of real numbers, refused otherwise."""
+        if x is None or isinstance(x, str | bytes):
+            raise ValueError(
+                f"policy: x is {type(x).__name__}; expected an array of real numbers of shape (B, {self._n}) "
+                f"or ({self._n},)"
+            )
+        try:
+            a = np.asarray(x)
+        except Exception as e:  # ragged nested lists, objects numpy cannot read
+            raise ValueError(f"policy: x ({type(x).__name__}) is not an array of numbers ({str(e)[:120]})") from None
+        if a.dtype.kind not in "fiu":  # not bool, complex, object or text
+            raise ValueError(
+                f"policy: x has dtype {a.dtype} (shape {a.shape}); expected real numbers (float or int) of shape "
+                f"(B, {self._n}) or ({self._n},)"
+            )
+        return a.astype(np.float64, copy=False)
+
+    @staticmethod
+    def _check_finite(z: np.ndarray) -> None:
+        ok = np.isfinite(z).all(axis=-1)
+        if not ok.all():
+            row = int(np.argmin(ok))
+            raise ValueError(f"policy: x row {row} is {z[row].tolist()}; states must be finite numbers (no NaN or Inf)")
 
     def _one(self, z: np.ndarray) -> np.ndarray:
         """The batch-1 path: z (1, n) -> u (1, m), a new array."""
