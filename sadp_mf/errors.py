@@ -7,3 +7,7 @@ class UserError(Exception):
 
 class DivergenceError(RuntimeError):
     """Training produced NaN/Inf or an exploding residual; the message names the iteration."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C so that every ``finally`` (temporary files, the worker process) runs."""

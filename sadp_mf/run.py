@@ -10,18 +10,27 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import statistics
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from sadp_mf.config import Config, DisturbanceSpec, config_digest, config_to_dict, write_resolved
+from sadp_mf.config import (
+    Config,
+    DisturbanceSpec,
+    check_trainable,
+    config_digest,
+    config_to_dict,
+    write_resolved,
+)
 from sadp_mf.data.buffer import load_h5, save_h5
 from sadp_mf.data.collect import collect
 from sadp_mf.data.disturbance import make_process
-from sadp_mf.errors import UserError
+from sadp_mf.errors import DivergenceError, UserError
 from sadp_mf.evaluate import closed_loop, cost_to_go, metrics
 from sadp_mf.plants.auv import make_plant
 from sadp_mf.policy import (
@@ -66,40 +75,84 @@ METRIC_KEYS = (
 )
 
 
-def _prepare_dir(out: Path, force: bool, resume: bool, cfg: Config) -> None:
+def planned_outputs(cfg: Config) -> list[str]:
+    """Every file (relative path) a run of ``cfg`` may write into its directory: the manifest lists them first."""
+    iterates = [f"iterates/policy_{i:03d}.safetensors" for i in range(cfg.training.pi_iterations + 1)]
+    return [*OUTPUTS, *iterates]
+
+
+def _is_stray_temporary(p: Path) -> bool:
+    return p.name.startswith(".") and p.name.endswith(".tmp")
+
+
+def _prepare_dir(
+    out: Path,
+    force: bool,
+    resume: bool,
+    cfg: Config,
+    *,
+    config_path: Path | None = None,
+    notify: Callable[[str], None] | None = None,
+) -> bool:
+    """Check and prepare the run directory before any work; returns whether to resume from its checkpoint.
+
+    The directory must be creatable and writable. --force removes only the files of the directory's manifest
+    (never a user's file) and refuses if a user's file bears an output's name or the input config is the
+    directory's own config.yaml. --resume on a directory with nothing in it yet, or without a checkpoint yet (a
+    run stopped before its first one), starts from scratch and says so (``notify``).
+    """
+    from sadp_mf.config import config_from_dict, read_config_file
+    from sadp_mf.outputs import MANIFEST, Manifest, check_writable_dir
+
+    notify = notify or (lambda msg: None)
+    planned = planned_outputs(cfg)
+    keep = [Path(cfg.data.buffer)] if cfg.data.buffer is not None else []  # reused data, never an output
+    keep_names = {n for n in planned if any((out / n).resolve() == k.resolve() for k in keep)}
+    check_writable_dir(out, f"--out {out}")
+    manifest = Manifest.load(out)
+    entries = [p for p in out.iterdir() if p.name != MANIFEST and not _is_stray_temporary(p)]
+    if resume and not entries:
+        notify(f"{out}: nothing to resume yet (the run stopped before writing anything): starting from scratch")
+        resume = False
     if resume:
         saved = out / "config.yaml"
         if not saved.is_file():
-            raise UserError(f"{out}: nothing to resume (no config.yaml)")
-        import yaml
-
-        from sadp_mf.config import config_from_dict
-
-        if config_digest(config_from_dict(yaml.safe_load(saved.read_text()), str(saved))) != config_digest(cfg):
+            raise UserError(f"{out}: nothing to resume (no config.yaml, not a run directory of sadp-mf)")
+        if config_digest(config_from_dict(read_config_file(saved), str(saved))) != config_digest(cfg):
             raise UserError(
                 f"{out}: the config differs from the run's own config.yaml; resume with the same "
                 "config and --set values"
             )
-        return
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out}: exists and is not a directory")
-    if out.exists() and any(out.iterdir()) and not force:
+        manifest.add(planned)  # a run directory of an earlier version (no manifest): its files are the run's
+        manifest.remove_stray_temporaries(planned)
+        from sadp_mf.sadp.checkpoint import CHECKPOINT
+
+        if not (out / CHECKPOINT).is_file():
+            notify(f"{out}: no checkpoint yet (the run stopped before its first one): starting from scratch")
+            return False
+        return True
+    if entries and not force:
         raise UserError(
             f"{out}: run directory exists and is not empty; pass --resume to continue it or --force to overwrite it"
         )
-    out.mkdir(parents=True, exist_ok=True)
     if force:  # no stale result of an earlier run may survive a new one that stops early
-        import shutil
-
-        keep = Path(cfg.data.buffer).resolve() if cfg.data.buffer is not None else None
-        for name in OUTPUTS:
-            target = out / name
-            if keep is not None and target.resolve() == keep:
-                continue  # the buffer the config reuses is data, never an output to clear
-            if target.is_dir():
-                shutil.rmtree(target)
-            else:
-                target.unlink(missing_ok=True)
+        own_config = out / "config.yaml"
+        if config_path is not None and own_config.exists() and own_config.resolve() == Path(config_path).resolve():
+            raise UserError(
+                f"{config_path}: is the run directory's own config.yaml, which --force would replace; copy it out of "
+                f"{out} first (or continue the run with --resume)"
+            )
+        foreign = manifest.foreign(n for n in planned if n not in keep_names)
+        if foreign:
+            shown = ", ".join(foreign[:4]) + (f" and {len(foreign) - 4} more" if len(foreign) > 4 else "")
+            raise UserError(
+                f"{out}: --force would overwrite {shown}, which sadp-mf did not write (not in its {MANIFEST}); "
+                f"move {'them' if len(foreign) > 1 else 'it'} away or choose another --out"
+            )
+        manifest.remove_owned(keep)
+        manifest.remove_stray_temporaries(planned)
+    manifest.add(n for n in planned if n not in keep_names)
+    return False
 
 
 def _check_buffer(path, data, attrs: dict, cfg: Config, plant) -> None:
@@ -110,10 +163,29 @@ def _check_buffer(path, data, attrs: dict, cfg: Config, plant) -> None:
             f"{path}: plant_xml_digest {str(digest)[:12]}... is not this run's plant ({plant.xml_digest[:12]}...): "
             "the buffer was collected on another plant (MJCF or plant.overrides); collect it again"
         )
+    if digest is None:  # no digest (removed, or another tool's file): the plant named in its config, if any
+        _check_buffer_plant(path, attrs, cfg)
     widths = {"x": len(cfg.problem.x0), "u": len(cfg.problem.input_bound), "w": 1}
     for key, n in widths.items():
         if data[key].shape[-1] != n:
             raise UserError(f"{path}: dataset {key} has width {data[key].shape[-1]}, the config needs {n}")
+    check_trainable(cfg, int(data.shape[0]), source=str(path))
+
+
+def _check_buffer_plant(path, attrs: dict, cfg: Config) -> None:
+    """A buffer without plant_xml_digest: refused unless its config attribute names this run's plant."""
+    try:
+        plant = json.loads(attrs["config"])["plant"]
+    except (KeyError, TypeError, ValueError):
+        raise UserError(
+            f"{path}: no plant_xml_digest attribute and no readable config attribute: cannot tell which plant it "
+            "was collected on; collect it with `sadp-mf collect`"
+        ) from None
+    if plant != config_to_dict(cfg)["plant"]:
+        raise UserError(
+            f"{path}: no plant_xml_digest attribute, and its config attribute names another plant ({plant}) than "
+            f"this run's ({config_to_dict(cfg)['plant']}); collect it again"
+        )
 
 
 def load_or_collect(cfg: Config, plant, out: Path | None, *, progress: bool = False, resume: bool = False):
@@ -187,8 +259,12 @@ def train(cfg: Config, data, plant, *, out: Path | None = None, resume: bool = F
             sadp.initialise()
             dyn_info = None if report is None else report.__dict__
         else:
-            sadp.load_state_dict(state)
-            before, dyn_info = float(state["train_seconds"]), state["dynamics_report"]
+            try:
+                sadp.load_state_dict(state)
+                before, dyn_info = float(state["train_seconds"]), state["dynamics_report"]
+            except (RuntimeError, KeyError, ValueError, TypeError, IndexError, AttributeError) as e:
+                msg = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
+                raise UserError(f"{out}/checkpoint.pt: does not fit this run's config ({msg})") from None
         bar = tqdm(
             total=cfg.training.pi_iterations, initial=sadp.iteration, desc="SADP", unit="PI", disable=not progress
         )
@@ -196,7 +272,15 @@ def train(cfg: Config, data, plant, *, out: Path | None = None, resume: bool = F
         def checkpoint() -> None:
             if out is not None:
                 elapsed = before + time.perf_counter() - t0
-                save_checkpoint(out, {**sadp.state_dict(), "train_seconds": elapsed, "dynamics_report": dyn_info})
+                try:  # atomic: on failure the temporary file is gone and the last good checkpoint is untouched
+                    save_checkpoint(out, {**sadp.state_dict(), "train_seconds": elapsed, "dynamics_report": dyn_info})
+                except OSError as e:
+                    had = (out / "checkpoint.pt").is_file()
+                    kept = "the last good checkpoint is kept; resume with --resume" if had else "no checkpoint yet"
+                    raise UserError(
+                        f"{out}/checkpoint.pt: could not be written after PI iteration {sadp.iteration} "
+                        f"({e.strerror or e}); {kept} once it is fixed"
+                    ) from None
 
         def save_iterate(i: int) -> None:
             if out is not None:  # the actor of every PI iteration, for figures of the iterates (paper Fig. 3)
@@ -297,18 +381,41 @@ def evaluate_run(cfg: Config, plant, out: Path, sadp=None) -> dict:
     return {n: metrics(t, cfg) for n, t in runs.items()}
 
 
+def _non_finite(obj, key: str = "") -> list[str]:
+    """The keys (dotted) of the non-finite floats in a JSON-like result."""
+    if isinstance(obj, float):
+        return [] if math.isfinite(obj) else [key or "(value)"]
+    if isinstance(obj, dict):
+        return [k for name, v in obj.items() for k in _non_finite(v, f"{key}.{name}" if key else str(name))]
+    if isinstance(obj, list | tuple):
+        return [k for i, v in enumerate(obj) for k in _non_finite(v, f"{key}[{i}]")]
+    return []
+
+
 def run_experiment(
-    cfg: Config, out: Path, *, force: bool = False, resume: bool = False, progress: bool = False
+    cfg: Config,
+    out: Path,
+    *,
+    force: bool = False,
+    resume: bool = False,
+    progress: bool = False,
+    config_path: Path | None = None,
+    notify: Callable[[str], None] | None = None,
 ) -> dict:
-    """The whole pipeline; returns metrics.json's content."""
-    _prepare_dir(out, force, resume, cfg)
-    if not resume:
+    """The whole pipeline; returns metrics.json's content.
+
+    ``config_path`` (the input YAML) is never overwritten; ``notify`` receives one-line notes (a --resume that
+    starts from scratch)."""
+    if cfg.data.buffer is None:
+        check_trainable(cfg)  # a reused buffer's size is checked when it is loaded
+    from_checkpoint = _prepare_dir(out, force, resume, cfg, config_path=config_path, notify=notify)
+    if not (resume and (out / "config.yaml").is_file()):
         write_resolved(cfg, out)
     torch.set_num_threads(cfg.training.threads)
     plant = make_plant(cfg)
     try:
         data = load_or_collect(cfg, plant, out, progress=progress, resume=resume)
-        sadp, info = train(cfg, data, plant, out=out, resume=resume, progress=progress)
+        sadp, info = train(cfg, data, plant, out=out, resume=from_checkpoint, progress=progress)
         refined = refine(cfg, plant, sadp, out, progress=progress) if cfg.refine.steps else None
         save_module(sadp.actor, out / POLICY_FILE, "actor")
         save_module(sadp.disturbance, out / DISTURBANCE_FILE, "disturbance")
@@ -335,7 +442,10 @@ def run_experiment(
     }
     from sadp_mf.atomic import atomic_write
 
-    text = json.dumps(result, indent=2)
+    bad = _non_finite(result)
+    if bad:  # never an exit 0 beside a NaN or an Infinity (NaN compares false: "violations": 0 would pass)
+        raise DivergenceError(f"the evaluation's {', '.join(bad[:4])} is not finite")
+    text = json.dumps(result, indent=2, allow_nan=False)
     atomic_write(out / "metrics.json", lambda tmp: Path(tmp).write_text(text))  # its presence marks a finished run
     from sadp_mf.plots import plot_run
 

@@ -29,6 +29,8 @@ from sadp_mf.errors import UserError
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # silence its per-buffer INFO line
 
 SCHEMA_VERSION = 1
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+MAX_ABS_VALUE = 1e6  # far above any column of a D_M of this plant (states in rad and rad/s, inputs in rad)
 
 
 @dataclass(frozen=True)
@@ -73,10 +75,14 @@ def make_replay_buffer(
 
 def save_h5(path: str | Path, data: TensorDict, *, attrs: dict, force: bool = False) -> Path:
     """Write D_M atomically (temporary file, then rename). Refuses to overwrite without force."""
+    from sadp_mf.outputs import check_free_space, check_writable_dir
+
     path = Path(path)
     if path.exists() and not force:
         raise UserError(f"{path}: file exists; pass --force to overwrite it")
-    path.parent.mkdir(parents=True, exist_ok=True)
+    check_writable_dir(path.parent, str(path))
+    # h5py crashes the process (SIGSEGV) on a full disk rather than raising: refuse before writing
+    check_free_space(path.parent, sum(data[k].numel() * 8 for k in KEYS.all()) + 2**20, str(path))
 
     def write(tmp: str) -> None:
         with h5py.File(tmp, "w") as f:
@@ -87,14 +93,37 @@ def save_h5(path: str | Path, data: TensorDict, *, attrs: dict, force: bool = Fa
             for k, v in attrs.items():
                 f.attrs[k] = v
 
-    return atomic_write(path, write)
+    try:
+        return atomic_write(path, write)  # on failure the temporary file is removed, an older file kept
+    except OSError as e:
+        raise UserError(f"{path}: could not be written ({e.strerror or e}); nothing was written") from None
+
+
+def _check_signature(path: Path) -> None:
+    """An HDF5 file starts with its 8-byte signature at offset 0, or at 512, 1024, 2048, ... after a user block:
+    anything else is refused before h5py opens it (h5py's own errors on arbitrary bytes are not all clean)."""
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as fh:
+            offset = 0
+            while offset + len(HDF5_SIGNATURE) <= size:
+                fh.seek(offset)
+                if fh.read(len(HDF5_SIGNATURE)) == HDF5_SIGNATURE:
+                    return
+                offset = 512 if offset == 0 else 2 * offset
+    except OSError as e:
+        raise UserError(f"{path}: cannot be read ({e.strerror or e})") from None
+    raise UserError(f"{path}: not an HDF5 file (no HDF5 signature); a buffer is written by `sadp-mf collect`")
 
 
 def load_h5(path: str | Path) -> tuple[TensorDict, dict]:
     """Read and check a D_M file. Returns (TensorDict of batch size (M,), attributes)."""
     path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{path}: is a directory, not an HDF5 buffer file")
     if not path.is_file():
         raise UserError(f"{path}: buffer file not found")
+    _check_signature(path)
     try:
         with h5py.File(path, "r") as f:
             attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in f.attrs.items()}
@@ -126,6 +155,14 @@ def load_h5(path: str | Path) -> tuple[TensorDict, dict]:
         raise UserError(f"{path}: x_next must have the width of x ({n}); u and w at least 1 column")
     if not all(np.isfinite(a).all() for a in arrays.values()):
         raise UserError(f"{path}: buffer holds NaN or Inf values")
+    for key, a in arrays.items():  # finite but absurd: refused here rather than reported as a divergence later
+        big = np.abs(a) > MAX_ABS_VALUE
+        if big.any():
+            row = int(np.argwhere(big)[0][0])
+            raise UserError(
+                f"{path}: dataset {key!r} row {row} holds {a[row].tolist()}; values of a D_M are at most "
+                f"{MAX_ABS_VALUE:g} in magnitude (states in rad and rad/s, inputs in rad)"
+            )
     td = TensorDict(
         {k: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float64)) for k, a in arrays.items()},
         batch_size=[M],
