@@ -6,6 +6,8 @@ A user mistake (bad config, missing file, existing output) prints one line ``sad
 from __future__ import annotations
 
 import json
+import shlex
+import signal
 import sys
 import time
 from pathlib import Path
@@ -14,7 +16,7 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from sadp_mf.errors import DivergenceError, UserError
+from sadp_mf.errors import DivergenceError, Terminated, UserError
 
 app = typer.Typer(
     add_completion=False,
@@ -22,6 +24,9 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     help="Safe adaptive dynamic programming (SADP) on a MuJoCo AUV: collect, train, compare, verify.",
 )
+
+# what an interrupted command tells the user (set by the command once it knows its output)
+_on_interrupt: dict = {"hint": "", "signal": None}
 
 SetOpt = Annotated[list[str] | None, typer.Option("--set", help="override a config key: --set problem.gamma=0.9")]
 
@@ -50,17 +55,26 @@ def collect(
     from sadp_mf.config import config_digest, config_to_dict, write_resolved
     from sadp_mf.data.buffer import save_h5
     from sadp_mf.data.collect import collect as run_collect
+    from sadp_mf.outputs import check_writable_dir
     from sadp_mf.plants.auv import make_plant
 
+    if transitions is not None and transitions < 1:
+        raise UserError(f"--transitions {transitions}: must be >= 1")
     cfg = _load(config, seed, sets)
     if transitions is not None:
         cfg = cfg.model_copy(update={"data": cfg.data.model_copy(update={"transitions": transitions})})
-        if transitions < 1:
-            raise UserError(f"--transitions {transitions}: must be >= 1")
     if out.is_dir():
         raise UserError(f"--out {out}: is a directory; give a file name such as {out}/buffer.h5")
+    sidecar = out.parent / f"{out.stem}.config.yaml"
+    for target, what in ((out, "the buffer"), (sidecar, "its resolved-config sidecar")):
+        if target.exists() and target.resolve() == config.resolve():  # never overwrite the input, --force or not
+            raise UserError(f"--out {out}: {what} {target} is the input config {config}; choose another --out name")
     if out.exists() and not force:
         raise UserError(f"{out}: file exists; pass --force to overwrite it")
+    if sidecar.exists() and not force:
+        raise UserError(f"{sidecar}: exists (the resolved-config sidecar of --out {out}); pass --force to overwrite it")
+    check_writable_dir(out.parent, f"--out {out}")  # before the collection, not after it
+    _on_interrupt["hint"] = f"nothing was written to {out} (it is written whole at the end)"
     plant = make_plant(cfg)
     t0 = time.perf_counter()
     data = run_collect(plant, cfg, np.random.default_rng(cfg.seed), progress=sys.stderr.isatty())
@@ -92,7 +106,18 @@ def run(
     if force and resume:
         raise UserError("--force and --resume exclude each other")
     cfg = _load(config, seed, sets)
-    result = run_experiment(cfg, out, force=force, resume=resume, progress=sys.stderr.isatty())
+    again = ["sadp-mf", "run", str(config), "--out", str(out)]
+    again += [*(["--seed", str(seed)] if seed is not None else []), *(a for s in sets or [] for a in ("--set", s))]
+    _on_interrupt["hint"] = f"the run can be resumed with: {shlex.join([*again, '--resume'])}"
+    result = run_experiment(
+        cfg,
+        out,
+        force=force,
+        resume=resume,
+        progress=sys.stderr.isatty(),
+        config_path=config,
+        notify=lambda msg: typer.echo(f"sadp-mf: {msg}", err=True),
+    )
     keys = (
         "mode",
         "closed_loop_discounted",
@@ -105,6 +130,21 @@ def run(
     )
     typer.echo(json.dumps({k: result[k] for k in keys}))
     typer.echo(f"wrote {out}/metrics.json, policy.safetensors, log.csv, trajectory.png, cost_to_go.png")
+
+
+@app.command()
+def check(
+    config: Annotated[Path, typer.Argument(help="experiment YAML")],
+    seed: Annotated[int | None, typer.Option(help="seed (default: the config's)")] = None,
+    sets: SetOpt = None,
+) -> None:
+    """Validate a config and its --set values as `run` would, without running anything; print its digest."""
+    from sadp_mf.config import check_trainable, config_digest
+
+    cfg = _load(config, seed, sets)
+    if cfg.data.buffer is None:
+        check_trainable(cfg)
+    typer.echo(f"{config}: valid ({cfg.mode}, {cfg.data.transitions} transitions); digest {config_digest(cfg)[:16]}")
 
 
 @app.command()
@@ -195,19 +235,47 @@ def _click_exceptions():
     return getattr(exceptions, "ClickException", ()), getattr(exceptions, "NoArgsIsHelpError", ())
 
 
+def _on_signal(signum, frame) -> None:
+    """SIGINT and SIGTERM: remember which (typer turns the KeyboardInterrupt into a bare exit 130), then unwind."""
+    _on_interrupt["signal"] = signum
+    raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+
+
+def _interrupted(e: BaseException | None = None) -> None:
+    """One line saying what was interrupted and where to go on from, then exit 130 (Ctrl-C) or 143 (SIGTERM)."""
+    term = _on_interrupt.get("signal") == signal.SIGTERM or isinstance(e, Terminated)
+    name, code = ("terminated (SIGTERM)", 143) if term else ("interrupted", 130)
+    hint = _on_interrupt["hint"]
+    print(f"sadp-mf: {name}" + (f"; {hint}" if hint else ""), file=sys.stderr)
+    sys.exit(code)
+
+
 def main() -> None:
     usage_error, no_args = _click_exceptions()
+    # SIGTERM (kill, a scheduler's timeout) unwinds like Ctrl-C: atomic writes remove their temporary files,
+    # the J_c worker is closed, and the user is told where the run can be resumed
+    for signum, default in ((signal.SIGTERM, signal.SIG_DFL), (signal.SIGINT, signal.default_int_handler)):
+        if signal.getsignal(signum) is default:  # a signal the parent ignores (nohup, a background job) stays so
+            signal.signal(signum, _on_signal)
     try:
         code = app(standalone_mode=False)
+        if _on_interrupt.get("signal") is not None:  # typer's Exit(130) for a KeyboardInterrupt: say so
+            _interrupted()
     except UserError as e:
         print(f"sadp-mf: error: {e}", file=sys.stderr)
         sys.exit(2)
     except DivergenceError as e:
         print(f"sadp-mf: diverged: {e}; the last good checkpoint is kept", file=sys.stderr)
         sys.exit(3)
-    except KeyboardInterrupt:
-        print("sadp-mf: interrupted", file=sys.stderr)
-        sys.exit(130)
+    except KeyboardInterrupt as e:
+        _interrupted(e)
+    except MemoryError:
+        print("sadp-mf: error: out of memory (a size in the config too large for this machine?)", file=sys.stderr)
+        sys.exit(2)
+    except OSError as e:  # an I/O failure no command foresaw (full disk, a vanished file): one line, no traceback
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"sadp-mf: error: {where}{e.strerror or e}", file=sys.stderr)
+        sys.exit(2)
     except Exception as e:
         if no_args and isinstance(e, no_args):  # bare `sadp-mf`: the help text
             print(e.format_message(), file=sys.stderr)

@@ -1,6 +1,9 @@
 """Hostile but realistic inputs and faults (issue 24): every expected failure is one clear line (a UserError /
 exit 2, a ValueError from the deployed policy), never a traceback, a silent wrong result or a user file touched."""
 
+import re
+
+import numpy as np
 import pytest
 
 from sadp_mf.config import MAX_CONFIG_BYTES, check_trainable, load_config, min_transitions
@@ -88,3 +91,247 @@ def test_an_alias_bomb_gives_a_short_line(tmp_path):
     with pytest.raises(UserError) as e:
         load_config(p)
     assert len(str(e.value)) < 300
+
+
+# ------------------------------------------------------------------------------------------------------------
+# the CLI in this process (no interpreter start): exit code and stderr
+
+
+def _main(capsys, *args):
+    import sys
+
+    from sadp_mf.cli import main
+
+    argv, sys.argv = sys.argv, ["sadp-mf", *map(str, args)]
+    try:
+        main()
+        code = 0
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else 1
+    finally:
+        sys.argv = argv
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def _one_error_line(err: str) -> str:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("sadp-mf: error: "), err
+    return lines[0]
+
+
+def test_check_validates_without_running(capsys, tmp_path):
+    code, out, _ = _main(capsys, "check", SMOKE)
+    assert code == 0 and "valid" in out
+    code, _, err = _main(capsys, "check", SMOKE, "--set", "pim.delta=.inf")
+    assert code == 2 and "pim.delta" in _one_error_line(err)
+    code, _, err = _main(capsys, "check", SMOKE, "--set", "data.transitions=2")
+    assert code == 2 and "at least 10" in _one_error_line(err)
+
+
+def test_outputs_are_checked_before_any_work(capsys, tmp_path):
+    afile = tmp_path / "afile"
+    afile.write_text("user data\n")
+    for args in (
+        ("run", SMOKE, "--out", afile / "run"),  # a parent that is a file: was NotADirectoryError
+        ("run", SMOKE, "--out", afile),
+        ("collect", SMOKE, "--out", afile / "x.h5"),  # was a FileNotFoundError after the collection
+    ):
+        code, _, err = _main(capsys, *args)
+        assert code == 2 and str(afile) in _one_error_line(err)
+    assert afile.read_text() == "user data\n"
+
+
+def test_collect_never_overwrites_its_input_config(capsys, tmp_path):
+    cfg = tmp_path / "x.config.yaml"
+    cfg.write_bytes(SMOKE.read_bytes())
+    for force in ((), ("--force",)):
+        code, _, err = _main(capsys, "collect", cfg, "--out", tmp_path / "x.h5", "--transitions", 20, *force)
+        assert code == 2 and "is the input config" in _one_error_line(err)
+        code, _, err = _main(capsys, "collect", cfg, "--out", cfg, "--transitions", 20, *force)
+        assert code == 2 and "is the input config" in _one_error_line(err)
+    assert cfg.read_bytes() == SMOKE.read_bytes() and not (tmp_path / "x.h5").exists()
+    (tmp_path / "y.config.yaml").write_text("mine\n")  # a sidecar's name, not the input: only with --force
+    code, _, err = _main(capsys, "collect", SMOKE, "--out", tmp_path / "y.h5", "--transitions", 20)
+    assert code == 2 and "--force" in _one_error_line(err) and (tmp_path / "y.config.yaml").read_text() == "mine\n"
+
+
+# ------------------------------------------------------------------------------------------------------------
+# the run directory: a manifest, --force removes only its files, --resume with nothing yet
+
+
+def _fake_run_dir(out, cfg):
+    """A run directory as sadp-mf leaves it (every file of the manifest written), without training."""
+    from sadp_mf.config import write_resolved
+    from sadp_mf.run import _prepare_dir
+
+    _prepare_dir(out, False, False, cfg)
+    write_resolved(cfg, out)
+    for name in ("log.csv", "metrics.json", "iterates/policy_000.safetensors", "iterates/policy_001.safetensors"):
+        (out / name).parent.mkdir(exist_ok=True)
+        (out / name).write_text("written by sadp-mf\n")
+
+
+def test_force_removes_only_the_files_sadp_mf_wrote(tmp_path, smoke_cfg):
+    from sadp_mf.run import _prepare_dir
+
+    out = tmp_path / "run"
+    _fake_run_dir(out, smoke_cfg)
+    (out / "notes.txt").write_text("mine\n")
+    (out / "iterates" / "mine.txt").write_text("mine\n")  # was removed with iterates/ by rmtree
+    (out / ".checkpoint.pt.abc123.tmp").write_bytes(b"half")  # a kill -9 in the middle of a checkpoint
+    _prepare_dir(out, True, False, smoke_cfg)
+    assert (out / "notes.txt").read_text() == "mine\n" and (out / "iterates" / "mine.txt").read_text() == "mine\n"
+    assert not (out / "log.csv").exists() and not (out / "iterates" / "policy_001.safetensors").exists()
+    assert not (out / "config.yaml").exists() and not list(out.glob(".*.tmp"))
+
+
+def test_force_refuses_to_overwrite_a_user_file_named_like_an_output(tmp_path, smoke_cfg):
+    from sadp_mf.run import _prepare_dir
+
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "log.csv").write_text("my own log\n")  # not in any manifest
+    with pytest.raises(UserError, match=r"--force would overwrite log\.csv, which sadp-mf did not write"):
+        _prepare_dir(out, True, False, smoke_cfg)
+    assert (out / "log.csv").read_text() == "my own log\n"
+
+
+def test_force_refuses_when_the_input_config_is_the_run_directorys_own(tmp_path, smoke_cfg):
+    from sadp_mf.run import _prepare_dir
+
+    out = tmp_path / "run"
+    _fake_run_dir(out, smoke_cfg)
+    with pytest.raises(UserError, match="is the run directory's own config.yaml"):
+        _prepare_dir(out, True, False, smoke_cfg, config_path=out / "config.yaml")
+    assert (out / "config.yaml").is_file()
+
+
+def test_resume_with_nothing_yet_starts_from_scratch_and_says_so(tmp_path, smoke_cfg):
+    from sadp_mf.run import _prepare_dir
+    from sadp_mf.sadp.checkpoint import CHECKPOINT
+
+    notes = []
+    assert _prepare_dir(tmp_path / "new", False, True, smoke_cfg, notify=notes.append) is False
+    assert "nothing to resume yet" in notes[-1] and "starting from scratch" in notes[-1]
+    out = tmp_path / "run"
+    _fake_run_dir(out, smoke_cfg)  # killed before its first checkpoint: was "no checkpoint to resume from"
+    assert _prepare_dir(out, False, True, smoke_cfg, notify=notes.append) is False
+    assert "no checkpoint yet" in notes[-1]
+    (out / CHECKPOINT).write_bytes(b"")
+    assert _prepare_dir(out, False, True, smoke_cfg, notify=notes.append) is True and len(notes) == 2
+
+
+def test_a_malformed_config_yaml_on_resume_is_one_line(tmp_path, smoke_cfg):
+    from sadp_mf.run import _prepare_dir
+
+    out = tmp_path / "run"
+    _fake_run_dir(out, smoke_cfg)
+    (out / "config.yaml").write_bytes(b"problem: [\x00")
+    with pytest.raises(UserError, match="config.yaml: a binary file"):
+        _prepare_dir(out, False, True, smoke_cfg)
+    (out / "config.yaml").write_text("problem:\n  gamma: [0.9\n")
+    with pytest.raises(UserError, match=r"config.yaml: malformed YAML at line \d+"):
+        _prepare_dir(out, False, True, smoke_cfg)
+
+
+def test_non_finite_metrics_are_found():
+    from sadp_mf.run import _non_finite
+
+    assert _non_finite({"a": 1.0, "b": [0.0, float("nan")], "c": {"d": float("inf")}, "e": "x"}) == ["b[1]", "c.d"]
+    assert _non_finite({"a": 1, "b": [0.5], "c": None}) == []
+
+
+# ------------------------------------------------------------------------------------------------------------
+# buffers that are not what they claim
+
+
+def _tiny_buffer(path, m=20, **attrs):
+    import torch
+    from tensordict import TensorDict
+
+    from sadp_mf.data.buffer import save_h5
+
+    g = np.random.default_rng(0)
+    cols = {"x": (m, 2), "u": (m, 1), "w": (m, 1), "U": (m,), "x_next": (m, 2), "h_next": (m,)}
+    data = TensorDict({k: torch.from_numpy(g.uniform(-0.3, 0.3, s)) for k, s in cols.items()}, batch_size=[m])
+    return save_h5(path, data, attrs=attrs)
+
+
+def test_buffer_files_are_checked_before_h5py_reads_them(tmp_path):
+    import h5py
+
+    from sadp_mf.data.buffer import load_h5
+
+    junk = tmp_path / "junk.h5"
+    junk.write_bytes(b"PK\x03\x04 not hdf5 at all" * 10)
+    with pytest.raises(UserError, match="not an HDF5 file"):
+        load_h5(junk)
+    with pytest.raises(UserError, match="is a directory"):
+        load_h5(tmp_path)
+    path = _tiny_buffer(tmp_path / "d.h5")
+    with h5py.File(path, "r+") as f:
+        f["x"][3, 1] = 3e7  # finite but absurd: was reported as a divergence after training on it
+    with pytest.raises(UserError, match=r"dataset 'x' row 3 holds \[.*\]; values of a D_M are at most 1e\+06"):
+        load_h5(path)
+
+
+def test_a_buffer_without_its_digest_must_name_this_plant(tmp_path, smoke_cfg):
+    import json
+
+    from sadp_mf.config import config_to_dict
+    from sadp_mf.run import _check_buffer_plant
+
+    other = config_to_dict(smoke_cfg)
+    other["plant"]["overrides"]["damping_scale"] = 0.7
+    with pytest.raises(UserError, match="names another plant"):
+        _check_buffer_plant("b.h5", {"config": json.dumps(other)}, smoke_cfg)
+    with pytest.raises(UserError, match="cannot tell which plant"):
+        _check_buffer_plant("b.h5", {}, smoke_cfg)
+    _check_buffer_plant("b.h5", {"config": json.dumps(config_to_dict(smoke_cfg))}, smoke_cfg)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# the deployed policy's callable
+
+
+@pytest.fixture
+def policy():
+    from sadp_mf.policy import DeployedPolicy
+
+    g = np.random.default_rng(1)
+    layers = [(g.normal(size=(16, 2)), g.normal(size=16)), (g.normal(size=(1, 16)), g.normal(size=1))]
+    return DeployedPolicy(layers, "relu", np.array([0.35, 0.35]), np.array([0.79]))
+
+
+@pytest.mark.parametrize(
+    "x, what",
+    [
+        (None, "x is NoneType"),
+        ("0.1, 0.2", "x is str"),
+        (3.0, r"shape \(\)"),
+        ([[1.0, 2.0], [3.0]], "not an array of numbers"),
+        (np.zeros((2, 3, 2)), r"shape \(2, 3, 2\)"),  # was accepted
+        (np.zeros(3), r"shape \(3,\)"),
+        (np.zeros((4, 3)), r"shape \(4, 3\)"),
+        (np.array([0.1 + 1j, 0.0]), "dtype complex128"),  # was accepted, the imaginary part dropped
+        (np.array([True, False]), "dtype bool"),
+        (np.array([np.nan, 0.0]), r"row 0 is \[nan, 0.0\]"),  # was a NaN action
+        (np.array([[0.0, 0.0], [0.0, np.inf]]), r"row 1 is \[0.0, inf\]"),
+    ],
+)
+def test_the_policy_refuses_what_is_not_a_finite_state(policy, x, what):
+    with pytest.raises(ValueError, match="policy: x") as e:
+        policy(x)
+    assert re.search(what, str(e.value)) and "\n" not in str(e.value)
+
+
+def test_the_policy_still_takes_every_real_state(policy):
+    x = np.array([[0.1, -0.2], [0.3, 0.0]])
+    batch = policy(x)
+    assert batch.shape == (2, 1) and np.isfinite(batch).all()
+    for one in (x[0], x[:1], x[0].tolist(), x[:1].astype(np.float32), np.array([1, 0])):
+        u = policy(one)
+        assert u.shape == (1, 1)
+    assert np.allclose(policy(x[0]), batch[:1], rtol=1e-12, atol=1e-15)
+    assert policy(np.zeros((0, 2))).shape == (0, 1)
