@@ -251,15 +251,26 @@ def _interrupted(e: BaseException | None = None) -> None:
 
 
 def main() -> None:
-    usage_error, no_args = _click_exceptions()
     # SIGTERM (kill, a scheduler's timeout) unwinds like Ctrl-C: atomic writes remove their temporary files,
-    # the J_c worker is closed, and the user is told where the run can be resumed
+    # the J_c worker is closed, and the user is told where the run can be resumed. The handlers are restored on
+    # the way out (main may be called in a process that goes on, e.g. a test)
+    _on_interrupt.update(hint="", signal=None)
+    previous = {}
     for signum, default in ((signal.SIGTERM, signal.SIG_DFL), (signal.SIGINT, signal.default_int_handler)):
         if signal.getsignal(signum) is default:  # a signal the parent ignores (nohup, a background job) stays so
-            signal.signal(signum, _on_signal)
+            previous[signum] = signal.signal(signum, _on_signal)
+    try:
+        _main()
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
+def _main() -> None:
+    usage_error, no_args = _click_exceptions()
     try:
         code = app(standalone_mode=False)
-        if _on_interrupt.get("signal") is not None:  # typer's Exit(130) for a KeyboardInterrupt: say so
+        if _on_interrupt["signal"] is not None or code == 130:  # typer's Exit(130) for a KeyboardInterrupt
             _interrupted()
     except UserError as e:
         print(f"sadp-mf: error: {e}", file=sys.stderr)

@@ -335,3 +335,101 @@ def test_the_policy_still_takes_every_real_state(policy):
         assert u.shape == (1, 1)
     assert np.allclose(policy(x[0]), batch[:1], rtol=1e-12, atol=1e-15)
     assert policy(np.zeros((0, 2))).shape == (0, 1)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# faults: a full disk, a checkpoint that does not fit, SIGTERM and Ctrl-C
+
+TINY = [
+    "training.pi_iterations=2",
+    "data.transitions=300",
+    "dynamics.steps=30",
+    "training.initial_fit_steps=30",
+    "training.constraint_pool=256",
+    "eval_steps=20",
+]
+
+
+def test_a_full_disk_keeps_the_last_good_checkpoint_and_a_foreign_one_is_refused(tmp_path, monkeypatch):
+    import errno
+
+    import torch
+
+    from sadp_mf.run import run_experiment
+    from sadp_mf.sadp import checkpoint as ckpt
+
+    cfg = load_config(SMOKE, TINY)
+    out = tmp_path / "run"
+    real_save, calls = torch.save, []
+
+    def save(obj, f, *a, **kw):  # the first checkpoint (iteration 0) is written, the next finds the disk full
+        calls.append(obj["iteration"])
+        if len(calls) > 1:
+            with open(f, "wb") as fh:
+                fh.write(b"partial")
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_save(obj, f, *a, **kw)
+
+    monkeypatch.setattr(ckpt.torch, "save", save)
+    with pytest.raises(
+        UserError, match=r"checkpoint\.pt: could not be written after PI iteration 1 \(No space left"
+    ) as e:
+        run_experiment(cfg, out)
+    assert "the last good checkpoint is kept; resume with --resume" in str(e.value)
+    state = ckpt.load_checkpoint(out)
+    assert state["iteration"] == 0 and not list(out.glob(".*.tmp"))  # the good one, no temporary file
+    monkeypatch.setattr(ckpt.torch, "save", real_save)
+    state["nets"]["actor"] = {k: torch.zeros(3, 3) for k in state["nets"]["actor"]}  # wrong tensor shapes
+    ckpt.save_checkpoint(out, {k: v for k, v in state.items() if k != "format"})
+    with pytest.raises(UserError, match=r"checkpoint\.pt: does not fit this run's config"):
+        run_experiment(cfg, out, resume=True)  # was a size-mismatch RuntimeError
+
+
+@pytest.mark.parametrize("sig, code, name", [("SIGTERM", 143, "terminated (SIGTERM)"), ("SIGINT", 130, "interrupted")])
+def test_sigterm_and_ctrl_c_say_where_the_run_can_be_resumed(capsys, monkeypatch, tmp_path, sig, code, name):
+    import os
+    import signal
+
+    import sadp_mf.run
+
+    def run_experiment(*a, **kw):  # the signal arrives in the middle of the run
+        os.kill(os.getpid(), getattr(signal, sig))
+        raise AssertionError("the signal did not interrupt")
+
+    monkeypatch.setattr(sadp_mf.run, "run_experiment", run_experiment)
+    before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    got, _, err = _main(capsys, "run", SMOKE, "--out", tmp_path / "run", "--set", "seed=3")
+    assert got == code  # Ctrl-C was a silent exit 130 (typer turns the KeyboardInterrupt into Exit(130))
+    assert err.strip().splitlines() == [
+        f"sadp-mf: {name}; the run can be resumed with: sadp-mf run {SMOKE} --out {tmp_path / 'run'} "
+        "--set seed=3 --resume"
+    ]
+    assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before  # handlers restored
+
+
+def test_sigterm_in_a_real_run_leaves_no_temporary_file(tmp_path):
+    # the kill lands while iteration 0's checkpoint or iterate is written or during the first PI iteration: it
+    # left a .checkpoint.pt.*.tmp (the default SIGTERM action runs no cleanup)
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    sets = [a for s in ["training.pi_iterations=40", *TINY[1:]] for a in ("--set", s)]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sadp_mf.cli", "run", str(SMOKE), "--out", str(out), *sets],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 120
+    while not (out / "checkpoint.pt").exists() and time.time() < deadline:  # iteration 0's, or while writing it
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("sadp-mf: terminated (SIGTERM); the run can be resumed with: ")
+    assert lines[0].endswith("--resume") and f"--out {out}" in lines[0]
+    assert not list(out.rglob(".*.tmp"))
