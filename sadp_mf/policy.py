@@ -245,4 +245,10 @@ def read_metrics(directory: str | Path) -> dict:
     path = Path(directory) / "metrics.json"
     if not path.is_file():
         raise UserError(f"{directory}: no metrics.json (not a finished run directory)")
-    return json.loads(path.read_text())
+    try:
+        metrics = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, ValueError) as e:
+        raise UserError(f"{path}: not a metrics file of sadp-mf ({str(e).splitlines()[0][:120]})") from None
+    if not isinstance(metrics, dict):
+        raise UserError(f"{path}: not a metrics file of sadp-mf (not a JSON object)")
+    return metrics

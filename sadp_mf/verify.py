@@ -22,9 +22,8 @@ import math
 from pathlib import Path
 
 import numpy as np
-import yaml
 
-from sadp_mf.config import Config, DisturbanceSpec, config_from_dict
+from sadp_mf.config import Config, DisturbanceSpec, config_from_dict, read_config_file
 from sadp_mf.data.disturbance import make_process, parse_spec
 from sadp_mf.errors import UserError
 
@@ -71,12 +70,7 @@ def load_run_config(directory: Path) -> Config:
     path = directory / "config.yaml"
     if not path.is_file():
         raise UserError(f"{directory}: no config.yaml (not a finished run directory)")
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise UserError(f"{path}: malformed YAML: {str(e).splitlines()[0]}") from None
-    if not isinstance(raw, dict):
-        raise UserError(f"{path}: the top level must be a mapping of keys")
+    raw = read_config_file(path)  # UTF-8 text of a sane size, well-formed YAML, a mapping (one-line errors)
     data = raw.get("data")
     if isinstance(data, dict) and data.get("buffer") is not None and not Path(str(data["buffer"])).is_file():
         # the buffer the run was trained on is not needed to verify its policy, and may have moved

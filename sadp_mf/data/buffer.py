@@ -24,12 +24,12 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 
 from sadp_mf.atomic import atomic_write
+from sadp_mf.data.h5read import read_h5
 from sadp_mf.errors import UserError
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # silence its per-buffer INFO line
 
 SCHEMA_VERSION = 1
-HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 MAX_ABS_VALUE = 1e6  # far above any column of a D_M of this plant (states in rad and rad/s, inputs in rad)
 
 
@@ -85,35 +85,23 @@ def save_h5(path: str | Path, data: TensorDict, *, attrs: dict, force: bool = Fa
     check_free_space(path.parent, sum(data[k].numel() * 8 for k in KEYS.all()) + 2**20, str(path))
 
     def write(tmp: str) -> None:
-        with h5py.File(tmp, "w") as f:
+        # the v110 file format checksums its metadata (superblock, object headers, attributes) and fletcher32 each
+        # dataset's chunks: a corrupted byte is then a clean read error, where the old format let HDF5 read a
+        # corrupted attribute for minutes (found by tests/test_fuzz.py)
+        with h5py.File(tmp, "w", libver=("v110", "latest")) as f:
             for key in KEYS.all():
-                f.create_dataset(key, data=data[key].numpy().astype(np.float64))
+                f.create_dataset(key, data=data[key].numpy().astype(np.float64), fletcher32=True)
             f.attrs["schema_version"] = SCHEMA_VERSION
-            f.attrs["created"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
-            for k, v in attrs.items():
-                f.attrs[k] = v
+            created = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+            for k, v in {"created": created, **attrs}.items():
+                # text as fixed-length UTF-8 bytes: kept in the (checksummed) object header, where h5py's default
+                # variable-length strings live in the global heap, which has no checksum
+                f.attrs[k] = np.bytes_(v.encode("utf-8")) if isinstance(v, str) else v
 
     try:
         return atomic_write(path, write)  # on failure the temporary file is removed, an older file kept
     except OSError as e:
         raise UserError(f"{path}: could not be written ({e.strerror or e}); nothing was written") from None
-
-
-def _check_signature(path: Path) -> None:
-    """An HDF5 file starts with its 8-byte signature at offset 0, or at 512, 1024, 2048, ... after a user block:
-    anything else is refused before h5py opens it (h5py's own errors on arbitrary bytes are not all clean)."""
-    try:
-        size = path.stat().st_size
-        with open(path, "rb") as fh:
-            offset = 0
-            while offset + len(HDF5_SIGNATURE) <= size:
-                fh.seek(offset)
-                if fh.read(len(HDF5_SIGNATURE)) == HDF5_SIGNATURE:
-                    return
-                offset = 512 if offset == 0 else 2 * offset
-    except OSError as e:
-        raise UserError(f"{path}: cannot be read ({e.strerror or e})") from None
-    raise UserError(f"{path}: not an HDF5 file (no HDF5 signature); a buffer is written by `sadp-mf collect`")
 
 
 def load_h5(path: str | Path) -> tuple[TensorDict, dict]:
@@ -123,28 +111,7 @@ def load_h5(path: str | Path) -> tuple[TensorDict, dict]:
         raise UserError(f"{path}: is a directory, not an HDF5 buffer file")
     if not path.is_file():
         raise UserError(f"{path}: buffer file not found")
-    _check_signature(path)
-    try:
-        with h5py.File(path, "r") as f:
-            attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in f.attrs.items()}
-            version = attrs.get("schema_version")
-            if version != SCHEMA_VERSION:
-                raise UserError(f"{path}: schema_version {version!r} is not supported (expected {SCHEMA_VERSION})")
-            missing = [k for k in KEYS.all() if k not in f]
-            if missing:
-                raise UserError(f"{path}: missing dataset(s) {', '.join(missing)}")
-            arrays = {}
-            for key in KEYS.all():
-                ds = f[key]
-                if ds.ndim != _NDIM[key] or ds.dtype.kind != "f":
-                    raise UserError(
-                        f"{path}: dataset {key!r} has shape {ds.shape} dtype {ds.dtype}, expected {_NDIM[key]}-d floats"
-                    )
-                arrays[key] = ds[...]
-    except UserError:
-        raise
-    except (OSError, KeyError, ValueError) as e:
-        raise UserError(f"{path}: not a readable HDF5 buffer ({str(e).splitlines()[0]})") from None
+    arrays, attrs = read_h5(path, _NDIM, SCHEMA_VERSION)  # signature, format, schema, shapes (h5read.py)
     M = arrays[KEYS.x].shape[0]
     if M == 0 or any(a.shape[0] != M for a in arrays.values()):
         raise UserError(
