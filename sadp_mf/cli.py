@@ -143,7 +143,7 @@ def check(
 
     cfg = _load(config, seed, sets)
     if cfg.data.buffer is None:
-        check_trainable(cfg)
+        check_trainable(cfg, source=f"{config}: data.transitions")
     typer.echo(f"{config}: valid ({cfg.mode}, {cfg.data.transitions} transitions); digest {config_digest(cfg)[:16]}")
 
 

@@ -761,6 +761,8 @@ def config_digest(cfg: Config) -> str:
 
 def write_resolved(cfg: Config, directory: str | Path, name: str = "config.yaml") -> Path:
     """Write the resolved config (every default filled in) beside an output."""
+    from sadp_mf.atomic import atomic_write
+
     out = Path(directory) / name
-    out.write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
-    return out
+    text = yaml.safe_dump(config_to_dict(cfg), sort_keys=False)
+    return atomic_write(out, lambda tmp: Path(tmp).write_text(text))  # never half a config.yaml to resume from

@@ -406,8 +406,8 @@ def run_experiment(
 
     ``config_path`` (the input YAML) is never overwritten; ``notify`` receives one-line notes (a --resume that
     starts from scratch)."""
-    if cfg.data.buffer is None:
-        check_trainable(cfg)  # a reused buffer's size is checked when it is loaded
+    if cfg.data.buffer is None:  # a reused buffer's size is checked when it is loaded
+        check_trainable(cfg, source=f"{config_path}: data.transitions" if config_path else "data.transitions")
     from_checkpoint = _prepare_dir(out, force, resume, cfg, config_path=config_path, notify=notify)
     if not (resume and (out / "config.yaml").is_file()):
         write_resolved(cfg, out)

@@ -360,17 +360,17 @@ def test_a_full_disk_keeps_the_last_good_checkpoint_and_a_foreign_one_is_refused
 
     cfg = load_config(SMOKE, TINY)
     out = tmp_path / "run"
-    real_save, calls = torch.save, []
+    real_write, calls = ckpt._write_all, []
 
-    def save(obj, f, *a, **kw):  # the first checkpoint (iteration 0) is written, the next finds the disk full
-        calls.append(obj["iteration"])
+    def write(path, data):  # the first checkpoint (iteration 0) is written, the next finds the disk full
+        calls.append(path)
         if len(calls) > 1:
-            with open(f, "wb") as fh:
-                fh.write(b"partial")
+            with open(path, "wb") as fh:
+                fh.write(bytes(data[:100]))
             raise OSError(errno.ENOSPC, "No space left on device")
-        return real_save(obj, f, *a, **kw)
+        return real_write(path, data)
 
-    monkeypatch.setattr(ckpt.torch, "save", save)
+    monkeypatch.setattr(ckpt, "_write_all", write)
     with pytest.raises(
         UserError, match=r"checkpoint\.pt: could not be written after PI iteration 1 \(No space left"
     ) as e:
@@ -378,7 +378,7 @@ def test_a_full_disk_keeps_the_last_good_checkpoint_and_a_foreign_one_is_refused
     assert "the last good checkpoint is kept; resume with --resume" in str(e.value)
     state = ckpt.load_checkpoint(out)
     assert state["iteration"] == 0 and not list(out.glob(".*.tmp"))  # the good one, no temporary file
-    monkeypatch.setattr(ckpt.torch, "save", real_save)
+    monkeypatch.setattr(ckpt, "_write_all", real_write)
     state["nets"]["actor"] = {k: torch.zeros(3, 3) for k in state["nets"]["actor"]}  # wrong tensor shapes
     ckpt.save_checkpoint(out, {k: v for k, v in state.items() if k != "format"})
     with pytest.raises(UserError, match=r"checkpoint\.pt: does not fit this run's config"):

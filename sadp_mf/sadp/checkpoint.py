@@ -8,6 +8,7 @@ truncated file is refused with a clear error.
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import torch
@@ -20,8 +21,18 @@ FORMAT = "sadp-mf-checkpoint-3"  # 2: the selected iterate and the initial J_c; 
 
 
 def save_checkpoint(directory: Path, state: dict) -> Path:
-    """Write ``state`` to DIR/checkpoint.pt atomically."""
-    return atomic_write(Path(directory) / CHECKPOINT, lambda tmp: torch.save({"format": FORMAT, **state}, tmp))
+    """Write ``state`` to DIR/checkpoint.pt atomically. It is serialised in memory first, so that a full disk or
+    an I/O error is a plain OSError of the write (torch.save into a file raised a RuntimeError from its C++
+    writer) and never touches the last good checkpoint."""
+    buf = io.BytesIO()
+    torch.save({"format": FORMAT, **state}, buf)
+    data = buf.getbuffer()
+    return atomic_write(Path(directory) / CHECKPOINT, lambda tmp: _write_all(tmp, data))
+
+
+def _write_all(path: str, data) -> None:
+    with open(path, "wb") as fh:
+        fh.write(data)
 
 
 def load_checkpoint(directory: Path) -> dict:
