@@ -18,6 +18,7 @@ def atomic_write(path: str | Path, write: Callable[[str], None]) -> Path:
     try:  # a KeyboardInterrupt (Ctrl-C, or SIGTERM through the CLI's handler) at any point removes the file
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
         os.close(fd)
+        os.chmod(tmp, 0o666 & ~_umask())  # the mode of a file written plainly (mkstemp makes it 0600)
         write(tmp)
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
@@ -27,3 +28,9 @@ def atomic_write(path: str | Path, write: Callable[[str], None]) -> Path:
             Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def _umask() -> int:
+    mask = os.umask(0o22)  # read by setting; restored at once
+    os.umask(mask)
+    return mask

@@ -1,8 +1,8 @@
 """The policy as deployed: the actor's weights in a safetensors file, evaluated with numpy only (no torch).
 
 ``load_policy(DIR)`` returns a callable mapping a float array (B, 2) of [psi, r] to a float array (B, 1) of
-rudder angles in rad. Files are read with ``safetensors`` (no unpickling); a tampered or truncated file is
-refused with a clear error.
+rudder angles in rad; anything else (another shape, NaN or Inf, None, text, complex) is a ValueError. Files
+are read with ``safetensors`` (no unpickling); a tampered or truncated file is refused with a clear error.
 """
 
 from __future__ import annotations

@@ -3,7 +3,8 @@
 The run directory holds: config.yaml (resolved), metrics.json, policy.safetensors, disturbance.safetensors,
 log.csv (one row per PI iteration), iterates/policy_NNN.safetensors (the actor after PI iteration NNN, 000 the
 initial policy), checkpoint.pt, buffer.h5, trajectories.npz, and the figures trajectory.png and cost_to_go.png;
-with refine.steps > 0 also policy_sadp.safetensors (SADP's own policy; policy.safetensors is the refined one).
+with refine.steps > 0 also policy_sadp.safetensors (SADP's own policy; policy.safetensors is the refined one),
+and .sadp-mf-manifest.json, the list of those files, written before them: --force removes only what it lists.
 """
 
 from __future__ import annotations
