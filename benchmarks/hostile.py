@@ -220,7 +220,7 @@ def case_full_disk_collect():
 
 
 def case_full_disk_run():
-    mnt = _tmpfs("700k")  # room for the buffer and config, not for every checkpoint and iterate
+    mnt = _tmpfs("400k")  # room for the buffer, config and one checkpoint (164 kB), not for its successor
     if mnt is None:
         return {"outcome": "skipped (no tmpfs)"}
     try:

@@ -53,10 +53,7 @@ def collect(
 ) -> None:
     """Collect the buffer D_M on the MuJoCo plant and save it as HDF5."""
     from sadp_mf.config import config_digest, config_to_dict, write_resolved
-    from sadp_mf.data.buffer import save_h5
-    from sadp_mf.data.collect import collect as run_collect
     from sadp_mf.outputs import check_writable_dir
-    from sadp_mf.plants.auv import make_plant
 
     if transitions is not None and transitions < 1:
         raise UserError(f"--transitions {transitions}: must be >= 1")
@@ -75,6 +72,10 @@ def collect(
         raise UserError(f"{sidecar}: exists (the resolved-config sidecar of --out {out}); pass --force to overwrite it")
     check_writable_dir(out.parent, f"--out {out}")  # before the collection, not after it
     _on_interrupt["hint"] = f"nothing was written to {out} (it is written whole at the end)"
+    from sadp_mf.data.buffer import save_h5  # torch and MuJoCo only once the arguments are known to be right
+    from sadp_mf.data.collect import collect as run_collect
+    from sadp_mf.plants.auv import make_plant
+
     plant = make_plant(cfg)
     t0 = time.perf_counter()
     data = run_collect(plant, cfg, np.random.default_rng(cfg.seed), progress=sys.stderr.isatty())
@@ -101,11 +102,11 @@ def run(
     sets: SetOpt = None,
 ) -> None:
     """Collect (or reuse) D_M, train SADP, evaluate 300 steps from x0 on the MuJoCo plant; write DIR."""
-    from sadp_mf.run import run_experiment
-
     if force and resume:
         raise UserError("--force and --resume exclude each other")
-    cfg = _load(config, seed, sets)
+    cfg = _load(config, seed, sets)  # before importing torch and MuJoCo: a user mistake is told in a second
+    from sadp_mf.run import run_experiment
+
     again = ["sadp-mf", "run", str(config), "--out", str(out)]
     again += [*(["--seed", str(seed)] if seed is not None else []), *(a for s in sets or [] for a in ("--set", s))]
     _on_interrupt["hint"] = f"the run can be resumed with: {shlex.join([*again, '--resume'])}"

@@ -719,6 +719,8 @@ def config_from_dict(raw: dict, source: str = "<config>") -> Config:
         cfg = Config.model_validate(raw)
     except ValidationError as e:
         raise UserError(_format_error(source, e)) from None
+    if cfg.data.buffer is not None and Path(cfg.data.buffer).is_dir():
+        raise UserError(f"{source}: data.buffer: {cfg.data.buffer!r} is a directory, not an HDF5 buffer file")
     if cfg.data.buffer is not None and not Path(cfg.data.buffer).is_file():
         raise UserError(f"{source}: data.buffer: file {cfg.data.buffer!r} does not exist")
     return cfg
