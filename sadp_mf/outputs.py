@@ -53,12 +53,13 @@ def check_writable_dir(directory: Path, what: str) -> None:
 
 
 def check_free_space(directory: Path, need: int, what: str) -> None:
-    """Refuse to start writing ``need`` bytes where there is not twice that free (h5py crashes on a full disk)."""
+    """Refuse to start writing ``need`` bytes (an estimate with a margin) where there is less free: h5py
+    crashed, or raised from its temporary file, on a full disk."""
     try:
         free = shutil.disk_usage(directory).free
     except OSError:
         return  # unknown: the write itself will tell
-    if free < 2 * need:
+    if free < need:
         raise UserError(f"{what}: {free} bytes free in {directory}, the file needs about {need}; free some space first")
 
 

@@ -81,8 +81,8 @@ def save_h5(path: str | Path, data: TensorDict, *, attrs: dict, force: bool = Fa
     if path.exists() and not force:
         raise UserError(f"{path}: file exists; pass --force to overwrite it")
     check_writable_dir(path.parent, str(path))
-    # h5py crashes the process (SIGSEGV) on a full disk rather than raising: refuse before writing
-    check_free_space(path.parent, sum(data[k].numel() * 8 for k in KEYS.all()) + 2**20, str(path))
+    # h5py on a full disk crashed the process (rc 139, in the issue) or raised from its temporary file: refuse first
+    check_free_space(path.parent, sum(data[k].numel() * 8 for k in KEYS.all()) * 11 // 10 + 2**16, str(path))
 
     def write(tmp: str) -> None:
         # the v110 file format checksums its metadata (superblock, object headers, attributes) and fletcher32 each
