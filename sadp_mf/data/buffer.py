@@ -24,11 +24,13 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 
 from sadp_mf.atomic import atomic_write
+from sadp_mf.data.h5read import read_h5
 from sadp_mf.errors import UserError
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # silence its per-buffer INFO line
 
 SCHEMA_VERSION = 1
+MAX_ABS_VALUE = 1e6  # far above any column of a D_M of this plant (states in rad and rad/s, inputs in rad)
 
 
 @dataclass(frozen=True)
@@ -73,49 +75,43 @@ def make_replay_buffer(
 
 def save_h5(path: str | Path, data: TensorDict, *, attrs: dict, force: bool = False) -> Path:
     """Write D_M atomically (temporary file, then rename). Refuses to overwrite without force."""
+    from sadp_mf.outputs import check_free_space, check_writable_dir
+
     path = Path(path)
     if path.exists() and not force:
         raise UserError(f"{path}: file exists; pass --force to overwrite it")
-    path.parent.mkdir(parents=True, exist_ok=True)
+    check_writable_dir(path.parent, str(path))
+    # h5py on a full disk crashed the process (rc 139, in the issue) or raised from its temporary file: refuse first
+    check_free_space(path.parent, sum(data[k].numel() * 8 for k in KEYS.all()) * 11 // 10 + 2**16, str(path))
 
     def write(tmp: str) -> None:
-        with h5py.File(tmp, "w") as f:
+        # the v110 file format checksums its metadata (superblock, object headers, attributes) and fletcher32 each
+        # dataset's chunks: a corrupted byte is then a clean read error, where the old format let HDF5 read a
+        # corrupted attribute for minutes (found by tests/test_fuzz.py)
+        with h5py.File(tmp, "w", libver=("v110", "latest")) as f:
             for key in KEYS.all():
-                f.create_dataset(key, data=data[key].numpy().astype(np.float64))
+                f.create_dataset(key, data=data[key].numpy().astype(np.float64), fletcher32=True)
             f.attrs["schema_version"] = SCHEMA_VERSION
-            f.attrs["created"] = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
-            for k, v in attrs.items():
-                f.attrs[k] = v
+            created = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+            for k, v in {"created": created, **attrs}.items():
+                # text as fixed-length UTF-8 bytes: kept in the (checksummed) object header, where h5py's default
+                # variable-length strings live in the global heap, which has no checksum
+                f.attrs[k] = np.bytes_(v.encode("utf-8")) if isinstance(v, str) else v
 
-    return atomic_write(path, write)
+    try:
+        return atomic_write(path, write)  # on failure the temporary file is removed, an older file kept
+    except OSError as e:
+        raise UserError(f"{path}: could not be written ({e.strerror or e}); nothing was written") from None
 
 
 def load_h5(path: str | Path) -> tuple[TensorDict, dict]:
     """Read and check a D_M file. Returns (TensorDict of batch size (M,), attributes)."""
     path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{path}: is a directory, not an HDF5 buffer file")
     if not path.is_file():
         raise UserError(f"{path}: buffer file not found")
-    try:
-        with h5py.File(path, "r") as f:
-            attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in f.attrs.items()}
-            version = attrs.get("schema_version")
-            if version != SCHEMA_VERSION:
-                raise UserError(f"{path}: schema_version {version!r} is not supported (expected {SCHEMA_VERSION})")
-            missing = [k for k in KEYS.all() if k not in f]
-            if missing:
-                raise UserError(f"{path}: missing dataset(s) {', '.join(missing)}")
-            arrays = {}
-            for key in KEYS.all():
-                ds = f[key]
-                if ds.ndim != _NDIM[key] or ds.dtype.kind != "f":
-                    raise UserError(
-                        f"{path}: dataset {key!r} has shape {ds.shape} dtype {ds.dtype}, expected {_NDIM[key]}-d floats"
-                    )
-                arrays[key] = ds[...]
-    except UserError:
-        raise
-    except (OSError, KeyError, ValueError) as e:
-        raise UserError(f"{path}: not a readable HDF5 buffer ({str(e).splitlines()[0]})") from None
+    arrays, attrs = read_h5(path, _NDIM, SCHEMA_VERSION)  # signature, format, schema, shapes (h5read.py)
     M = arrays[KEYS.x].shape[0]
     if M == 0 or any(a.shape[0] != M for a in arrays.values()):
         raise UserError(
@@ -126,6 +122,14 @@ def load_h5(path: str | Path) -> tuple[TensorDict, dict]:
         raise UserError(f"{path}: x_next must have the width of x ({n}); u and w at least 1 column")
     if not all(np.isfinite(a).all() for a in arrays.values()):
         raise UserError(f"{path}: buffer holds NaN or Inf values")
+    for key, a in arrays.items():  # finite but absurd: refused here rather than reported as a divergence later
+        big = np.abs(a) > MAX_ABS_VALUE
+        if big.any():
+            row = int(np.argwhere(big)[0][0])
+            raise UserError(
+                f"{path}: dataset {key!r} row {row} holds {a[row].tolist()}; values of a D_M are at most "
+                f"{MAX_ABS_VALUE:g} in magnitude (states in rad and rad/s, inputs in rad)"
+            )
     td = TensorDict(
         {k: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float64)) for k, a in arrays.items()},
         batch_size=[M],
