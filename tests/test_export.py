@@ -92,9 +92,11 @@ def test_c_export_agrees_with_load_policy(runs, states, name, tmp_path):
     for x in inside[:20]:  # the batch-1 path of the deployed policy too
         assert np.max(np.abs(one.one(x) - policy(x[None])[0])) <= 1e-12
     assert abs(one.one(np.zeros(2))[0]) <= 1e-15  # u(0) = 0: the centring is folded in
-    bad = np.array([[np.nan, 0.1], [0.1, np.nan]])  # a NaN state gives NaN, as in numpy (not a finite input)
+    bad = np.array([[np.nan, 0.1], [0.1, np.nan]])  # a NaN state gives NaN in C (no checks there, no allocation)
     with np.errstate(invalid="ignore"):
-        assert np.all(np.isnan(policy(bad))) and np.all(np.isnan(one(bad)))
+        assert np.all(np.isnan(one(bad)))
+    with pytest.raises(ValueError, match="finite"):  # where load_policy's callable refuses it
+        policy(bad)
 
 
 def test_c_files_carry_digest_and_conventions_and_allocate_nothing(runs, tmp_path):
