@@ -38,7 +38,6 @@ refine:
   # on a 2-64-64-1 actor distilled from SADP's; figures: docs/results.md.
   steps: 300
   hidden: [64, 64]
-  tolerance: -0.01         # a margin for the plant's difference from eq. (67) (its disturbance gain 0.01, the plant's 0.014)
-  temperature: 0.0005      # the max over the horizon nearly exact (0.002 is the J_c network's smoothing)
-  gamma_c: 1.0             # no CBF approach rate: the optimum rides the bound (model-free: 1.5 % against 2.2 %)
+  tolerance: -0.01         # a margin for eq. (67)'s error (its disturbance gain 0.01, the plant's 0.014): 0 failed 7 of 4000
+  temperature: 0.0005      # the max over the horizon nearly exact: mean gap 2.4 % against 2.8 % at 0.002
   active: 0.01
