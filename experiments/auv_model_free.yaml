@@ -57,5 +57,4 @@ refine:
   hidden: [64, 64]
   tolerance: 0.0           # the rollouts need no margin for a network's error (-0.005: +2.9 % mean gap, 0: +2.2 %)
   temperature: 0.0005      # the max over the horizon nearly exact (0.002 is the J_c network's smoothing)
-  gamma_c: 1.0             # no CBF approach rate: the optimum rides the bound (mean gap 1.5 % against 2.2 % at 0.3)
   active: 0.01

@@ -411,9 +411,6 @@ class RefineConfig(_Section):
     says (the others add no gradient while they stay below their bound); between the rounds that look at every
     state (each fifth), only the states found within 4 * active of their bound then are looked at. The report
     counts the states above their bound over all of them."""
-    gamma_c: Annotated[float, Field(gt=0, le=1)] | None = None
-    """The CBF decay of the refinement's J_c (constraint.py; 1: every step of the horizon in the tightened box, no
-    approach rate); None: constraint.gamma_c."""
     temperature: PositiveFloat | None = None
     """The log-sum-exp temperature of the refinement's J_c (constraint.py; it exceeds the max over the horizon by
     at most temperature * log N_c, a margin in h units); None: constraint.temperature."""

@@ -118,7 +118,6 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
     model_name = "eq. (67)" if cfg.mode == "model_based" else "the learned model"
     tolerance = c.tolerance if r.tolerance is None else r.tolerance
     tau = c.temperature if r.temperature is None else r.temperature
-    gamma_c = c.gamma_c if r.gamma_c is None else r.gamma_c
     dtype, own_dtype = getattr(torch, r.dtype), next(learner.actor.parameters()).dtype
     # the refinement's copies, in refine.dtype: the model (the ensemble's mean as one wide net), the adversaries
     model = rollout_model(learner.dynamics, dtype)
@@ -141,7 +140,9 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
         """eq. (64) through the refinement's model, differentiable in the actor, for the box tightened to the
         refinement's tolerance (constraint.py: J_c <= tolerance then keeps h <= tolerance)."""
         advs = adversaries(c.adversary, actor, disturbance, w_bound)
-        return model_safe_cost(x, actor, model, advs, learner.box, n_c=c.n_c, gamma_c=gamma_c, tau=tau, level=tolerance)
+        return model_safe_cost(
+            x, actor, model, advs, learner.box, n_c=c.n_c, gamma_c=c.gamma_c, tau=tau, level=tolerance
+        )
 
     def costs(actor: Actor) -> torch.Tensor:
         return discounted_costs(actor, model, learner.utility, starts, w_dim, r.horizon, p.gamma)
@@ -217,12 +218,8 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
                 # round has at least two iterations, so a round that gained only in its last is judged stalled)
                 if opt.state[first].get("prev_loss", start) < start - 1e-12:
                     fresh = False
-                elif fresh:  # no progress from a fresh history: its line search stuck at a kink of the penalty
-                    # (one seed stopped at 142 of 300 evaluations, 0.98 of SADP's cost); Adam steps move it off
-                    adam = torch.optim.Adam(actor.parameters(), lr=r.lr)
-                    for _ in range(min(r.reselect, r.steps - evals)):
-                        adam.step(closure)
-                    opt = lbfgs()
+                elif fresh:  # no progress from a fresh history: nothing left to gain
+                    break
                 else:  # no progress: the history of the earlier penalised states misleads it; restart it
                     opt, fresh = lbfgs(), True
     finally:
@@ -235,11 +232,9 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
         def own_costs(a: Actor, x: torch.Tensor) -> torch.Tensor:
             return discounted_costs(a, own_model, learner.utility, x, w_dim, r.horizon, p.gamma)
 
-        own_jc = learner._model_safe_cost(learner.cstates, learner.actor, level=tolerance, tau=tau, gamma_c=gamma_c)
+        own_jc = learner._model_safe_cost(learner.cstates, learner.actor, level=tolerance, tau=tau)
         own_bound = torch.clamp(own_jc, min=tolerance)
-        excess = (
-            learner._model_safe_cost(learner.cstates, refined, level=tolerance, tau=tau, gamma_c=gamma_c) - own_bound
-        )
+        excess = learner._model_safe_cost(learner.cstates, refined, level=tolerance, tau=tau) - own_bound
         ref = own_costs(learner.actor, starts_own).clamp(min=1e-12)  # as the objective's reference
         before, after = own_costs(start_actor, starts_own) / ref, own_costs(refined, starts_own) / ref
         x0_costs = [float(own_costs(a, x0)[0]) for a in (learner.actor, refined)]
@@ -259,7 +254,6 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
         "model_cost_x0_after": x0_costs[1],
         "tolerance": tolerance,
         "temperature": tau,
-        "gamma_c": gamma_c,
         "constraint": f"J_c by N_c-step rollouts through {model_name}",
         "constraint_states": int(cstates.shape[0]),
         "penalised_states_last": int(near.numel()),
