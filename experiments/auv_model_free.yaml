@@ -55,6 +55,6 @@ refine:
   # bounds (sadp/refine.py), on a 2-64-64-1 actor distilled from SADP's; figures: docs/results.md.
   steps: 300
   hidden: [64, 64]
-  tolerance: 0.0           # the rollouts need no margin for a network's error (-0.005: +2.9 % mean gap, 0: +2.2 %)
+  tolerance: -0.01         # a margin for the learned model's error (0: seed 0 failed 39 of 4000 disturbed runs)
   temperature: 0.0005      # the max over the horizon nearly exact (0.002 is the J_c network's smoothing)
   active: 0.01

@@ -160,15 +160,17 @@ def test_the_starts_are_viable_states_and_their_shrunk_copies_or_a_users_list(le
         load_config(SMOKE, [f"refine.states_file={path}"])
 
 
-def test_the_refined_policy_keeps_sadps_gain_near_the_origin(learner):
+def test_the_refined_policy_has_no_dead_zone_near_the_origin(learner):
     """The objective is relative to SADP's cost from each start, and half the starts are shrunk towards the
-    origin: near it, where the utility's gradient vanishes, the refined actions keep SADP's sign and size (a dead
-    zone or a reversed gain would hold a small state)."""
+    origin: near it, where the utility's gradient vanishes, the refined policy still brakes with SADP's sign
+    and brings small states to the origin (a dead zone or a reversed gain would hold them)."""
     actor, _ = _refine(learner, "refine.hidden=[24]", "refine.distil_steps=300")
     s = learner.actor.scale
     x = torch.stack([torch.linspace(-0.02, 0.02, 9), torch.zeros(9)], 1).to(torch.float64) * s / s.max()
     x = x[x[:, 0] != 0]
     with torch.no_grad():
-        refined, own = actor(x), learner.actor(x)
-    assert torch.all(torch.sign(refined) == torch.sign(own)), (refined, own)
-    assert float(((refined - own) / own).abs().max()) < 0.5, (refined, own)
+        assert torch.all(torch.sign(actor(x)) == torch.sign(learner.actor(x))), (actor(x), learner.actor(x))
+        z = x
+        for _ in range(150):  # through the learner's own model, no disturbance
+            z = learner.source.model(z, actor(z), torch.zeros(z.shape[0], 1, dtype=z.dtype))
+    assert float((z.norm(dim=1) / x.norm(dim=1)).max()) < 0.5, z  # measured 0.11; a dead zone holds them at 1

@@ -176,6 +176,16 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
             return candidates[gap > -r.active]
 
     evals, bar = 0, tqdm(total=r.steps, desc="refine", unit="eval", disable=not progress)
+    best: dict = {"loss": math.inf, "params": None, "evaluation": 0}
+
+    def keep_best() -> None:
+        """The whole objective (every constraint state penalised) of the current actor, kept if the best so far:
+        the refinement returns its best actor, not its last (a round may end worse than it began)."""
+        with torch.no_grad():
+            excess = safe_cost(cstates, actor) - bound
+            whole = float((costs(actor) / reference).mean() + r.penalty * (torch.relu(excess) ** 2).sum())
+        if whole < best["loss"]:
+            best.update(loss=whole, params=[q.detach().clone() for q in actor.parameters()], evaluation=evals)
 
     def closure() -> torch.Tensor:
         nonlocal evals
@@ -191,10 +201,12 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
         return loss
 
     try:
+        keep_best()
         if r.optimizer == "adam":
             opt = torch.optim.Adam(actor.parameters(), lr=r.lr)
             while evals < r.steps:
                 if evals % r.reselect == 0:
+                    keep_best()
                     near = choose_near()
                 opt.step(closure)
         else:  # L-BFGS with a strong-Wolfe line search, its curvature history kept across the re-choices
@@ -214,16 +226,26 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
                 near = choose_near()
                 opt.param_groups[0]["max_eval"] = r.steps - evals
                 start = float(opt.step(closure).detach())
+                keep_best()
                 # progress: the loss at the start of the round's last iteration below the round's start (a
                 # round has at least two iterations, so a round that gained only in its last is judged stalled)
                 if opt.state[first].get("prev_loss", start) < start - 1e-12:
                     fresh = False
-                elif fresh:  # no progress from a fresh history: nothing left to gain
-                    break
+                elif fresh:  # no progress from a fresh history: its line search stuck at a kink of the penalty
+                    # (model-free seed 1 stopped at 136 of 300 evaluations, 0.98 of SADP's cost); Adam moves it off
+                    adam = torch.optim.Adam(actor.parameters(), lr=r.lr)
+                    for _ in range(min(r.reselect, r.steps - evals)):
+                        adam.step(closure)
+                    keep_best()
+                    opt = lbfgs()
                 else:  # no progress: the history of the earlier penalised states misleads it; restart it
                     opt, fresh = lbfgs(), True
+        keep_best()
     finally:
         bar.close()
+    with torch.no_grad():  # the best actor by the whole objective
+        for q, b in zip(actor.parameters(), best["params"], strict=True):
+            q.copy_(b)
     refined = actor.to(own_dtype)
     own_model = learner.source.model  # the learner's rollout model, as its J_c (_model_safe_cost) uses it
     with torch.no_grad():  # the report, by the learner's own rollout model in its own dtype
@@ -242,6 +264,7 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
         "steps": r.steps,
         "optimizer": r.optimizer,
         "evaluations": evals,
+        "best_evaluation": best["evaluation"],  # the evaluations done when the returned actor was the current one
         "dtype": r.dtype,
         "hidden": list(r.hidden) if r.hidden is not None else None,
         "distil_rms": distil_rms,
