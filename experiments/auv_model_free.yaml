@@ -56,5 +56,4 @@ refine:
   steps: 300
   hidden: [64, 64]
   tolerance: -0.01         # a margin for the learned model's error (0: seed 0 failed 39 of 4000 disturbed runs)
-  temperature: 0.0005      # the max over the horizon nearly exact (0.002 is the J_c network's smoothing)
   active: 0.01

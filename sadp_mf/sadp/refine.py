@@ -231,13 +231,8 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
                 # round has at least two iterations, so a round that gained only in its last is judged stalled)
                 if opt.state[first].get("prev_loss", start) < start - 1e-12:
                     fresh = False
-                elif fresh:  # no progress from a fresh history: its line search stuck at a kink of the penalty
-                    # (model-free seed 1 stopped at 136 of 300 evaluations, 0.98 of SADP's cost); Adam moves it off
-                    adam = torch.optim.Adam(actor.parameters(), lr=r.lr)
-                    for _ in range(min(r.reselect, r.steps - evals)):
-                        adam.step(closure)
-                    keep_best()
-                    opt = lbfgs()
+                elif fresh:  # no progress from a fresh history: nothing left to gain
+                    break
                 else:  # no progress: the history of the earlier penalised states misleads it; restart it
                     opt, fresh = lbfgs(), True
         keep_best()
