@@ -55,5 +55,4 @@ refine:
   # bounds (sadp/refine.py), on a 2-64-64-1 actor distilled from SADP's; figures: docs/results.md.
   steps: 300
   hidden: [64, 64]
-  tolerance: -0.01         # a margin for the learned model's error (0: seed 0 failed 39 of 4000 disturbed runs)
   active: 0.01
