@@ -22,11 +22,11 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from sadp_mf.atomic import atomic_write
 from sadp_mf.config import Config, DisturbanceSpec
 from sadp_mf.data.disturbance import make_process
 from sadp_mf.evaluate import PolicyFn, closed_loop, violations
@@ -73,16 +73,14 @@ def _save(path: Path, key: str, table: dict[bytes, tuple[float, bool]]) -> None:
     states = np.array([np.frombuffer(b, dtype=np.float64) for b in table]).reshape(-1, 2)
     costs = np.array([c for c, _ in table.values()])
     ok = np.array([k for _, k in table.values()])
+
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as f:  # a file object: np.savez would append .npz to a name
+            np.savez(f, key=np.array(key), states=states, costs=costs, ok=ok)
+
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        os.close(fd)
-        try:
-            with open(tmp, "wb") as f:
-                np.savez(f, key=np.array(key), states=states, costs=costs, ok=ok)
-            os.replace(tmp, path)
-        finally:
-            Path(tmp).unlink(missing_ok=True)
+        atomic_write(path, write)
     except OSError:
         pass
 
