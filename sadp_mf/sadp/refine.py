@@ -167,22 +167,24 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
         nonlocal rounds, candidates
         full, rounds = rounds % 5 == 0, rounds + 1
         with torch.no_grad():
-            if full:
+            if full:  # every state: keep_best, always called just before with this actor, computed their gaps
                 candidates = torch.arange(cstates.shape[0])
-            gap = safe_cost(cstates[candidates], actor) - bound[candidates]
+                gap = best["excess"]
+            else:
+                gap = safe_cost(cstates[candidates], actor) - bound[candidates]
             if full:
                 keep = gap > -4 * r.active
                 candidates, gap = candidates[keep], gap[keep]
             return candidates[gap > -r.active]
 
     evals, bar = 0, tqdm(total=r.steps, desc="refine", unit="eval", disable=not progress)
-    best: dict = {"loss": math.inf, "params": None, "evaluation": 0}
+    best: dict = {"loss": math.inf, "params": None, "evaluation": 0, "excess": None}
 
     def keep_best() -> None:
         """The whole objective (every constraint state penalised) of the current actor, kept if the best so far:
         the refinement returns its best actor, not its last (a round may end worse than it began)."""
         with torch.no_grad():
-            excess = safe_cost(cstates, actor) - bound
+            excess = best["excess"] = safe_cost(cstates, actor) - bound  # choose_near's next full round reads it
             whole = float((costs(actor) / reference).mean() + r.penalty * (torch.relu(excess) ** 2).sum())
         if whole < best["loss"]:
             best.update(loss=whole, params=[q.detach().clone() for q in actor.parameters()], evaluation=evals)
