@@ -139,7 +139,8 @@ class Actor(_Scaled):
         odd: bool = False,
     ):
         super().__init__(x_scale)
-        self.register_buffer("bound", bound.to(torch.get_default_dtype()))
+        # in the dtype given (float64): 0.79 rounded to float32 is 0.79000002, above the input bound it stands for
+        self.register_buffer("bound", bound.clone())
         self.net = mlp(x_scale.numel(), hidden, bound.numel(), activation)
         self.odd = odd
         if odd:

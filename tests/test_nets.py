@@ -189,3 +189,19 @@ def test_the_odd_actor_is_odd_and_deploys_as_one_mlp(hidden, tmp_path):
     deployed = load_file_policy(tmp_path / "p.safetensors")
     np.testing.assert_allclose(deployed(x.numpy()), u.numpy(), atol=1e-14)
     np.testing.assert_allclose(deployed(x.numpy()[:1]), u.numpy()[:1], atol=1e-14)  # the batch-1 path
+
+
+def test_a_saturated_actor_never_asks_for_more_than_the_input_bound(tmp_path):
+    """The bound is kept in float64 (0.79 rounded to float32 is 0.79000002, which the requested-input check of
+    evaluate.violations counts as a violation at every saturated step), and so is the exported file's."""
+    from sadp_mf.policy import load_file_policy, save_module
+
+    actor = Actor(torch.tensor([0.348, 0.348]), torch.tensor([0.79], dtype=torch.float64), [8]).double()
+    with torch.no_grad():
+        actor.net[-1].weight.mul_(1e3)  # saturates away from the origin
+    assert float(actor.bound[0]) == 0.79
+    save_module(actor, tmp_path / "p.safetensors", "actor")
+    x = np.random.default_rng(0).uniform(-0.348, 0.348, (2000, 2))
+    u = load_file_policy(tmp_path / "p.safetensors")(x)
+    assert np.abs(u).max() <= 0.79
+    assert np.isclose(np.abs(u).max(), 0.79)  # it does saturate

@@ -66,6 +66,7 @@ def test_refinement_lowers_the_cost_over_its_starts_and_keeps_the_constraint_sta
     assert report["max_excess"] < 5e-3, report
     assert all(torch.equal(a, b) for a, b in zip(before, learner.actor.parameters(), strict=True))  # untouched
     assert all(p.requires_grad for p in learner.dynamics.parameters())  # the model's parameters restored
+    assert torch.equal(actor.bound, learner.actor.bound) and float(actor.bound[0]) == 0.79  # not its float32 rounding
     assert "learned model" in report["constraint"] if mode == "model_free" else "eq. (67)" in report["constraint"]
 
 

@@ -589,6 +589,9 @@ class SADP:
         self.close()  # a J_c worker holds a copy of the learned model: it restarts with the loaded one
         for k, sd in state["nets"].items():
             getattr(self, k).load_state_dict(sd)
+        with torch.no_grad():  # the config's bounds (a checkpoint of 2026-12-18 or before holds their float32 rounding)
+            self.actor.bound.copy_(self.u_bound)
+            self.disturbance.bound.copy_(self.w_bound)
         for k, sd in state["optims"].items():
             getattr(self, k).load_state_dict(sd)
         if state["dynamics"] is not None and isinstance(self.dynamics, nn.Module):

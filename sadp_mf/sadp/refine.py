@@ -244,6 +244,7 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
         for q, b in zip(actor.parameters(), best["params"], strict=True):
             q.copy_(b)
     refined = actor.to(own_dtype)
+    refined.bound.copy_(learner.u_bound)  # the bound exact again after the refine.dtype round trip
     own_model = learner.source.model  # the learner's rollout model, as its J_c (_model_safe_cost) uses it
     with torch.no_grad():  # the report, by the learner's own rollout model in its own dtype
         x0 = torch.tensor([p.x0], dtype=own_dtype)
