@@ -411,6 +411,9 @@ class RefineConfig(_Section):
     says (the others add no gradient while they stay below their bound); between the rounds that look at every
     state (each fifth), only the states found within 4 * active of their bound then are looked at. The report
     counts the states above their bound over all of them."""
+    gamma_c: Annotated[float, Field(gt=0, le=1)] | None = None
+    """The CBF decay of the refinement's J_c (constraint.py); None: constraint.gamma_c. 1 asks only that every
+    step of the horizon stays in the tightened box; below 1 the approach to it is slowed to that rate per step."""
     temperature: PositiveFloat | None = None
     """The log-sum-exp temperature of the refinement's J_c (constraint.py; it exceeds the max over the horizon by
     at most temperature * log N_c, a margin in h units); None: constraint.temperature."""

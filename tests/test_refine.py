@@ -62,7 +62,8 @@ def test_refinement_lowers_the_cost_over_its_starts_and_keeps_the_constraint_sta
     with torch.no_grad():  # the report's own figure, recomputed by rollouts through the learner's model
         bound = learner._model_safe_cost(learner.cstates, learner.actor).clamp(min=tol)
         excess = learner._model_safe_cost(learner.cstates, actor) - bound
-    assert float(excess.max()) == pytest.approx(report["max_excess"])
+    assert float(excess.max()) <= report["max_excess"] + 1e-12  # the report's states include the learner's
+    assert report["constraint_states"] == 2 * learner.cstates.shape[0]  # and as many buffer states in the box
     assert report["max_excess"] < 5e-3, report
     assert all(torch.equal(a, b) for a, b in zip(before, learner.actor.parameters(), strict=True))  # untouched
     assert all(p.requires_grad for p in learner.dynamics.parameters())  # the model's parameters restored
@@ -79,7 +80,7 @@ def test_the_refinements_own_tolerance_sets_its_bound(model_free_learner):
         level = -0.05
         bound = learner._model_safe_cost(learner.cstates, learner.actor, level=level).clamp(min=level)
         excess = learner._model_safe_cost(learner.cstates, actor, level=level) - bound
-    assert float(excess.max()) == pytest.approx(tighter["max_excess"]) and tighter["max_excess"] < 5e-3
+    assert float(excess.max()) <= tighter["max_excess"] + 1e-12 and tighter["max_excess"] < 5e-3
 
 
 def test_without_the_penalty_the_refinement_leaves_the_constraint_states(learner):

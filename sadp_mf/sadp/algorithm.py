@@ -258,18 +258,21 @@ class SADP:
         actor: nn.Module,
         level: float | None = None,
         tau: float | None = None,
+        gamma_c: float | None = None,
     ) -> torch.Tensor:
         """J_c(x), the max over the adversaries of N_c-step rollouts through the learner's rollout model (eq. (67)
         model-based; model-free, the learned ensemble's folded mean, for the refinement's report), differentiable
         in the actor (rollout.py).
         ``level``: the tightened box of the CBF condition (constraint.py), default constraint.tolerance; ``tau``:
-        its temperature, default constraint.temperature. (B, n) -> (B,)."""
+        its temperature, default constraint.temperature; ``gamma_c``: its CBF decay, default constraint.gamma_c.
+        (B, n) -> (B,)."""
         c = self.cfg.constraint
         level = c.tolerance if level is None else level
         tau = c.temperature if tau is None else tau
+        gamma_c = c.gamma_c if gamma_c is None else gamma_c
         advs = self._adversaries(actor)
         return model_safe_cost(
-            x, actor, self.source.model, advs, self.box, n_c=c.n_c, gamma_c=c.gamma_c, tau=tau, level=level
+            x, actor, self.source.model, advs, self.box, n_c=c.n_c, gamma_c=gamma_c, tau=tau, level=level
         )
 
     def safe_cost_now(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:

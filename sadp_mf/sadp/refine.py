@@ -12,9 +12,10 @@ x_{t+1} = f(x_t, u_t, 0), f the learner's model: eq. (67) model-based, the ensem
 (the analytic model is never called there). S: the constraint states (the states the initial policy keeps,
 by the learner's own model or J_c), every second one shrunk towards the origin (``start_states``), or a user's
 own list. The relative form weighs a small state as much as a large one, so the gain near the origin is held
-where the utility's gradient vanishes. x in the penalty runs over the constraint states, J_c(x) the robust safe
-cost of eq. (64) by N_c-step rollouts through the same f (the max over the adversaries), bound(x) =
-max(tolerance, J_c of the returned policy): no state may end worse than the policy iteration left it.
+where the utility's gradient vanishes. x in the penalty runs over the constraint states and as many buffer
+states inside the box (so that the states only SADP's policy keeps, as the kernel's corners, are held too), J_c(x)
+the robust safe cost of eq. (64) by N_c-step rollouts through the same f (the max over the adversaries),
+bound(x) = max(tolerance, J_c of the returned policy): no state may end worse than the policy iteration left it.
 Model-free, J_c is not the J_c network: that is fitted to the closed loop of the policy iteration's last policy
 and does not follow a refined one; the rollouts through the learned model follow any policy exactly as the model
 does. Optionally on a wider actor distilled from SADP's first (``refine.hidden``). A penalty leaves the few
@@ -118,6 +119,7 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
     model_name = "eq. (67)" if cfg.mode == "model_based" else "the learned model"
     tolerance = c.tolerance if r.tolerance is None else r.tolerance
     tau = c.temperature if r.temperature is None else r.temperature
+    gamma_c = c.gamma_c if r.gamma_c is None else r.gamma_c
     dtype, own_dtype = getattr(torch, r.dtype), next(learner.actor.parameters()).dtype
     # the refinement's copies, in refine.dtype: the model (the ensemble's mean as one wide net), the adversaries
     model = rollout_model(learner.dynamics, dtype)
@@ -134,14 +136,19 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
         actor = copy.deepcopy(sadp_actor)
     starts_own = start_states(learner, r.starts, gen, r.states_file)
     starts = starts_own.to(dtype)
-    cstates = learner.cstates.to(dtype)
+    # the constraint states: the policy iteration's, which the initial policy keeps, and as many buffer states
+    # inside the box, so that the states only SADP's policy keeps (the kernel's corners) are held too
+    inside = learner.inside_states
+    extra = inside[torch.randperm(inside.shape[0], generator=gen)[: learner.cstates.shape[0]]]
+    cstates_own = torch.cat([learner.cstates, extra.to(learner.cstates.dtype)])
+    cstates = cstates_own.to(dtype)
 
     def safe_cost(x: torch.Tensor, actor: Actor) -> torch.Tensor:
         """eq. (64) through the refinement's model, differentiable in the actor, for the box tightened to the
         refinement's tolerance (constraint.py: J_c <= tolerance then keeps h <= tolerance)."""
         advs = adversaries(c.adversary, actor, disturbance, w_bound)
         return model_safe_cost(
-            x, actor, model, advs, learner.box, n_c=c.n_c, gamma_c=c.gamma_c, tau=tau, level=tolerance
+            x, actor, model, advs, learner.box, n_c=c.n_c, gamma_c=gamma_c, tau=tau, level=tolerance
         )
 
     def costs(actor: Actor) -> torch.Tensor:
@@ -252,9 +259,9 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
         def own_costs(a: Actor, x: torch.Tensor) -> torch.Tensor:
             return discounted_costs(a, own_model, learner.utility, x, w_dim, r.horizon, p.gamma)
 
-        own_jc = learner._model_safe_cost(learner.cstates, learner.actor, level=tolerance, tau=tau)
+        own_jc = learner._model_safe_cost(cstates_own, learner.actor, level=tolerance, tau=tau, gamma_c=gamma_c)
         own_bound = torch.clamp(own_jc, min=tolerance)
-        excess = learner._model_safe_cost(learner.cstates, refined, level=tolerance, tau=tau) - own_bound
+        excess = learner._model_safe_cost(cstates_own, refined, level=tolerance, tau=tau, gamma_c=gamma_c) - own_bound
         ref = own_costs(learner.actor, starts_own).clamp(min=1e-12)  # as the objective's reference
         before, after = own_costs(start_actor, starts_own) / ref, own_costs(refined, starts_own) / ref
         x0_costs = [float(own_costs(a, x0)[0]) for a in (learner.actor, refined)]
@@ -275,6 +282,7 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
         "model_cost_x0_after": x0_costs[1],
         "tolerance": tolerance,
         "temperature": tau,
+        "gamma_c": gamma_c,
         "constraint": f"J_c by N_c-step rollouts through {model_name}",
         "constraint_states": int(cstates.shape[0]),
         "penalised_states_last": int(near.numel()),
