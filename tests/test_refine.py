@@ -145,7 +145,7 @@ def test_adam_and_float64_refine_too(learner):
 
 
 def test_the_starts_are_viable_states_and_their_shrunk_copies_or_a_users_list(learner, tmp_path):
-    x = start_states(learner, 64, torch.Generator().manual_seed(0))
+    x = start_states(learner.cstates, 64, torch.Generator().manual_seed(0))
     assert x.shape == (64, 2)
     pool = {tuple(row) for row in learner.cstates.tolist()}
     assert all(tuple(row) in pool for row in x[0::2].tolist())  # constraint states
@@ -154,7 +154,7 @@ def test_the_starts_are_viable_states_and_their_shrunk_copies_or_a_users_list(le
     path = tmp_path / "states.npy"
     mine = np.random.default_rng(0).uniform(-0.1, 0.1, (7, 2))
     np.save(path, mine)
-    assert np.array_equal(start_states(learner, 64, torch.Generator(), str(path)).numpy(), mine)
+    assert np.array_equal(start_states(learner.cstates, 64, torch.Generator(), str(path)).numpy(), mine)
     _, report = _refine(learner, f"refine.states_file={path}")
     assert report["starts"] == 7
     np.save(path, np.ones((3, 3)))
