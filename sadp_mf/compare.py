@@ -11,7 +11,8 @@ Per controller (one row) the closed-loop figures are, with T = eval_steps and th
     J_T = sum_{t<T} U(x_t, u_t, w_t),     J_T^gamma = sum_{t<T} gamma^t U(x_t, u_t, w_t)     (C1)
 
 (J_T^gamma is the cost-to-go eq. (2) truncated at T), the violating steps (``sadp_mf.evaluate.violations``), max
-|psi|, the training time and the per-step latency of computing the control at batch 1. The gap of a row to the
+|psi|, the plant budget (transitions and seconds in the plant, metrics.json's ``plant_budget``), the training time
+and the per-step latency of computing the control at batch 1. The gap of a row to the
 reference constrained optimum J* (:func:`sadp_mf.baselines.mpc.reference_optimum`) is
 
     gap = 100 (J_T^gamma - J*) / J*   [%]                                                 (C2)
@@ -49,6 +50,8 @@ ROW_KEYS = (
     "violations",
     "max_abs_psi",
     "gap_over_states",
+    "plant_transitions",
+    "plant_seconds",
     "train_seconds",
     "seconds_per_pi_iteration",
     "latency_us_median",
@@ -273,6 +276,10 @@ def _row(entry: Entry, m: dict, latency_s: np.ndarray) -> dict:
         "max_abs_psi": float(m["max_abs_psi"]),
         # the mean gap to each state's optimum over the run's eval_gap_states kernel states (sadp_mf.optimality)
         "gap_over_states": (m.get("optimality") or {}).get("gap_mean") if trained else None,
+        # the plant budget (metrics.json's plant_budget): D_M and the learner's own episodes, evaluation excluded;
+        # MPC takes none (its model is eq. (67)); None for a run of a version that did not count it
+        "plant_transitions": (m.get("plant_budget") or {}).get("transitions") if trained else 0,
+        "plant_seconds": (m.get("plant_budget") or {}).get("seconds") if trained else 0.0,
         "train_seconds": float(m["train_seconds"]) if trained and m.get("train_seconds") is not None else None,
         "seconds_per_pi_iteration": (
             float(m["seconds_per_pi_iteration"]) if trained and m.get("seconds_per_pi_iteration") is not None else None
@@ -366,8 +373,10 @@ def compare_markdown(rows: Sequence[dict], entries: Sequence[Entry], refs: dict[
         "closed_loop_cost = sum_t U_t and closed_loop_discounted = sum_t gamma^t U_t over eval_steps steps "
         "(eq. C1, utility eq. 3); violations = violating steps; gap_over_states = the mean of J_pi(x) / J*(x) - 1 "
         "over the run's eval_gap_states initial states in the robust viability kernel, each against its own "
-        "optimum (sadp_mf.optimality; `sadp-mf verify DIR --optimality N` for more); latency = computing the "
-        "control at batch 1 per closed-loop step (us); '-' = not applicable (MPC is not trained).",
+        "optimum (sadp_mf.optimality; `sadp-mf verify DIR --optimality N` for more); plant_transitions, "
+        "plant_seconds = the plant data the run used (D_M and its own on-policy episodes, evaluation excluded) and "
+        "the wall time spent in the plant producing it; latency = computing the control at batch 1 per closed-loop "
+        "step (us); '-' = not applicable (MPC is not trained).",
         "",
         markdown_table(rows, ROW_KEYS),
         "",

@@ -421,6 +421,33 @@ class RefineConfig(_Section):
     which may need less (0 in the experiments, docs/results.md)."""
 
 
+class ReturnsConfig(_Section):
+    """The Monte-Carlo-return mode (mode: model_free, training.targets: monte_carlo): the critic and the J_c
+    network fitted to the returns and CBF aggregates of on-policy episodes on the plant, kept in bounded replay
+    buffers and reused across PI iterations (sadp/returns.py). No effect in the other modes."""
+
+    episodes: PositiveInt = 256
+    """Value episodes per PI iteration, each started at a fresh state drawn uniformly in Omega (where D_M's
+    episodes start); the first input is exploratory (half the policy's plus noise pev.action_noise, half uniform
+    in the input and disturbance bounds, as D_M's), then the policy pair (u_i, w_i) in closed loop."""
+    episode_steps: Annotated[int, Field(ge=2)] = 30
+    """Control steps T of a value episode; its tail beyond T is bootstrapped with the critic."""
+    lam: Annotated[float, Field(ge=0, le=1)] = 0.9
+    """lambda of the lambda-returns of the critic's targets (1: the discounted sum over the episode plus the
+    critic's bootstrap gamma^(T - t) V(x_T); 0: one-step TD). The bootstraps use the current policy pair and the
+    critic of the previous inner iteration, recomputed in every inner iteration (eq. (44))."""
+    capacity: PositiveInt = 1024
+    """Value episodes the replay buffer holds (episodes * the PI iterations kept); when full, the oldest are
+    overwritten first."""
+    constraint_episodes: PositiveInt = 128
+    """Constraint states per PI iteration from which an episode runs under each constraint adversary (the
+    disturbance held at +omega_m and at -omega_m), N_c steps, the first input the policy's plus noise
+    constraint.action_noise: the J_c network's targets (eq. (64) in the form of constraint.py)."""
+    constraint_capacity: PositiveInt = 2048
+    """Constraint episodes the second replay buffer holds (2 * constraint_episodes * the PI iterations kept, and
+    at the start the newest of the pool's episodes under the initial policy); oldest overwritten first."""
+
+
 class TrainingConfig(_Section):
     """The outer loop of Algorithm 1."""
 
@@ -465,6 +492,10 @@ class TrainingConfig(_Section):
     """Start tuples drawn from D_M per PI iteration."""
     initial_q_scale: PositiveFloat = 30.0
     """The initial admissible policy is a saturated LQR of an identified linear model with Q scaled by this."""
+    initial_gain: list[list[float]] | None = None
+    """The gain K (m rows of n) of a given initial law u = u_bar tanh(-K x / u_bar) instead of the LQR of a linear
+    model (an operator's brake; needed with targets: monte_carlo, which has no model to design one from). None:
+    the LQR gain of initial_q_scale."""
     constraint_pool: PositiveInt = 4096
     """States drawn inside the box to find the constraint states (those the initial policy keeps safe)."""
     pool_states: Literal["buffer", "omega"] = "buffer"
@@ -548,6 +579,8 @@ class Config(_Section):
     """Constrained policy improvement."""
     training: TrainingConfig = TrainingConfig()
     """The PI loop."""
+    returns: ReturnsConfig = ReturnsConfig()
+    """Episodes and replay buffers of the Monte-Carlo-return mode (training.targets: monte_carlo)."""
     refine: RefineConfig = RefineConfig()
     """Refinement of the returned policy over initial states (beyond the paper; both modes, the learner's model)."""
     mpc: MPCConfig = MPCConfig()
@@ -569,6 +602,25 @@ class Config(_Section):
             )
         if self.refine.states_file is not None:
             _check_states_file(self.refine.states_file, len(self.problem.Q))
+        return self
+
+    @model_validator(mode="after")
+    def _monte_carlo_without_a_model(self):
+        t = self.training
+        n, m = len(self.problem.Q), len(self.problem.R)
+        if t.initial_gain is not None and (len(t.initial_gain) != m or any(len(row) != n for row in t.initial_gain)):
+            raise ValueError(f"training.initial_gain must be {m} row(s) of {n} numbers (u = -K x)")
+        if self.mode == "model_free" and t.targets == "monte_carlo":
+            if t.initial_gain is None:
+                raise ValueError(
+                    "training.targets: monte_carlo needs training.initial_gain (no model to design the initial "
+                    "policy from)"
+                )
+            if t.pool_states != "omega":
+                raise ValueError(
+                    "training.targets: monte_carlo needs training.pool_states: omega (an episode starts only where "
+                    "an operator can start one, not mid-way through a buffer episode)"
+                )
         return self
 
     @model_validator(mode="after")

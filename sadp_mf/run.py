@@ -34,6 +34,7 @@ from sadp_mf.data.disturbance import make_process
 from sadp_mf.errors import DivergenceError, UserError
 from sadp_mf.evaluate import closed_loop, cost_to_go, metrics
 from sadp_mf.plants.auv import make_plant
+from sadp_mf.plants.meter import PlantMeter
 from sadp_mf.policy import (
     DISTURBANCE_FILE,
     POLICY_FILE,
@@ -191,18 +192,30 @@ def _check_buffer_plant(path, attrs: dict, cfg: Config) -> None:
         )
 
 
+def _buffer_budget(data, attrs: dict | None, seconds: float | None, source: str) -> dict:
+    """D_M's share of the plant budget: its transitions, the seconds the plant spent producing them (None for a
+    file that does not say), and where it came from."""
+    if seconds is None and attrs is not None and "plant_seconds" in attrs:
+        seconds = float(attrs["plant_seconds"])
+    return {"transitions": int(data.shape[0]), "seconds": seconds, "source": source}
+
+
 def load_or_collect(cfg: Config, plant, out: Path | None, *, progress: bool = False, resume: bool = False):
     """D_M from ``data.buffer``, from the run's own out/buffer.h5 when resuming, or freshly collected (and saved
-    as out/buffer.h5)."""
+    as out/buffer.h5, with the seconds spent in the plant as its attribute plant_seconds). Returns (D_M, its
+    share of the plant budget, ``_buffer_budget``)."""
     if cfg.data.buffer is not None:
         data, attrs = load_h5(cfg.data.buffer)
         _check_buffer(cfg.data.buffer, data, attrs, cfg, plant)
-        return data
+        return data, _buffer_budget(data, attrs, None, "data.buffer")
     if resume and out is not None and (out / "buffer.h5").is_file():
         data, attrs = load_h5(out / "buffer.h5")
         _check_buffer(out / "buffer.h5", data, attrs, cfg, plant)
-        return data
-    data = collect(plant, cfg, np.random.default_rng(cfg.seed), progress=progress)
+        return data, _buffer_budget(data, attrs, None, "collected")
+    meter = plant if isinstance(plant, PlantMeter) else PlantMeter(plant)
+    with meter.phase("buffer"):
+        data = collect(meter, cfg, np.random.default_rng(cfg.seed), progress=progress)
+    plant_seconds = meter.count("buffer")["seconds"]
     if out is not None:
         save_h5(
             out / "buffer.h5",
@@ -213,9 +226,10 @@ def load_or_collect(cfg: Config, plant, out: Path | None, *, progress: bool = Fa
                 "plant_xml_digest": plant.xml_digest,
                 "seed": cfg.seed,
                 "config": json.dumps(config_to_dict(cfg)),
+                "plant_seconds": plant_seconds,
             },
         )
-    return data
+    return data, _buffer_budget(data, None, plant_seconds, "collected")
 
 
 def make_dynamics(cfg: Config, data, gen: torch.Generator, *, fit: bool = True):
@@ -243,6 +257,9 @@ def make_dynamics(cfg: Config, data, gen: torch.Generator, *, fit: bool = True):
 def train(cfg: Config, data, plant, *, out: Path | None = None, resume: bool = False, progress: bool = False):
     """Fit the model (model-free) and run Algorithm 1, checkpointing into ``out`` after every PI iteration.
 
+    ``plant`` is what the learner may step (the Monte-Carlo-return mode's episodes): a ``PlantMeter`` counts the
+    transitions under the phase "rollouts", and the count is checkpointed with the run.
+
     With resume, the learner is restored from out/checkpoint.pt and continues where it stopped; the result is the
     same policy as an uninterrupted run with the same seed. Returns (sadp, info).
     """
@@ -265,6 +282,8 @@ def train(cfg: Config, data, plant, *, out: Path | None = None, resume: bool = F
             try:
                 sadp.load_state_dict(state)
                 before, dyn_info = float(state["train_seconds"]), state["dynamics_report"]
+                if isinstance(plant, PlantMeter) and state.get("plant_rollouts") is not None:
+                    plant.counts["rollouts"] = dict(state["plant_rollouts"])
             except (RuntimeError, KeyError, ValueError, TypeError, IndexError, AttributeError) as e:
                 msg = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
                 raise UserError(f"{out}/checkpoint.pt: does not fit this run's config ({msg})") from None
@@ -276,7 +295,16 @@ def train(cfg: Config, data, plant, *, out: Path | None = None, resume: bool = F
             if out is not None:
                 elapsed = before + time.perf_counter() - t0
                 try:  # atomic: on failure the temporary file is gone and the last good checkpoint is untouched
-                    save_checkpoint(out, {**sadp.state_dict(), "train_seconds": elapsed, "dynamics_report": dyn_info})
+                    rollouts = plant.count("rollouts") if isinstance(plant, PlantMeter) else None
+                    save_checkpoint(
+                        out,
+                        {
+                            **sadp.state_dict(),
+                            "train_seconds": elapsed,
+                            "dynamics_report": dyn_info,
+                            "plant_rollouts": rollouts,
+                        },
+                    )
                 except OSError as e:
                     had = (out / "checkpoint.pt").is_file()
                     kept = "the last good checkpoint is kept; resume with --resume" if had else "no checkpoint yet"
@@ -402,6 +430,19 @@ def optimality(cfg: Config, plant, out: Path, refined: bool) -> dict:
     return result
 
 
+def plant_budget(buffer: dict, rollouts: dict) -> dict:
+    """What the run took from the plant, evaluation excluded: D_M (``_buffer_budget``) and the learner's own
+    rollouts (the Monte-Carlo-return mode's episodes and closed loops; 0 in the other modes), transitions and
+    seconds in the plant; the total's seconds are None if D_M's are unknown."""
+    seconds = None if buffer["seconds"] is None else buffer["seconds"] + rollouts["seconds"]
+    return {
+        "transitions": buffer["transitions"] + rollouts["transitions"],
+        "seconds": seconds,
+        "buffer": buffer,
+        "rollouts": rollouts,
+    }
+
+
 def _non_finite(obj, key: str = "") -> list[str]:
     """The keys (dotted) of the non-finite floats in a JSON-like result."""
     if isinstance(obj, float):
@@ -435,9 +476,10 @@ def run_experiment(
         write_resolved(cfg, out)
     torch.set_num_threads(cfg.training.threads)
     plant = make_plant(cfg)
+    meter = PlantMeter(plant)  # the plant budget: D_M and the learner's own episodes; the evaluation uses `plant`
     try:
-        data = load_or_collect(cfg, plant, out, progress=progress, resume=resume)
-        sadp, info = train(cfg, data, plant, out=out, resume=from_checkpoint, progress=progress)
+        data, buffer_budget = load_or_collect(cfg, meter, out, progress=progress, resume=resume)
+        sadp, info = train(cfg, data, meter, out=out, resume=from_checkpoint, progress=progress)
         refined = refine(cfg, plant, sadp, out, progress=progress) if cfg.refine.steps else None
         save_module(sadp.actor, out / POLICY_FILE, "actor")
         save_module(sadp.disturbance, out / DISTURBANCE_FILE, "disturbance")
@@ -463,6 +505,7 @@ def run_experiment(
         "dynamics_model": info["dynamics"],
         "refine": refined,  # refine.steps > 0: the refinement's report and SADP's own policy's figures
         **gap,  # the optimality gap over eval_gap_states initial states (and SADP's own, when refined)
+        "plant_budget": plant_budget(buffer_budget, meter.count("rollouts")),
         "run_seconds": time.perf_counter() - t_start,  # this call's wall time: collection to evaluation
     }
     from sadp_mf.atomic import atomic_write

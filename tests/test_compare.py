@@ -51,6 +51,8 @@ def test_compare_writes_rows_tables_and_figures(compared):
         assert r["latency_us_median"] > 0 and r["latency_us_p99"] >= r["latency_us_median"]
     sadp, mpc = rows
     assert sadp["train_seconds"] > 0 and sadp["seconds_per_pi_iteration"] > 0
+    assert sadp["plant_transitions"] == 2000 and sadp["plant_seconds"] > 0  # the smoke D_M, no episodes
+    assert mpc["plant_transitions"] == 0
     assert mpc["mode"] == "mpc" and mpc["train_seconds"] is None and mpc["seconds_per_pi_iteration"] is None
     assert mpc["latency_us_median"] > sadp["latency_us_median"]  # an NLP per step vs a 2-16-1 network
     for name in FILES + FIGURES:

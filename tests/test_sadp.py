@@ -51,10 +51,39 @@ def _spy_on_pim(monkeypatch, record):
     monkeypatch.setattr(algorithm, "improve_policy", spy)
 
 
+def _forbid_learned_models(monkeypatch):
+    """Any dynamics model besides the plant fails the run: the learned ensemble (fit or call), the linear model
+    of the initial policy's identification, a rollout through a torch model."""
+    from sadp_mf.nets import DynamicsEnsemble, EnsembleMean
+    from sadp_mf.sadp import algorithm, dynamics, initial, rollout
+
+    def boom(*a, **k):
+        raise AssertionError("a dynamics model was used in the Monte-Carlo-return mode")
+
+    for owner, name in (
+        (DynamicsEnsemble, "forward"),
+        (EnsembleMean, "forward"),
+        (dynamics, "fit_dynamics"),
+        (initial, "identify_linear"),
+        (rollout.ModelSource, "first"),
+        (rollout.ModelSource, "rollout"),
+        (rollout, "model_safe_cost"),
+        (algorithm, "model_safe_cost"),
+        (algorithm, "rollout_targets"),
+    ):
+        monkeypatch.setattr(owner, name, boom)
+
+
+MC = ["training.initial_gain=[[5.0, 10.0]]", "training.pool_states=omega", "training.constraint_pool=256"]
+MC += ["returns.episodes=32", "returns.episode_steps=6", "returns.constraint_episodes=16"]
+
+
 @pytest.mark.parametrize("targets", ["learned_dynamics", "monte_carlo"])
 def test_model_free_never_calls_the_analytic_model(monkeypatch, tmp_path, targets):
     _forbid_analytic_model(monkeypatch)  # a call of eq. (67) fails the run ...
     _block_analytic_import(monkeypatch)  # ... and so does an import of its module
+    if targets == "monte_carlo":
+        _forbid_learned_models(monkeypatch)  # ... and, with Monte-Carlo returns, any model but the plant
     # with the learned model, the refinement from x0 after the policy iteration runs too (through that model)
     refine = ["refine.steps=3", "refine.hidden=[16]", "refine.distil_steps=20"] if targets == "learned_dynamics" else []
     cfg = load_config(
@@ -66,11 +95,23 @@ def test_model_free_never_calls_the_analytic_model(monkeypatch, tmp_path, target
             "pev.n_p=8",
             "constraint.n_c=8",
             *refine,
+            *(MC if targets == "monte_carlo" else []),
         ],
     )
     result = run_experiment(cfg, tmp_path / "run")
     assert result["pi_iterations"] == 2 and result["mode"] == f"model_free/{targets}"
     assert (result["refine"] is not None) == bool(refine)
+    budget = result["plant_budget"]
+    assert budget["buffer"]["transitions"] == cfg.data.transitions and budget["buffer"]["seconds"] > 0
+    if targets == "learned_dynamics":
+        assert budget["rollouts"]["transitions"] == 0 and budget["transitions"] == cfg.data.transitions
+    else:  # every episode counted: the pool's under the initial policy, each iteration's, the closed loops from x0
+        r, adversaries = cfg.returns, 2
+        pool = result["initial_policy"]["constraint_pool"] * adversaries * cfg.constraint.n_c
+        per_iteration = r.episodes * r.episode_steps + r.constraint_episodes * adversaries * cfg.constraint.n_c
+        from_x0 = (result["pi_iterations"] + 1) * cfg.eval_steps  # training.select: model_cost's predictions
+        assert budget["rollouts"]["transitions"] == pool + 2 * per_iteration + from_x0
+        assert budget["transitions"] == cfg.data.transitions + budget["rollouts"]["transitions"]
 
 
 def test_model_based_uses_the_analytic_model(monkeypatch, tmp_path):

@@ -28,6 +28,7 @@ from sadp_mf.sadp.constraint_fit import ConstraintFit, ConstraintFitWorker
 from sadp_mf.sadp.improvement import gradient_step, improve_policy, update_disturbance
 from sadp_mf.sadp.initial import fit_initial_actor, initial_gain
 from sadp_mf.sadp.pev import evaluate_policy, minibatches
+from sadp_mf.sadp.returns import MonteCarloReturns
 from sadp_mf.sadp.rollout import (
     ModelSource,
     PlantSource,
@@ -96,10 +97,16 @@ class SADP:
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.pim.actor_lr, fused=True)  # ADHDP only
 
         self.monte_carlo_targets = cfg.mode == "model_free" and cfg.training.targets == "monte_carlo"
+        self.returns: MonteCarloReturns | None = None  # the Monte-Carlo-return mode's episodes and fits
         if self.monte_carlo_targets:
             if plant is None:
                 raise ValueError("monte_carlo targets need the plant")
-            self.source = PlantSource(plant)
+            if dynamics is not None:
+                raise ValueError("monte_carlo targets use no dynamics model")
+            self.source = PlantSource(plant)  # closed loops from x0 and constraint states (selection, screen)
+            self.returns = MonteCarloReturns(
+                cfg, plant, make_utility(cfg), self.box, u_bound=self.u_bound, w_bound=self.w_bound, gen=self.gen
+            )
         else:
             if dynamics is None:
                 raise ValueError("a dynamics model is needed (eq. 67 or the learned one)")
@@ -156,15 +163,21 @@ class SADP:
         pool = self._draw_pool()
 
         with torch.no_grad():
-            _, jc = self.jc_fit.targets(pool, self.actor(pool))
+            if self.returns is not None:  # episodes on the plant from every pool state, kept for the J_c fits
+                pool_episodes, jc = self.returns.constraint_episodes(pool, self.actor, self.disturbance, 0, noise=False)
+            else:
+                _, jc = self.jc_fit.targets(pool, self.actor(pool))
         admission = cfg.constraint.tolerance if cfg.constraint.admission is None else cfg.constraint.admission
         # also reported (not used) by the unconstrained ADHDP
         jc_pool = self._robust(jc, pool.shape[0])
         self.cstates = pool[jc_pool <= admission]
         self.c_init = jc_pool[jc_pool <= admission]  # the initial policy's J_c there (rollouts), for the ceiling
         self.active_margin = None
-        if self.jc_fitted and self.cstates.shape[0]:
-            self._fit_jc(self.rb.sample()["x"].to(DTYPE), cfg.constraint.warmup_steps)  # before the first PIM
+        if self.jc_fitted and self.cstates.shape[0]:  # before the first PIM
+            if self.returns is not None:  # on every pool episode of the initial policy
+                self.returns.fit_jc(self.jc_net, self.jc_opt, cfg.constraint.warmup_steps, pool_episodes)
+            else:
+                self._fit_jc(self.rb.sample()["x"].to(DTYPE), cfg.constraint.warmup_steps)
         self.screen_states = None
         if cfg.training.select_screen_steps is not None:  # the states the initial policy keeps by the source
             # a hair inside the box, so that no state flips on a different batch's float rounding
@@ -387,15 +400,12 @@ class SADP:
         if not math.isfinite(value):
             raise DivergenceError(f"PI iteration {i}: {name} is {value}")
 
-    # -- one PI iteration --------------------------------------------------------------------------------------
-    def step(self) -> dict:
-        """Steps 2-7 of Algorithm 1. Returns the iteration's log row."""
+    def _evaluate_by_rollouts(self, i: int):
+        """Steps 2-5 with targets by rollouts through the model (eq. (67) or the learned one): the start tuples,
+        the J_c fit, PEV. Returns (PEV result, J_c fit error, max J_c target, the PIM's states)."""
         cfg = self.cfg
-        i = self.iteration + 1
-        t0 = time.perf_counter()
         x0, u0, w0, x1 = self._start_tuples()  # step 2
         jc_mae, jc_max = float("nan"), float("nan")
-        constrained = cfg.pim.method == "trust_region"
         if self.jc_fitted:  # steps 3-4, eqs. (62)-(65): J_c's targets and fit, beside PEV with the worker
             jc_inputs = self._jc_inputs(x0, cfg.constraint.steps)
             self._start_worker()
@@ -440,11 +450,47 @@ class SADP:
         if pev.residual > cfg.pev.max_residual:
             raise DivergenceError(f"PI iteration {i}: PEV residual {pev.residual:.3g} exceeds {cfg.pev.max_residual}")
 
-        # step 6: PIM on states inside the box (buffer starts and on-policy rollout states) and, with
-        # pim.initial_share, the trajectory from x0 (not filtered: it is the policy's own path)
+        # the PIM's states: buffer starts and on-policy rollout states inside the box
         visited = roll.visited[self.box.h(roll.visited) <= 0]
         visited = visited[torch.randperm(visited.shape[0], generator=self.gen)[: x0.shape[0]]]
         states = torch.cat([x0[self.box.h(x0) <= 0], visited])
+        return pev, jc_mae, jc_max, states
+
+    def _evaluate_on_episodes(self, i: int):
+        """Steps 2-5 of the Monte-Carlo-return mode (sadp/returns.py): new value episodes and constraint episodes on
+        the plant into their buffers, the J_c fit and PEV on everything the buffers hold. Returns as
+        ``_evaluate_by_rollouts``."""
+        cfg, mc = self.cfg, self.returns
+        mc.value_episodes(self.actor, self.disturbance, i)  # step 2
+        jc_mae, jc_max = float("nan"), float("nan")
+        if self.jc_fitted and self.cstates.shape[0]:  # steps 3-4, eqs. (62)-(65)
+            n = cfg.returns.constraint_episodes
+            pick = torch.randint(self.cstates.shape[0], (n,), generator=self.gen)
+            k = min(int(cfg.constraint.fit_active_share * n), self.cstates.shape[0])
+            if k and self.active_margin is not None:  # the states nearest their bound at the last PIM
+                pick[:k] = torch.topk(self.active_margin, k).indices
+            mc.constraint_episodes(self.cstates[pick], self.actor, self.disturbance, i, noise=True)
+            jc_mae, jc_max = mc.fit_jc(self.jc_net, self.jc_opt, cfg.constraint.steps)
+            self._check("J_c fit error", jc_mae, i)
+        pev = mc.evaluate(self.critic, self.critic_opt, self.actor, self.disturbance)  # step 5
+        self._check("PEV loss", pev.loss, i)
+        if pev.residual > cfg.pev.max_residual:
+            raise DivergenceError(f"PI iteration {i}: PEV residual {pev.residual:.3g} exceeds {cfg.pev.max_residual}")
+        return pev, jc_mae, jc_max, mc.pim_states(cfg.training.batch)
+
+    # -- one PI iteration --------------------------------------------------------------------------------------
+    def step(self) -> dict:
+        """Steps 2-7 of Algorithm 1. Returns the iteration's log row."""
+        cfg = self.cfg
+        i = self.iteration + 1
+        t0 = time.perf_counter()
+        constrained = cfg.pim.method == "trust_region"
+        if self.returns is not None:
+            pev, jc_mae, jc_max, states = self._evaluate_on_episodes(i)  # steps 2-5 on the plant's episodes
+        else:
+            pev, jc_mae, jc_max, states = self._evaluate_by_rollouts(i)  # steps 2-5 through the model
+        # step 6: PIM on those states and, with pim.initial_share, the trajectory from x0 (not filtered: it is the
+        # policy's own path)
         weights = None  # uniform
         if cfg.pim.initial_share > 0:  # the discounted state distribution of the cost from x0, a share of it
             traj, p_traj = self._initial_states()
@@ -583,6 +629,7 @@ class SADP:
             "init_info": getattr(self, "init_info", {}),
             "candidates": self.candidates,
             "screen_states": self.screen_states,
+            "returns": None if self.returns is None else self.returns.state_dict(),  # the episode buffers
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -609,6 +656,8 @@ class SADP:
         self.monitor = state["monitor"]
         self.init_info = dict(state["init_info"])
         self.candidates = state["candidates"]
+        if self.returns is not None:
+            self.returns.load_state_dict(state["returns"])
 
     def converged(self) -> bool:
         """Step 7's test: |V_{i+1} - V_i| < DeltaV_eps after the minimum number of iterations."""

@@ -1,7 +1,8 @@
 """The initial admissible (stabilising and safe) policy of Algorithm 1.
 
-How it is obtained, in both modes without the plant: a linear model x_{t+1} = A x + B u + E w is taken from the
-mode's knowledge (model-free: least squares on the D_M transitions inside the box; model-based: eq. (67)
+A given gain (``training.initial_gain``, an operator's brake; the Monte-Carlo-return mode has no model) is used as
+it is. Otherwise it is obtained, in both modes without the plant: a linear model x_{t+1} = A x + B u + E w is taken
+from the mode's knowledge (model-free: least squares on the D_M transitions inside the box; model-based: eq. (67)
 linearised at the origin), a discounted LQR gain K is computed for it with the state weight Q scaled up by
 ``training.initial_q_scale`` (so that it brakes early and stays well inside the box), and the actor is fitted by
 regression to the saturated law u = clip(-K x, -u_bar, u_bar) on buffer states inside the box. Its safety is then
@@ -32,7 +33,9 @@ def identify_linear(data: TensorDict, box: StateBox) -> tuple[np.ndarray, np.nda
 
 
 def initial_gain(cfg: Config, data: TensorDict, box: StateBox) -> np.ndarray:
-    """K of the initial saturated LQR law, (m, n)."""
+    """K of the initial saturated LQR law, (m, n); training.initial_gain as given if set (no model used)."""
+    if cfg.training.initial_gain is not None:
+        return np.asarray(cfg.training.initial_gain, dtype=np.float64)
     if cfg.mode == "model_based":
         from sadp_mf.plants.auv_model import linearisation
 

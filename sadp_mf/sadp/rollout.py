@@ -97,7 +97,10 @@ def model_safe_cost(
 
 
 class PlantSource:
-    """Next states from the MuJoCo plant (Monte-Carlo targets): the policies run in closed loop on the plant."""
+    """Next states from the MuJoCo plant (Monte-Carlo targets): the policies run in closed loop on the plant.
+
+    ``first`` starts an episode (the plant reset at x0, one step); ``rollout`` continues it from the state that
+    step reached: the plant is never reset mid-episode, where a real operator could not put it."""
 
     def __init__(self, plant: Plant):
         self.plant = plant
@@ -107,9 +110,10 @@ class PlantSource:
         return torch.from_numpy(x1).to(x0.dtype)
 
     def rollout(self, x1, steps, actor, disturbance):
+        if not np.array_equal(self.plant.state, x1.numpy()):
+            raise ValueError("PlantSource.rollout continues the episode that first() started, from its x_1 only")
         xs = [x1]
         x = x1
-        self.plant.reset(x1.numpy())
         for _ in range(steps - 1):
             u, w = actor(x), disturbance(x)
             x = torch.from_numpy(self.plant.step(u.numpy(), w.numpy())).to(x1.dtype)

@@ -1,0 +1,349 @@
+"""The Monte-Carlo-return mode (model-free, ``training.targets: monte_carlo``): on-policy episodes on the plant, kept
+in bounded replay buffers, and the critic's and the J_c network's fits to their returns (Algorithm 1, steps 2-5).
+Nothing here calls a dynamics model, learned or analytic: every next state is the plant's.
+
+Episodes start where an operator can start the plant: at states drawn uniformly in Omega (where D_M's episodes
+start) or at the constraint states (drawn in Omega too, ``training.pool_states: omega``). The plant is reset at an
+episode's start only (``run_episodes``).
+
+Value episodes: an exploratory first input (x_0, u_0, w_0), then the policy pair (u_i, w_i) for T - 1 steps. Every
+tuple (x_t, u_t, w_t) of an episode is a critic sample, with the lambda-return of eq. (40) as its target:
+
+    G_t = U_t + gamma ((1 - lam) V(x_{t+1}) + lam G_{t+1}),    G_T = V(x_T),                              (R1)
+
+V(x) = V_{i,j-1}(x, u_i(x), w_i(x)), the critic of the previous inner iteration (eq. (44)). With lam = 1 this is
+sum_{l=t}^{T-1} gamma^(l-t) U_l + gamma^(T-t) V(x_T): eq. (40) with N_p = T - t, the truncated episode's tail
+bootstrapped by the critic.
+
+Staleness: the buffers hold the episodes of the last few PI iterations (``returns.capacity``; the oldest are
+overwritten first), so an episode's steps after its first may have been run by a policy up to capacity / episodes
+iterations old. Every target is recomputed from the stored utilities in every inner PEV iteration, its bootstraps
+with the current policy pair: with lam < 1 an old episode's target weighs its own (stale) steps at the geometric
+rate lam and the current policy's value beyond them. The J_c targets (finite horizon, no bootstrap) are stale by
+the constraint buffer's capacity alone.
+
+Constraint episodes: from constraint states, the first input the policy's (plus noise), then the policy, under
+each constraint adversary (the disturbance held at +omega_m and at -omega_m) for N_c steps: J_c of eq. (64) in the
+form of constraint.py from h along the episode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from sadp_mf.config import Config
+from sadp_mf.plants.base import Plant, StateBox
+from sadp_mf.problem import Utility
+from sadp_mf.sadp.adversary import Blocks, adversaries
+from sadp_mf.sadp.constraint import safe_cost
+from sadp_mf.sadp.pev import PEVResult, _regress, fit_constraint_cost, minibatches
+from sadp_mf.sadp.rollout import Rollouts
+
+
+@dataclass(frozen=True)
+class EpisodeKeys:
+    """The keys of a stored episode of T steps (batch size [E] per TensorDict)."""
+
+    x: str = "x"  # (E, T + 1, n): x_0 .. x_T
+    u: str = "u"  # (E, T, m)
+    w: str = "w"  # (E, T, k)
+    U: str = "U"  # (E, T): U(x_t, u_t, w_t), eq. (3)
+    iteration: str = "iteration"  # (E,): the PI iteration whose policy ran the episode (0: the initial policy)
+
+
+KEYS = EpisodeKeys()
+
+
+class EpisodeBuffer:
+    """A bounded replay buffer of whole episodes: a TorchRL ``TensorDictReplayBuffer`` over a
+    ``LazyTensorStorage`` of ``capacity`` episodes, written round-robin, so that when it is full the oldest
+    episodes are overwritten first.
+
+    Examples:
+        >>> buf = EpisodeBuffer(3)
+        >>> for i in range(4):
+        ...     buf.extend(TensorDict({"iteration": torch.tensor([i])}, batch_size=[1]))
+        >>> sorted(buf.all()["iteration"].tolist())
+        [1, 2, 3]
+    """
+
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self.rb = TensorDictReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=1)
+
+    def __len__(self) -> int:
+        return len(self.rb)
+
+    def extend(self, episodes: TensorDict) -> None:
+        """Append episodes (batch [E]); of more than ``capacity`` at once only the last ``capacity`` are kept."""
+        self.rb.extend(episodes[-self.capacity :])
+
+    def all(self) -> TensorDict:
+        """Every stored episode (in storage order), batch [len]."""
+        return self.rb.storage[: len(self.rb)]
+
+    def state_dict(self) -> dict:
+        """Plain tensors and ints (a checkpoint loads with weights_only)."""
+        data = {k: v.clone() for k, v in self.all().items()} if len(self) else {}
+        return {"data": data, "cursor": int(self.rb._writer._cursor), "len": len(self)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.rb = TensorDictReplayBuffer(storage=LazyTensorStorage(self.capacity), batch_size=1)
+        if state["len"]:
+            self.rb.extend(TensorDict(state["data"], batch_size=[state["len"]]))
+        self.rb._writer._cursor = int(state["cursor"])  # the next episode overwrites the same slot as before
+
+
+@torch.no_grad()
+def run_episodes(
+    plant: Plant,
+    x0: torch.Tensor,
+    u0: torch.Tensor,
+    w0: torch.Tensor,
+    steps: int,
+    *,
+    actor: nn.Module,
+    disturbance: nn.Module,
+    utility: Utility,
+) -> TensorDict:
+    """B episodes on the plant: reset once at x0, the first input (u0, w0), then u = actor(x), w = disturbance(x)
+    in closed loop, ``steps`` transitions each. The plant is never reset mid-episode.
+
+    Args:
+        x0, u0, w0: (B, n), (B, m), (B, k).
+    Returns:
+        TensorDict [B] of KEYS x (B, steps + 1, n), u (B, steps, m), w (B, steps, k), U (B, steps).
+    """
+    xs, us, ws = [x0], [], []
+    plant.reset(x0.numpy())
+    x, u, w = x0, u0, w0
+    for t in range(steps):
+        if t:
+            u, w = actor(x), disturbance(x)
+        us.append(u)
+        ws.append(w)
+        x = torch.from_numpy(plant.step(u.numpy(), w.numpy())).to(x0.dtype)
+        xs.append(x)
+    X, Uu, W = torch.stack(xs, 1), torch.stack(us, 1), torch.stack(ws, 1)
+    cost = utility(X[:, :-1], Uu, W)  # eq. (3), (B, steps)
+    return TensorDict({KEYS.x: X, KEYS.u: Uu, KEYS.w: W, KEYS.U: cost}, batch_size=[x0.shape[0]])
+
+
+def lambda_returns(U: torch.Tensor, v_next: torch.Tensor, gamma: float, lam: float) -> torch.Tensor:
+    """The lambda-returns (R1) of episodes truncated after T steps.
+
+    Args:
+        U: U_0 .. U_{T-1}, (E, T).
+        v_next: V(x_1) .. V(x_T), (E, T); the last is the bootstrap of the truncated tail.
+    Returns:
+        G_0 .. G_{T-1}, (E, T).
+    """
+    out = torch.empty_like(U)
+    G = v_next[:, -1]  # G_T = V(x_T)
+    for t in range(U.shape[1] - 1, -1, -1):
+        G = U[:, t] + gamma * ((1.0 - lam) * v_next[:, t] + lam * G)  # (R1)
+        out[:, t] = G
+    return out
+
+
+def evaluate_on_episodes(
+    critic: nn.Module,
+    opt: torch.optim.Optimizer,
+    episodes: TensorDict,
+    *,
+    actor: nn.Module,
+    disturbance: nn.Module,
+    gamma: float,
+    lam: float,
+    eps: float,
+    max_iters: int,
+    steps_per_iter: int,
+    minibatch: int,
+    gen: torch.Generator,
+) -> PEVResult:
+    """PEV (Algorithm 1, step 5) on stored episodes: until mean |V_{j+1} - V_j| < eps or max_iters inner
+    iterations, each recomputing the targets (R1) with the critic V_{i,j-1} at the current policy pair (eq. (44))
+    and regressing V_{i,j} on them (eqs. (43), (45))."""
+    E, T = episodes[KEYS.U].shape
+    x = episodes[KEYS.x]
+    n = x.shape[-1]
+    with torch.no_grad():  # the samples' features and the bootstraps' inputs are fixed over the inner loop
+        feats = critic.features(
+            x[:, :-1].reshape(E * T, n), episodes[KEYS.u].reshape(E * T, -1), episodes[KEYS.w].reshape(E * T, -1)
+        )
+        xn = x[:, 1:].reshape(E * T, n)
+        next_feats = critic.features(xn, actor(xn), disturbance(xn))
+        v_prev = critic.head(feats)
+    residual, loss, j = float("inf"), float("nan"), 0
+    for j in range(1, max_iters + 1):  # noqa: B007 - j is reported after the loop
+        with torch.no_grad():
+            v_next = critic.head(next_feats).reshape(E, T)  # V_{i,j-1}(x_{t+1}, u_i, w_i)
+            target = lambda_returns(episodes[KEYS.U], v_next, gamma, lam).reshape(E * T)  # eqs. (40), (44)
+        batches = minibatches(E * T, steps_per_iter, minibatch, gen)
+        loss = _regress(critic, opt, feats, target, batches)  # eqs. (43), (45)
+        with torch.no_grad():
+            v = critic.head(feats)
+            residual = float((v - v_prev).abs().mean())
+            v_prev = v
+        if residual < eps:
+            break
+    return PEVResult(j, residual, loss)
+
+
+def constraint_windows(episodes: TensorDict, box: StateBox, n_c: int) -> Rollouts:
+    """The J_c training tuples of constraint episodes of T >= N_c steps: (x_t, u_t, w_t) with h(x_t) and
+    h(x_{t+1}) .. h(x_{t+N_c}) for t = 0 .. T - N_c (every window that lies inside its episode), window-major.
+    Returns the tuples as Rollouts (ret, x_boot and visited unused)."""
+    x, u, w = episodes[KEYS.x], episodes[KEYS.u], episodes[KEYS.w]
+    T = u.shape[1]
+    if T < n_c:
+        raise ValueError(f"constraint episodes of {T} steps are shorter than N_c = {n_c}")
+    h = box.h(x)  # (E, T + 1)
+    ts = range(T - n_c + 1)
+    cat = torch.cat
+    return Rollouts(
+        x0=cat([x[:, t] for t in ts]),
+        u0=cat([u[:, t] for t in ts]),
+        w0=cat([w[:, t] for t in ts]),
+        ret=torch.zeros(0, dtype=x.dtype),
+        x_boot=None,
+        h0=cat([h[:, t] for t in ts]),
+        h_seq=cat([h[:, t + 1 : t + 1 + n_c] for t in ts]),
+        visited=x[:, :0].reshape(0, x.shape[-1]),
+    )
+
+
+class MonteCarloReturns:
+    """The mode's data: the plant, the two episode buffers, and the fits on them.
+
+    Args:
+        cfg: the experiment (``returns``, ``constraint``, ``pev``, ``problem``).
+        plant: the plant (a ``PlantMeter`` in a run, so that every transition is counted).
+        utility, box: eq. (3) and the state box.
+        u_bound, w_bound: (m,), (k,).
+        gen: the learner's generator (every random number of the mode).
+    """
+
+    def __init__(
+        self,
+        cfg: Config,
+        plant: Plant,
+        utility: Utility,
+        box: StateBox,
+        *,
+        u_bound: torch.Tensor,
+        w_bound: torch.Tensor,
+        gen: torch.Generator,
+    ):
+        self.cfg, self.plant, self.utility, self.box = cfg, plant, utility, box
+        self.u_bound, self.w_bound, self.gen = u_bound, w_bound, gen
+        self.values = EpisodeBuffer(cfg.returns.capacity)
+        self.constraints = EpisodeBuffer(cfg.returns.constraint_capacity)
+
+    def _uniform(self, n: int, bound: torch.Tensor) -> torch.Tensor:
+        return (2 * torch.rand((n, bound.numel()), generator=self.gen, dtype=bound.dtype) - 1) * bound
+
+    def starts(self, n: int) -> torch.Tensor:
+        """n states uniform in Omega (D_M's episode starts). (n, state_dim)."""
+        p = self.cfg.problem
+        lo, hi = (torch.tensor(b, dtype=self.u_bound.dtype) for b in (p.omega_low, p.omega_high))
+        return lo + (hi - lo) * torch.rand((n, lo.numel()), generator=self.gen, dtype=lo.dtype)
+
+    @torch.no_grad()
+    def value_episodes(self, actor: nn.Module, disturbance: nn.Module, iteration: int) -> TensorDict:
+        """returns.episodes new value episodes under (u_i, w_i), appended to the buffer; returns them. The first
+        input: half the policy's plus N(0, pev.action_noise) (clipped to the bound) with w_i, half uniform in the
+        input and disturbance bounds."""
+        r, E = self.cfg.returns, self.cfg.returns.episodes
+        x0 = self.starts(E)
+        half = E // 2
+        u_pol = actor(x0[:half])
+        u_pol = u_pol + self.cfg.pev.action_noise * torch.randn(u_pol.shape, generator=self.gen, dtype=u_pol.dtype)
+        u0 = torch.cat(
+            [torch.maximum(torch.minimum(u_pol, self.u_bound), -self.u_bound), self._uniform(E - half, self.u_bound)]
+        )
+        w0 = torch.cat([disturbance(x0[:half]), self._uniform(E - half, self.w_bound)])
+        ep = run_episodes(
+            self.plant, x0, u0, w0, r.episode_steps, actor=actor, disturbance=disturbance, utility=self.utility
+        )
+        ep[KEYS.iteration] = torch.full((E,), iteration, dtype=torch.int64)
+        self.values.extend(ep)
+        return ep
+
+    @torch.no_grad()
+    def constraint_episodes(
+        self, x0: torch.Tensor, actor: nn.Module, disturbance: nn.Module, iteration: int, *, noise: bool
+    ) -> tuple[TensorDict, torch.Tensor]:
+        """N_c-step episodes from x0 (N, n) under each constraint adversary (one batch), the first input the
+        policy's (plus N(0, constraint.action_noise) with ``noise``), appended to the constraint buffer
+        state-major (a state's episodes side by side, so that a partial overwrite keeps both). Returns the
+        episodes (adversary-major, S * N) and J_c at their starts, (S * N,) adversary-major."""
+        c, N = self.cfg.constraint, x0.shape[0]
+        advs = adversaries(c.adversary, actor, disturbance, self.w_bound)
+        xs = x0.repeat(len(advs), 1)  # adversary-major
+        u0 = actor(xs)
+        if noise:
+            u0 = u0 + c.action_noise * torch.randn(u0.shape, generator=self.gen, dtype=u0.dtype)
+            u0 = torch.maximum(torch.minimum(u0, self.u_bound), -self.u_bound)
+        adversary = Blocks(advs, N) if len(advs) > 1 else advs[0]
+        ep = run_episodes(
+            self.plant, xs, u0, adversary(xs), c.n_c, actor=actor, disturbance=adversary, utility=self.utility
+        )
+        ep[KEYS.iteration] = torch.full((xs.shape[0],), iteration, dtype=torch.int64)
+        order = torch.arange(xs.shape[0]).reshape(len(advs), N).T.reshape(-1)  # state-major
+        self.constraints.extend(ep[order])
+        roll = constraint_windows(ep, self.box, c.n_c)  # T = N_c: one window per episode, at its start
+        return ep, safe_cost(roll.h0, roll.h_seq, c.gamma_c, c.temperature, c.tolerance)
+
+    def evaluate(self, critic, opt, actor, disturbance) -> PEVResult:
+        """PEV on every stored value episode (``evaluate_on_episodes``)."""
+        p = self.cfg.pev
+        return evaluate_on_episodes(
+            critic,
+            opt,
+            self.values.all(),
+            actor=actor,
+            disturbance=disturbance,
+            gamma=self.cfg.problem.gamma,
+            lam=self.cfg.returns.lam,
+            eps=p.eps,
+            max_iters=p.max_iters,
+            steps_per_iter=p.steps_per_iter,
+            minibatch=p.minibatch,
+            gen=self.gen,
+        )
+
+    def fit_jc(self, net, opt, steps: int, episodes: TensorDict | None = None) -> tuple[float, float]:
+        """Fit the J_c network to the CBF aggregates of the stored constraint episodes (or of ``episodes``),
+        ``steps`` Adam steps (eqs. (63), (65)). Returns (mean abs error after the fit, max target)."""
+        c = self.cfg.constraint
+        roll = constraint_windows(self.constraints.all() if episodes is None else episodes, self.box, c.n_c)
+        target = safe_cost(roll.h0, roll.h_seq, c.gamma_c, c.temperature, c.tolerance)  # eq. (64)
+        size = self.cfg.pev.minibatch if c.minibatch is None else c.minibatch
+        batches = minibatches(target.shape[0], steps, size, self.gen)
+        mae = fit_constraint_cost(net, opt, roll, target, batches=batches, expectile=c.expectile)
+        return mae, float(target.max())
+
+    def pim_states(self, n: int) -> torch.Tensor:
+        """The PIM's states: the stored value episodes' starts inside the box and as many of their later states
+        inside the box, at most n in all (a random draw). (<= n, state_dim)."""
+        x = self.values.all()[KEYS.x]
+        starts = x[:, 0][self.box.h(x[:, 0]) <= 0]
+        later = x[:, 1:].reshape(-1, x.shape[-1])
+        later = later[self.box.h(later) <= 0]
+        k = max(0, min(n - min(starts.shape[0], n // 2), later.shape[0]))
+        starts = starts[torch.randperm(starts.shape[0], generator=self.gen)[: n - k]]
+        later = later[torch.randperm(later.shape[0], generator=self.gen)[:k]]
+        return torch.cat([starts, later])
+
+    def state_dict(self) -> dict:
+        return {"values": self.values.state_dict(), "constraints": self.constraints.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.values.load_state_dict(state["values"])
+        self.constraints.load_state_dict(state["constraints"])
