@@ -15,6 +15,8 @@ training:
   select: model_cost        # as in auv_model_free.yaml; the prediction from x0 is the plant's own closed loop here
 constraint:
   tolerance: -0.02          # margin for the learned J_c's error, as in auv_model_free.yaml
+  expectile: 0.8            # an upper-expectile fit: each constraint state's episode is ~25 iterations old on average
+                            # and the network errs low between them (seed 0: 1 of 4000 failing against 73 at 0.5)
   admission: 0.02
   ratchet_slack: 0.002
 returns:
