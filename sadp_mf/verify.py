@@ -98,6 +98,7 @@ def verify_run(
     kernel: str = "plant",
     optimality: int = 0,
     policy_file: str | None = None,
+    kernel_cache: str | Path | None = None,
 ) -> dict:
     """Closed-loop Monte-Carlo safety check of a run directory; returns the report as a dict (no printing).
 
@@ -110,13 +111,15 @@ def verify_run(
         seed: seed of ``np.random.default_rng`` (initial states, then the disturbance samples).
         grid: r nodes of the viability kernel.
         threads: threads of the MuJoCo rollout pool.
-        cache: keep the kernel in DIR/viability-<key>.npz and reuse it.
+        cache: keep the kernel in DIR/viability-<key>.npz (or ``kernel_cache``) and reuse it.
         kernel: plant | model (see the module docstring; model only for a model-based run).
         optimality: N > 0 adds the optimality gap over N kernel states (``sadp_mf.optimality``, over the run's
             eval_steps, from the first N states of the seed's fixed draw) under ``optimality`` and writes
             DIR/optimality.png (the gap over the (psi, r) plane; optimality-STEM.png for another policy file).
         policy_file: a policy file in DIR to check instead of policy.safetensors (e.g. policy_sadp.safetensors or
             iterates/policy_012.safetensors).
+        kernel_cache: the directory of the kernel's cache file instead of DIR (a sweep keeps one for all its
+            trials beside the references, ``sadp_mf.optimality.cache_dir()``).
 
     Returns:
         dict with ``states``, ``violations`` (runs with any violation), ``violation_rate``,
@@ -165,7 +168,7 @@ def verify_run(
     worst = load_disturbance(directory) if spec.kind == "policy" else None
     amplitude, note = kernel_amplitude(spec, cfg)
 
-    cache_dir = directory if cache else None
+    cache_dir = (directory if kernel_cache is None else Path(kernel_cache)) if cache else None
     viable = viable_kernel(cfg, amplitude, grid, cache_dir=cache_dir, threads=threads)
     if kernel == "model":
         viable = viable.intersect(viable_kernel(cfg, amplitude, grid, dynamics="eq67", cache_dir=cache_dir))
