@@ -239,6 +239,91 @@ def compare(
 
 
 @app.command()
+def sweep(
+    configs: Annotated[list[Path] | None, typer.Argument(metavar="CONFIG...", help="experiment YAMLs")] = None,
+    seeds: Annotated[str | None, typer.Option(help="seeds of every setting: 0-9, 0,2,5 or 0-4,10")] = None,
+    grid: Annotated[
+        list[str] | None,
+        typer.Option("--grid", metavar="KEY=V1,V2", help="a config key and its values; several --grid: their product"),
+    ] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="sweep directory")] = None,
+    address: Annotated[
+        str | None, typer.Option(help="a running Ray cluster: auto, ray://HOST:PORT (default: a local Ray)")
+    ] = None,
+    cpus: Annotated[int | None, typer.Option(help="CPUs of the local Ray (default: all of this machine's)")] = None,
+    cpus_per_trial: Annotated[float, typer.Option(help="CPUs Ray reserves for each trial")] = 1.0,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="continue a stopped sweep in --out (CONFIG... may be left out)")
+    ] = False,
+    verify_states: Annotated[int, typer.Option(help="verify --states of each trial: disturbed closed loops")] = 1000,
+    verify_optimality: Annotated[
+        int, typer.Option(help="verify --optimality of each trial: kernel states of the gap (0: none)")
+    ] = 200,
+    report_dir: Annotated[
+        Path | None, typer.Option("--report", metavar="DIR", help="only rebuild DIR's sweep.json/.md/.png")
+    ] = None,
+    sets: SetOpt = None,
+) -> None:
+    """Many runs on Ray: every CONFIG at every --grid point and seed is a run directory (`run`, then `verify`);
+    per setting the mean over seeds and a 95 % bootstrap interval in DIR/sweep.json, sweep.md, sweep.png."""
+    from sadp_mf.sweep_plan import build_plan, parse_grid, parse_seeds, read_plan
+
+    if report_dir is not None:
+        given = [n for n, v in (("CONFIG", configs), ("--out", out), ("--seeds", seeds), ("--grid", grid)) if v]
+        if given or resume:
+            drop = ", ".join(given) or "--resume"
+            raise UserError(f"--report DIR rebuilds a sweep's aggregate from its trials alone; drop {drop}")
+        from sadp_mf.sweep import report
+
+        report(report_dir)
+        typer.echo((report_dir / "sweep.md").read_text().rstrip())
+        typer.echo(f"wrote {report_dir}/sweep.json, sweep.md, sweep.png")
+        return
+    if out is None:
+        raise UserError("--out DIR: required (the sweep directory)")
+    if resume and not configs:
+        if seeds or grid or sets:
+            raise UserError("--resume without CONFIG... takes the sweep's own plan; drop --seeds, --grid and --set")
+        plan = read_plan(out)
+    else:
+        if seeds is None:
+            raise UserError("--seeds: required, e.g. --seeds 0-9")
+        plan = build_plan(
+            list(configs or []),
+            parse_seeds(seeds),
+            parse_grid(grid),
+            sets,
+            verify_states=verify_states,
+            verify_optimality=verify_optimality,
+        )
+    from sadp_mf.sweep import check_address, run_sweep
+
+    check_address(address, cpus)
+    again = shlex.join(["sadp-mf", "sweep", "--out", str(out), "--resume"])
+    _on_interrupt["hint"] = f"the sweep can be resumed with: {again}"
+    result = run_sweep(
+        plan,
+        out,
+        resume=resume,
+        address=address,
+        cpus=cpus,
+        cpus_per_trial=cpus_per_trial,
+        progress=sys.stderr.isatty(),
+        notify=lambda msg: typer.echo(f"sadp-mf: {msg}", err=True),
+    )
+    typer.echo((out / "sweep.md").read_text().rstrip())
+    typer.echo(f"wrote {out}/sweep.json, sweep.md, sweep.png; the trials in {out}/trials/")
+    c = result["counts"]
+    if c["finished"] < c["trials"]:
+        typer.echo(
+            f"sadp-mf: {c['trials'] - c['finished']} of {c['trials']} trials did not finish (sweep.md lists them); "
+            "--resume runs the failed and killed ones again",
+            err=True,
+        )
+        raise typer.Exit(3)
+
+
+@app.command()
 def export(
     directory: Annotated[Path, typer.Argument(metavar="DIR", help="finished run directory")],
     fmt: Annotated[str, typer.Option("--format", help="c (NAME.c and NAME.h, dependency-free) or onnx (NAME.onnx)")],
