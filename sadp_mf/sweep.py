@@ -177,7 +177,7 @@ def _connect(address: str | None, cpus: int | None):
     return ray, True
 
 
-def _failure(ray, ref, trial: Trial, data_ref) -> dict:
+def failure_record(ray, ref, trial: Trial, data_ref) -> dict:
     """The record of a trial whose task did not return one: its D_M's collection failed, or its worker died."""
     try:
         ray.get(ref)
@@ -264,7 +264,7 @@ def _run(plan, out, todo, address, cpus, cpus_per_trial, progress, notify) -> No
                     try:
                         rec = ray.get(ref)
                     except ray.exceptions.RayError:
-                        rec = _failure(ray, ref, t, data_ref)
+                        rec = failure_record(ray, ref, t, data_ref)
                     _write_record(out, rec)
                     bar.update(1)
                     n_done += 1

@@ -19,7 +19,7 @@ import sys
 import time
 import traceback
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, redirect_stderr, redirect_stdout
 from pathlib import Path
 
 import numpy as np
@@ -42,20 +42,19 @@ BUFFER_FILE = "buffer.h5"
 
 @contextmanager
 def output_to(path: Path) -> Iterator[None]:
-    """Send this process's stdout and stderr (file descriptors 1 and 2: Python, MuJoCo, IPOPT) to ``path``,
-    appended, until the block ends."""
+    """Send this process's output to ``path``, appended, until the block ends: sys.stdout and sys.stderr, and
+    file descriptors 1 and 2 (what C libraries print: MuJoCo, IPOPT)."""
     sys.stdout.flush()
     sys.stderr.flush()
     saved = (os.dup(1), os.dup(2))
     try:
-        with open(path, "a", encoding="utf-8") as log:
+        with open(path, "a", encoding="utf-8", buffering=1) as log:
             os.dup2(log.fileno(), 1)
             os.dup2(log.fileno(), 2)
             try:
-                yield
+                with redirect_stdout(log), redirect_stderr(log):
+                    yield
             finally:
-                sys.stdout.flush()
-                sys.stderr.flush()
                 os.dup2(saved[0], 1)
                 os.dup2(saved[1], 2)
     finally:

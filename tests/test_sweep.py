@@ -3,6 +3,7 @@ numbers, the sweep directory's checks and the user's mistakes (one line, exit 2)
 
 import json
 import sys
+import types
 
 import numpy as np
 import pytest
@@ -219,6 +220,26 @@ def test_without_ray_the_sweep_says_how_to_install_it(monkeypatch):
         sweep._connect(None, 1)
 
 
+def test_the_default_is_a_new_local_ray_and_a_cluster_is_joined(monkeypatch):
+    from sadp_mf import sweep
+
+    calls = []
+
+    def init(**kw):
+        calls.append(kw)
+        if kw["address"] == "ray://nowhere:1":
+            raise ConnectionError("could not reach nowhere:1\nmore")
+
+    fake = types.SimpleNamespace(is_initialized=lambda: False, init=init, shutdown=lambda: None)
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    assert sweep._connect(None, 2) == (fake, True)
+    assert calls[-1]["address"] == "local" and calls[-1]["num_cpus"] == 2  # never someone else's cluster
+    sweep._connect("auto", None)
+    assert calls[-1]["address"] == "auto" and "num_cpus" not in calls[-1]
+    with pytest.raises(UserError, match=r"^--address ray://nowhere:1: could not start or connect \(could not reach"):
+        sweep._connect("ray://nowhere:1", None)
+
+
 @pytest.mark.parametrize(
     ("args", "says"),
     [
@@ -260,3 +281,15 @@ def test_plan_file_must_be_a_plan(tmp_path):
     (tmp_path / PLAN_FILE).write_text('{"format": "other"}')
     with pytest.raises(UserError, match="not a sweep plan of sadp-mf"):
         Plan.from_json(json.loads((tmp_path / PLAN_FILE).read_text()), "x")
+
+
+@pytest.mark.slow  # trains a smoke run until it diverges
+def test_a_diverging_trial_is_recorded_with_its_reason(tmp_path):
+    from sadp_mf.trial import run_trial
+
+    (trial,) = build_plan([SMOKE], [0], parse_grid(["pev.max_residual=1e-12"])).trials
+    rec = run_trial(trial.id, trial.resolved, tmp_path / trial.id, verify_states=8, verify_optimality=0)
+    assert rec["status"] == "diverged" and rec["reason"].startswith("PI iteration 1: PEV residual")
+    assert rec["summary"] == {} and rec["id"] == trial.id and rec["seed"] == 0
+    assert f"diverged: {rec['reason']}" in (tmp_path / trial.id / "trial.log").read_text()
+    assert (tmp_path / trial.id / "run" / "checkpoint.pt").is_file()  # the last good checkpoint kept

@@ -1,0 +1,123 @@
+"""sadp-mf sweep on Ray: 2 seeds x 2 grid values across a two-node cluster on this machine (1 + 1 CPUs), a sweep
+killed midway resumed to the same aggregate, a dead worker recorded as killed.
+
+One Ray cluster serves the module (its workers, once they have imported torch and MuJoCo, serve every test);
+the trials are smoke runs with tiny verifications.
+"""
+
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from sadp_mf.aggregate import DETERMINISTIC
+from sadp_mf.sweep import failure_record, run_sweep
+from sadp_mf.sweep_plan import build_plan, parse_grid
+
+from .conftest import SMOKE
+
+ray = pytest.importorskip("ray")
+pytestmark = pytest.mark.slow  # Ray and smoke trainings
+
+SEEDS, GRID, VERIFY = "0-1", "pev.max_iters=2,3", ("8", "2")
+
+
+def _plan():
+    states, optimality = map(int, VERIFY)
+    return build_plan([SMOKE], [0, 1], parse_grid([GRID]), verify_states=states, verify_optimality=optimality)
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    from ray.cluster_utils import Cluster
+
+    small = {"num_cpus": 1, "object_store_memory": 100 * 2**20}
+    c = Cluster(initialize_head=True, head_node_args={**small, "include_dashboard": False})
+    c.add_node(**small)
+    ray.init(address=c.address, log_to_driver=False, logging_level=logging.WARNING)
+    yield c
+    ray.shutdown()
+    c.shutdown()
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(cluster, tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep") / "s"
+    return out, run_sweep(_plan(), out)
+
+
+def _deterministic(result):
+    return [{k: s["metrics"][k]["values"] for k in DETERMINISTIC} for s in result["settings"]]
+
+
+def test_two_seeds_two_grid_values_across_two_nodes_finish_and_aggregate(uninterrupted):
+    out, result = uninterrupted
+    assert result["counts"]["finished"] == result["counts"]["trials"] == 4
+    for s in result["settings"]:
+        for key, stat in s["metrics"].items():
+            assert stat["n"] == 2 and stat["low"] <= stat["mean"] <= stat["high"], (s["setting"], key)
+    assert all((out / name).is_file() for name in ("sweep.json", "sweep.md", "sweep.png"))
+    assert json.loads((out / "sweep.json").read_text()) == result
+    (data,) = (out / "data").iterdir()  # D_M collected once, by one task, for all four trials
+    records = [json.loads(p.read_text()) for p in sorted(out.glob("trials/*/trial.json"))]
+    assert len({r["node"] for r in records}) == 2  # the trials ran on both nodes
+    for r in records:
+        run = out / "trials" / r["id"] / "run"
+        assert (run / "metrics.json").is_file() and not (run / "buffer.h5").exists()
+        assert f"buffer: {data / 'buffer.h5'}" in (run / "config.yaml").read_text()
+        assert "finished:" in (out / "trials" / r["id"] / "trial.log").read_text()
+
+
+def _midway(out):
+    """The runs of ``out`` past their first PI iteration and not finished, once some trial has its record."""
+    if not list(out.glob("trials/*/trial.json")):
+        return []
+    runs = out.glob("trials/*/run")
+    return [d for d in runs if (d / "iterates/policy_001.safetensors").is_file() and not (d / "metrics.json").is_file()]
+
+
+def test_a_killed_sweep_resumes_to_the_same_aggregate(cluster, uninterrupted, tmp_path):
+    # `sadp-mf sweep --address` on the module's cluster, killed (kill -9) once a trial has finished and another
+    # is in the middle of its training; resumed here: the finished trial kept, the other from its checkpoint
+    out = tmp_path / "s"
+    cmd = [sys.executable, "-m", "sadp_mf.cli", "sweep", str(SMOKE), "--seeds", SEEDS, "--grid", GRID]
+    cmd += ["--verify-states", VERIFY[0], "--verify-optimality", VERIFY[1], "--out", str(out)]
+    err = (tmp_path / "stderr").open("w+")
+    proc = subprocess.Popen([*cmd, "--address", cluster.address], stdout=subprocess.DEVNULL, stderr=err)
+    deadline, midway = time.time() + 240, []
+    while time.time() < deadline and proc.poll() is None and not midway:
+        midway = _midway(out)
+        time.sleep(0.01)
+    alive = proc.poll() is None
+    proc.kill()
+    proc.wait()
+    assert alive and midway, f"the sweep ended before it could be killed midway: {err.seek(0) or err.read()[-2000:]}"
+    kept = {p: p.read_text() for p in out.glob("trials/*/trial.json")}
+    assert 1 <= len(kept) < 4
+    result = run_sweep(_plan(), out, resume=True)
+    assert result["counts"]["finished"] == 4
+    assert all(p.read_text() == text for p, text in kept.items())  # the finished trials kept as they were
+    assert f"{midway[0]}: resumed" in (midway[0].parent / "trial.log").read_text()  # from its checkpoint
+    assert _deterministic(result) == _deterministic(uninterrupted[1])
+
+
+def test_a_trial_whose_worker_dies_is_recorded_as_killed(cluster):
+    trial = _plan().trials[0]
+
+    @ray.remote(max_retries=0)
+    def dies():
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    @ray.remote(max_retries=0)
+    def raises():
+        raise ValueError("no plant")
+
+    killed = failure_record(ray, dies.remote(), trial, None)
+    assert killed["status"] == "killed" and killed["id"] == trial.id and "Error" in killed["reason"]
+    failed = failure_record(ray, raises.remote(), trial, object())
+    assert failed["status"] == "failed" and failed["reason"] == "D_M collection failed: ValueError: no plant"
