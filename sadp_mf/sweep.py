@@ -24,7 +24,9 @@ from __future__ import annotations
 import json
 import logging
 import re
+import signal
 import socket
+import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -164,6 +166,8 @@ def _connect(address: str | None, cpus: int | None):
     if ray.is_initialized():
         return ray, False
     quiet = {"log_to_driver": False, "logging_level": logging.WARNING}
+    main = threading.current_thread() is threading.main_thread()
+    term = signal.getsignal(signal.SIGTERM) if main else None
     try:
         if address is None:  # "local": a new instance, never a cluster someone else started on this machine
             ray.init(address="local", num_cpus=cpus, include_dashboard=False, object_store_memory=OBJECT_STORE, **quiet)
@@ -174,6 +178,9 @@ def _connect(address: str | None, cpus: int | None):
         what = f"--address {address}" if address else "the local Ray"
         why = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
         raise UserError(f"{what}: could not start or connect ({why})") from None
+    finally:
+        if term is not None:  # Ray's driver puts its own SIGTERM handler (print, exit 1) over the caller's
+            signal.signal(signal.SIGTERM, term)
     return ray, True
 
 
@@ -274,11 +281,6 @@ def _run(plan, out, todo, address, cpus, cpus_per_trial, progress, notify) -> No
                         tell(f"[{n_done}/{total}] {t.id}: finished in {rec['seconds']:.1f} s")
         finally:
             bar.close()
-            for ref in pending:  # interrupted: the trials still running stop (their checkpoints stay)
-                try:
-                    ray.cancel(ref, force=True)
-                except Exception:  # noqa: BLE001 - finished or lost meanwhile: nothing to stop
-                    pass
-    finally:
+    finally:  # interrupted, the trials still running stop with their Ray (local) or their job (a cluster's)
         if owned:
             ray.shutdown()
