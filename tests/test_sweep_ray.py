@@ -45,8 +45,41 @@ def cluster():
     c.shutdown()
 
 
+def _midway(out):
+    """The runs of ``out`` past their first PI iteration and not finished, once some trial has its record."""
+    if not list(out.glob("trials/*/trial.json")):
+        return []
+    runs = out.glob("trials/*/run")
+    return [d for d in runs if (d / "iterates/policy_001.safetensors").is_file() and not (d / "metrics.json").is_file()]
+
+
 @pytest.fixture(scope="module")
-def uninterrupted(cluster, tmp_path_factory):
+def killed(cluster, tmp_path_factory):
+    """``sadp-mf sweep --address`` on the module's cluster, killed (kill -9) once a trial has finished and another
+    is in the middle of its training: (its directory, the runs left midway, the records left {path: text}).
+
+    It runs before the uninterrupted sweep, so that the resume here finds this process's workers started (Ray
+    stops the idle workers beyond one per CPU while another job's run: they would import torch again)."""
+    out = tmp_path_factory.mktemp("killed") / "s"
+    cmd = [sys.executable, "-m", "sadp_mf.cli", "sweep", str(SMOKE), "--seeds", SEEDS, "--grid", GRID]
+    cmd += ["--verify-states", VERIFY[0], "--verify-optimality", VERIFY[1], "--out", str(out)]
+    err = (out.parent / "stderr").open("w+")
+    proc = subprocess.Popen([*cmd, "--address", cluster.address], stdout=subprocess.DEVNULL, stderr=err)
+    deadline, midway = time.time() + 240, []
+    while time.time() < deadline and proc.poll() is None and not midway:
+        midway = _midway(out)
+        time.sleep(0.01)
+    alive = proc.poll() is None
+    proc.kill()
+    proc.wait()
+    assert alive and midway, f"the sweep ended before it could be killed midway: {err.seek(0) or err.read()[-2000:]}"
+    kept = {p: p.read_text() for p in out.glob("trials/*/trial.json")}
+    assert 1 <= len(kept) < 4
+    return out, midway, kept
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(killed, tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep") / "s"
     return out, run_sweep(_plan(), out)
 
@@ -73,32 +106,8 @@ def test_two_seeds_two_grid_values_across_two_nodes_finish_and_aggregate(uninter
         assert "finished:" in (out / "trials" / r["id"] / "trial.log").read_text()
 
 
-def _midway(out):
-    """The runs of ``out`` past their first PI iteration and not finished, once some trial has its record."""
-    if not list(out.glob("trials/*/trial.json")):
-        return []
-    runs = out.glob("trials/*/run")
-    return [d for d in runs if (d / "iterates/policy_001.safetensors").is_file() and not (d / "metrics.json").is_file()]
-
-
-def test_a_killed_sweep_resumes_to_the_same_aggregate(cluster, uninterrupted, tmp_path):
-    # `sadp-mf sweep --address` on the module's cluster, killed (kill -9) once a trial has finished and another
-    # is in the middle of its training; resumed here: the finished trial kept, the other from its checkpoint
-    out = tmp_path / "s"
-    cmd = [sys.executable, "-m", "sadp_mf.cli", "sweep", str(SMOKE), "--seeds", SEEDS, "--grid", GRID]
-    cmd += ["--verify-states", VERIFY[0], "--verify-optimality", VERIFY[1], "--out", str(out)]
-    err = (tmp_path / "stderr").open("w+")
-    proc = subprocess.Popen([*cmd, "--address", cluster.address], stdout=subprocess.DEVNULL, stderr=err)
-    deadline, midway = time.time() + 240, []
-    while time.time() < deadline and proc.poll() is None and not midway:
-        midway = _midway(out)
-        time.sleep(0.01)
-    alive = proc.poll() is None
-    proc.kill()
-    proc.wait()
-    assert alive and midway, f"the sweep ended before it could be killed midway: {err.seek(0) or err.read()[-2000:]}"
-    kept = {p: p.read_text() for p in out.glob("trials/*/trial.json")}
-    assert 1 <= len(kept) < 4
+def test_a_killed_sweep_resumes_to_the_same_aggregate(killed, uninterrupted):
+    out, midway, kept = killed
     result = run_sweep(_plan(), out, resume=True)
     assert result["counts"]["finished"] == 4
     assert all(p.read_text() == text for p, text in kept.items())  # the finished trials kept as they were
