@@ -245,7 +245,10 @@ def _run(plan, out, todo, address, cpus, cpus_per_trial, progress, notify) -> No
     try:
         have = float(ray.cluster_resources().get("CPU", 0))
         if cpus_per_trial > have:
-            raise UserError(f"--cpus-per-trial {cpus_per_trial:g}: the Ray cluster has {have:g} CPUs")
+            raise UserError(
+                f"--cpus-per-trial {cpus_per_trial:g}: the Ray cluster has {have:g} CPUs; continue the sweep with "
+                "--resume and a smaller --cpus-per-trial"
+            )
         opts = {"num_cpus": cpus_per_trial, "max_retries": 0}  # a killed trial is recorded, not retried blindly
         collect = ray.remote(_collect_task).options(**opts)
         trial_task = ray.remote(_trial_task).options(**opts)
