@@ -17,6 +17,24 @@ ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "experiments" / "smoke.yaml"
 
 
+def cli_main(capsys, *args):
+    """``sadp-mf ARGS...`` in this process (no interpreter start): (exit code, stdout, stderr)."""
+    import sys
+
+    from sadp_mf.cli import main
+
+    argv, sys.argv = sys.argv, ["sadp-mf", *map(str, args)]
+    try:
+        main()
+        code = 0
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else 1
+    finally:
+        sys.argv = argv
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)

@@ -9,7 +9,7 @@ import pytest
 from sadp_mf.config import MAX_CONFIG_BYTES, check_trainable, load_config, min_transitions
 from sadp_mf.errors import UserError
 
-from .conftest import SMOKE
+from .conftest import SMOKE, cli_main
 
 # ------------------------------------------------------------------------------------------------------------
 # the config boundary
@@ -97,21 +97,7 @@ def test_an_alias_bomb_gives_a_short_line(tmp_path):
 # the CLI in this process (no interpreter start): exit code and stderr
 
 
-def _main(capsys, *args):
-    import sys
-
-    from sadp_mf.cli import main
-
-    argv, sys.argv = sys.argv, ["sadp-mf", *map(str, args)]
-    try:
-        main()
-        code = 0
-    except SystemExit as e:
-        code = e.code if isinstance(e.code, int) else 1
-    finally:
-        sys.argv = argv
-    captured = capsys.readouterr()
-    return code, captured.out, captured.err
+_main = cli_main
 
 
 def _one_error_line(err: str) -> str:

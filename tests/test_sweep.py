@@ -13,21 +13,12 @@ from sadp_mf.errors import UserError
 from sadp_mf.sweep import check_address, prepare_dir, read_records, report
 from sadp_mf.sweep_plan import PLAN_FILE, Plan, build_plan, parse_grid, parse_seeds, read_plan, write_plan
 
-from .conftest import SMOKE
+from .conftest import SMOKE, cli_main
 
 
 def _main(capsys, *args):
-    from sadp_mf.cli import main
-
-    argv, sys.argv = sys.argv, ["sadp-mf", *map(str, args)]
-    try:
-        main()
-        code = 0
-    except SystemExit as e:
-        code = e.code if isinstance(e.code, int) else 1
-    finally:
-        sys.argv = argv
-    return code, capsys.readouterr().err
+    code, _, err = cli_main(capsys, *args)
+    return code, err
 
 
 @pytest.mark.parametrize(
