@@ -184,14 +184,26 @@ def _connect(address: str | None, cpus: int | None):
     return ray, True
 
 
-def failure_record(ray, ref, trial: Trial, data_ref) -> dict:
-    """The record of a trial whose task did not return one: its D_M's collection failed, or its worker died."""
+def _failed(ray, ref) -> bool:
+    """Whether a finished task's result is an error (False while it runs)."""
+    if not ray.wait([ref], timeout=0)[0]:
+        return False
     try:
         ray.get(ref)
-    except ray.exceptions.RayTaskError as e:  # the task raised: the trial catches its own, so its data failed
+    except ray.exceptions.RayError:
+        return True
+    return False
+
+
+def failure_record(ray, ref, trial: Trial, data_ref) -> dict:
+    """The record of a trial whose task did not return one: its D_M's collection failed (``data_ref``, the
+    collection's task), the task itself raised (not the trial: it records its own errors), or its worker died."""
+    try:
+        ray.get(ref)
+    except ray.exceptions.RayTaskError as e:
         cause = e.cause if getattr(e, "cause", None) is not None else e
         text = str(cause).strip().splitlines()[-1][:300] if str(cause).strip() else type(cause).__name__
-        what = "D_M collection failed" if data_ref is not None else "the trial's task failed"
+        what = "D_M collection failed" if data_ref is not None and _failed(ray, data_ref) else "its task failed"
         return record(trial.id, trial.seed, "failed", f"{what}: {type(cause).__name__}: {text}")
     except ray.exceptions.RayError as e:  # the worker died: killed, out of memory, its node lost, cancelled
         text = str(e).strip().splitlines()[0][:300] if str(e).strip() else ""

@@ -126,7 +126,14 @@ def test_a_trial_whose_worker_dies_is_recorded_as_killed(cluster):
     def raises():
         raise ValueError("no plant")
 
+    @ray.remote(max_retries=0)
+    def trains(buffer):
+        return buffer
+
     killed = failure_record(ray, dies.remote(), trial, None)
     assert killed["status"] == "killed" and killed["id"] == trial.id and "Error" in killed["reason"]
-    failed = failure_record(ray, raises.remote(), trial, object())
+    data = raises.remote()
+    failed = failure_record(ray, trains.remote(data), trial, data)
     assert failed["status"] == "failed" and failed["reason"] == "D_M collection failed: ValueError: no plant"
+    own = failure_record(ray, raises.remote(), trial, trains.remote("buffer.h5"))
+    assert own["reason"] == "its task failed: ValueError: no plant"
