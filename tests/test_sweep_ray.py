@@ -1,5 +1,6 @@
-"""sadp-mf sweep on Ray: 2 seeds x 2 grid values across a two-node cluster on this machine (1 + 1 CPUs), a sweep
-killed midway resumed to the same aggregate, a dead worker recorded as killed.
+"""sadp-mf sweep on Ray: 2 seeds x 2 grid values across a two-node cluster on this machine (1 + 1 CPUs), a sweep on
+its own local Ray (the default) killed midway and resumed on the cluster to the same aggregate, a dead worker
+recorded as killed.
 
 One Ray cluster serves the module (its workers, once they have imported torch and MuJoCo, serve every test);
 the trials are smoke runs with tiny verifications.
@@ -12,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -53,28 +55,43 @@ def _midway(out):
     return [d for d in runs if (d / "iterates/policy_001.safetensors").is_file() and not (d / "metrics.json").is_file()]
 
 
+def _kill_session(sid: int) -> None:
+    """kill -9 every process of the session ``sid``: the sweep, its Ray and Ray's workers (each worker is a
+    process group of its own: a group's kill leaves it to finish its trial before it notices)."""
+    for pid in (int(p.name) for p in Path("/proc").iterdir() if p.name.isdigit()):
+        try:
+            if os.getsid(pid) == sid:
+                os.kill(pid, signal.SIGKILL)
+        except OSError:  # gone meanwhile
+            pass
+
+
 @pytest.fixture(scope="module")
 def killed(cluster, tmp_path_factory):
-    """``sadp-mf sweep --address`` on the module's cluster, killed (kill -9) once a trial has finished and another
-    is in the middle of its training: (its directory, the runs left midway, the records left {path: text}).
+    """``sadp-mf sweep --cpus 2``, the default: a local Ray with 2 CPUs started by the command (not the module's
+    cluster, though this process is connected to it), killed with that Ray (kill -9 of its session) once a
+    trial has finished and another is in the middle of its training: (its directory, the runs left midway, the
+    records left {path: text}).
 
     It runs before the uninterrupted sweep, so that the resume here finds this process's workers started (Ray
-    stops the idle workers beyond one per CPU while another job's run: they would import torch again)."""
+    stops the idle workers beyond one per CPU while another job runs: they would import torch again)."""
     out = tmp_path_factory.mktemp("killed") / "s"
-    cmd = [sys.executable, "-m", "sadp_mf.cli", "sweep", str(SMOKE), "--seeds", SEEDS, "--grid", GRID]
+    cmd = [sys.executable, "-m", "sadp_mf.cli", "sweep", str(SMOKE), "--seeds", SEEDS, "--grid", GRID, "--cpus", "2"]
     cmd += ["--verify-states", VERIFY[0], "--verify-optimality", VERIFY[1], "--out", str(out)]
     err = (out.parent / "stderr").open("w+")
-    proc = subprocess.Popen([*cmd, "--address", cluster.address], stdout=subprocess.DEVNULL, stderr=err)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
     deadline, midway = time.time() + 240, []
     while time.time() < deadline and proc.poll() is None and not midway:
         midway = _midway(out)
         time.sleep(0.01)
     alive = proc.poll() is None
-    proc.kill()
+    _kill_session(proc.pid)
     proc.wait()
     assert alive and midway, f"the sweep ended before it could be killed midway: {err.seek(0) or err.read()[-2000:]}"
     kept = {p: p.read_text() for p in out.glob("trials/*/trial.json")}
     assert 1 <= len(kept) < 4
+    ours = {n["NodeID"] for n in ray.nodes()}
+    assert all(json.loads(text)["node"] not in ours for text in kept.values())  # its own Ray, not the cluster
     return out, midway, kept
 
 
