@@ -225,7 +225,8 @@ def figure(result: dict, path: Path) -> None:
             stat = s["metrics"][m.key]
             seeds = [v for _, v in stat["values"] if v is not None]
             ax.plot(np.full(len(seeds), i - 0.15), scale * np.asarray(seeds, dtype=float), ".", color="0.5", ms=5)
-            if stat["mean"] is None:
+            if stat["mean"] is None:  # no finished seed measured it (diverged, failed, or not measured)
+                ax.text(i, 0.5, "none", transform=ax.get_xaxis_transform(), ha="center", color="0.4", fontsize=8)
                 continue
             err = None
             if stat["low"] is not None:
