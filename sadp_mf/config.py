@@ -383,22 +383,16 @@ class RefineConfig(_Section):
     """Adam steps of the distillation onto the wider actor (with hidden)."""
     penalty: PositiveFloat = 1e4
     """Weight of sum_x relu(J_c(x) - bound(x))^2 over the constraint states."""
-    optimizer: Literal["lbfgs", "adam"] = "lbfgs"
-    """The refinement's optimiser. ``lbfgs``: L-BFGS with a strong-Wolfe line search (the objective is
-    deterministic; model-free seed 0, float64: the model cost of 1000 Adam steps in 472 evaluations, docs/history.md);
-    ``adam``: Adam at ``lr``."""
     dtype: Literal["float32", "float64"] = "float32"
     """Precision of the refinement's rollouts (the actor, the model, the adversaries); the refined actor is
     returned in the learner's precision, and the report's costs and constraint states are the learner's own
     model's in its own. float32 ran the J_c rollouts 1.7 times faster; its error (1e-7) is far below the
     constraint's resolution."""
     reselect: PositiveInt = 10
-    """The penalised states are re-chosen every ``reselect`` Adam steps, or L-BFGS iterations (a round of at
-    least two; its history is kept across rounds unless one makes no progress, see sadp/refine.py)."""
+    """The penalised states are re-chosen every ``reselect`` L-BFGS iterations (a round of at least two; its
+    history is kept across rounds unless one makes no progress, see sadp/refine.py)."""
     history: PositiveInt = 20
     """L-BFGS's history size."""
-    lr: PositiveFloat = 1e-3
-    """Adam's learning rate (optimizer: adam)."""
     horizon: PositiveInt = 100
     """Steps of the model rollouts whose discounted cost is minimised (gamma^100 ~ 6e-3 at 0.95)."""
     starts: PositiveInt = 512

@@ -28,7 +28,8 @@ from sadp_mf.data.disturbance import make_process, parse_spec
 from sadp_mf.errors import UserError
 
 MAX_FAILING = 50  # failing initial states listed in the output
-RETIRED_REFINE_KEYS = ("proximal", "proximal_states")  # keys of earlier refinements (2026-12-18 and before)
+# keys of earlier versions' refinements (2026-12-18 and before), ignored in their run directories' configs
+RETIRED_REFINE_KEYS = ("proximal", "proximal_states", "optimizer", "lr")
 GAUSS_SDS = 3.0  # kernel amplitude for gauss:VAR, in standard deviations
 
 

@@ -33,7 +33,7 @@ def test_distilled_actor_reproduces_the_actor_on_held_out_states(learner):
 
 def _refine(learner, *overrides):
     mode = learner.cfg.mode
-    base = [f"mode={mode}", "refine.steps=60", "refine.lr=3e-3", "refine.starts=128", "refine.horizon=60"]
+    base = [f"mode={mode}", "refine.steps=60", "refine.starts=128", "refine.horizon=60"]
     cfg = load_config(SMOKE, [*base, *overrides])
     return refine_policy(learner, cfg, torch.Generator().manual_seed(0))
 
@@ -134,18 +134,17 @@ def test_a_refinement_that_diverges_stops_with_a_divergence_error(learner, monke
         _refine(learner)
 
 
-def test_adam_and_float64_refine_too(learner):
-    """The other optimiser and precision: both lower the cost over the starts and keep the constraint states."""
-    _, lbfgs = _refine(learner)
-    for sets in (["refine.optimizer=adam"], ["refine.dtype=float64"]):
-        _, other = _refine(learner, *sets)
-        assert other["model_relative_cost_after"] < other["model_relative_cost_before"] - 1e-3, other
-        assert other["max_excess"] < 5e-3, other
-    assert lbfgs["evaluations"] >= 60 and lbfgs["optimizer"] == "lbfgs" and lbfgs["dtype"] == "float32"
+def test_float64_refines_too(learner):
+    """The other precision lowers the cost over the starts and keeps the constraint states too."""
+    _, f32 = _refine(learner)
+    _, f64 = _refine(learner, "refine.dtype=float64")
+    assert f64["model_relative_cost_after"] < f64["model_relative_cost_before"] - 1e-3, f64
+    assert f64["max_excess"] < 5e-3, f64
+    assert f32["evaluations"] >= 60 and f32["dtype"] == "float32" and f64["dtype"] == "float64"
 
 
 def test_the_starts_are_viable_states_and_their_shrunk_copies_or_a_users_list(learner, tmp_path):
-    x = start_states(learner.cstates, 64, torch.Generator().manual_seed(0))
+    x = start_states(learner, 64, torch.Generator().manual_seed(0))
     assert x.shape == (64, 2)
     pool = {tuple(row) for row in learner.cstates.tolist()}
     assert all(tuple(row) in pool for row in x[0::2].tolist())  # constraint states
@@ -154,7 +153,7 @@ def test_the_starts_are_viable_states_and_their_shrunk_copies_or_a_users_list(le
     path = tmp_path / "states.npy"
     mine = np.random.default_rng(0).uniform(-0.1, 0.1, (7, 2))
     np.save(path, mine)
-    assert np.array_equal(start_states(learner.cstates, 64, torch.Generator(), str(path)).numpy(), mine)
+    assert np.array_equal(start_states(learner, 64, torch.Generator(), str(path)).numpy(), mine)
     _, report = _refine(learner, f"refine.states_file={path}")
     assert report["starts"] == 7
     np.save(path, np.ones((3, 3)))

@@ -9,12 +9,11 @@ constraint by a penalty:
     J(x_0) = sum_{t < T} gamma^t U(x_t, u(x_t), 0)   (eq. (3), discounted as eq. (2)),
 
 x_{t+1} = f(x_t, u_t, 0), f the learner's model: eq. (67) model-based, the ensemble learned from D_M model-free
-(the analytic model is never called there). x in the penalty runs over the constraint states (the states the
-initial policy keeps, by the learner's own model or J_c) and as many buffer states inside the box (so that the
-states only SADP's policy keeps, as the kernel's corners, are held too). S: those of them that SADP's policy
-keeps (J_c <= tolerance; the kernel's edge, where the optimum rides the bound, among them), every second one
-shrunk towards the origin (``start_states``), or a user's own list. The relative form weighs a small state as
-much as a large one, so the gain near the origin is held where the utility's gradient vanishes. J_c(x) is
+(the analytic model is never called there). S: the constraint states (the states the initial policy keeps,
+by the learner's own model or J_c), every second one shrunk towards the origin (``start_states``), or a user's
+own list. The relative form weighs a small state as much as a large one, so the gain near the origin is held
+where the utility's gradient vanishes. x in the penalty runs over the constraint states and as many buffer
+states inside the box (so that the states only SADP's policy keeps, as the kernel's corners, are held too), J_c(x)
 the robust safe cost of eq. (64) by N_c-step rollouts through the same f (the max over the adversaries),
 bound(x) = max(tolerance, J_c of the returned policy): no state may end worse than the policy iteration left it.
 Model-free, J_c is not the J_c network: that is fitted to the closed loop of the policy iteration's last policy
@@ -23,7 +22,7 @@ does. Optionally on a wider actor distilled from SADP's first (``refine.hidden``
 active states a hair above their bound (the run reports how many and by how much); ``sadp-mf verify`` checks
 the result on the plant.
 
-The objective is deterministic, so L-BFGS (strong-Wolfe line search) is the default optimiser. Its history is
+The objective is deterministic, so L-BFGS (strong-Wolfe line search) is the optimiser. Its history is
 kept while the penalised states are re-chosen every ``refine.reselect`` iterations and restarted when a round
 makes no progress (the history of the earlier states then misleads it). The rollouts run in ``refine.dtype``
 (float32 by default) through the learned ensemble's mean folded into one wide net (nets.EnsembleMean); the
@@ -93,16 +92,17 @@ def discounted_costs(actor: Actor, model, utility, x0: torch.Tensor, w_dim: int,
     return gamma ** torch.arange(horizon, dtype=x0.dtype) @ U.reshape(horizon, -1)  # eq. (2), discounted
 
 
-def start_states(pool: torch.Tensor, n: int, gen: torch.Generator, states_file: str | None = None) -> torch.Tensor:
-    """The refinement's initial states, (n', n): a user's own list (``states_file``, a .npy of (N, n)), or n states
-    of ``pool`` (N, n) (refine_policy's: the constraint states that SADP's policy keeps by the learner's own
-    model), every second one shrunk towards the origin by a log-uniform factor in [0.01, 1] (the objective is
-    relative, so these hold the policy's gain near the origin as firmly as its braking at the edge)."""
-    dtype = pool.dtype
+def start_states(learner, n: int, gen: torch.Generator, states_file: str | None = None) -> torch.Tensor:
+    """The refinement's initial states, (n', n): a user's own list (``states_file``, a .npy of (N, n)), or n of the
+    constraint states (the states the initial policy keeps by the learner's own model or J_c: learner-viable),
+    every second one shrunk towards the origin by a log-uniform factor in [0.01, 1] (the objective is relative,
+    so these hold the policy's gain near the origin as firmly as its braking at the edge)."""
+    dtype = learner.cstates.dtype
     if states_file is not None:
         import numpy as np
 
         return torch.as_tensor(np.load(states_file, allow_pickle=False), dtype=dtype)
+    pool = learner.cstates
     x = pool[torch.randperm(pool.shape[0], generator=gen)[:n]].clone()
     shrink = torch.exp(torch.rand(x.shape[0] // 2, 1, generator=gen, dtype=dtype) * math.log(0.01))
     x[1::2] = x[1::2] * shrink[: x[1::2].shape[0]]
@@ -134,6 +134,8 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
         )
     else:
         actor = copy.deepcopy(sadp_actor)
+    starts_own = start_states(learner, r.starts, gen, r.states_file)
+    starts = starts_own.to(dtype)
     # the constraint states: the policy iteration's, which the initial policy keeps, and as many buffer states
     # inside the box, so that the states only SADP's policy keeps (the kernel's corners) are held too
     inside = learner.inside_states
@@ -145,27 +147,13 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
         """eq. (64) through the refinement's model, differentiable in the actor, for the box tightened to the
         refinement's tolerance (constraint.py: J_c <= tolerance then keeps h <= tolerance)."""
         advs = adversaries(c.adversary, actor, disturbance, w_bound)
-        return model_safe_cost(
-            x, actor, model, advs, learner.box, n_c=c.n_c, gamma_c=gamma_c, tau=tau, level=tolerance
-        )
-
-    with torch.no_grad():
-        jc_sadp = safe_cost(cstates, sadp_actor)
-        # of the buffer states, those SADP's policy keeps (by the learner's model): the others it does not keep
-        n_own = learner.cstates.shape[0]
-        keep = torch.cat([torch.ones(n_own, dtype=torch.bool), jc_sadp[n_own:] <= tolerance])
-        cstates, cstates_own, jc_sadp = cstates[keep], cstates_own[keep], jc_sadp[keep]
-        bound = torch.clamp(jc_sadp, min=tolerance)
-    # the starts: the constraint states SADP's policy keeps (the kernel's edge too, not only the initial policy's
-    # states), or the user's
-    kept = jc_sadp <= tolerance
-    starts_own = start_states(cstates_own[kept] if bool(kept.any()) else cstates_own, r.starts, gen, r.states_file)
-    starts = starts_own.to(dtype)
+        return model_safe_cost(x, actor, model, advs, learner.box, n_c=c.n_c, gamma_c=gamma_c, tau=tau, level=tolerance)
 
     def costs(actor: Actor) -> torch.Tensor:
         return discounted_costs(actor, model, learner.utility, starts, w_dim, r.horizon, p.gamma)
 
     with torch.no_grad():
+        bound = torch.clamp(safe_cost(cstates, sadp_actor), min=tolerance)
         reference = costs(sadp_actor).clamp(min=1e-12)  # SADP's cost from each start: the objective is relative
     start_actor = copy.deepcopy(actor).to(own_dtype)  # for the report: the start, in the learner's model
     near = torch.zeros(0, dtype=torch.long)
@@ -213,7 +201,8 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
         bar.update()
         if not torch.isfinite(loss):
             raise DivergenceError(
-                f"refinement evaluation {evals}: loss {float(loss)} (try refine.optimizer: adam, a smaller refine.lr)"
+                f"refinement evaluation {evals}: loss {float(loss)} (try refine.dtype: float64 or a smaller "
+                "refine.penalty)"
             )
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -221,39 +210,33 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
 
     try:
         keep_best()
-        if r.optimizer == "adam":
-            opt = torch.optim.Adam(actor.parameters(), lr=r.lr)
-            while evals < r.steps:
-                if evals % r.reselect == 0:
-                    keep_best()
-                    near = choose_near()
-                opt.step(closure)
-        else:  # L-BFGS with a strong-Wolfe line search, its curvature history kept across the re-choices
 
-            def lbfgs() -> torch.optim.LBFGS:
-                return torch.optim.LBFGS(
-                    actor.parameters(),
-                    lr=1.0,
-                    max_iter=max(2, r.reselect),
-                    history_size=r.history,
-                    line_search_fn="strong_wolfe",
-                )
+        # L-BFGS with a strong-Wolfe line search, its curvature history kept across the re-choices (Adam, tried,
+        # moves every weight at once and lifts held states above their bound: the smoke refinement returned its start)
+        def lbfgs() -> torch.optim.LBFGS:
+            return torch.optim.LBFGS(
+                actor.parameters(),
+                lr=1.0,
+                max_iter=max(2, r.reselect),
+                history_size=r.history,
+                line_search_fn="strong_wolfe",
+            )
 
-            opt, fresh = lbfgs(), True
-            first = next(actor.parameters())
-            while evals < r.steps:
-                near = choose_near()
-                opt.param_groups[0]["max_eval"] = r.steps - evals
-                start = float(opt.step(closure).detach())
-                keep_best()
-                # progress: the loss at the start of the round's last iteration below the round's start (a
-                # round has at least two iterations, so a round that gained only in its last is judged stalled)
-                if opt.state[first].get("prev_loss", start) < start - 1e-12:
-                    fresh = False
-                elif fresh:  # no progress from a fresh history: nothing left to gain
-                    break
-                else:  # no progress: the history of the earlier penalised states misleads it; restart it
-                    opt, fresh = lbfgs(), True
+        opt, fresh = lbfgs(), True
+        first = next(actor.parameters())
+        while evals < r.steps:
+            near = choose_near()
+            opt.param_groups[0]["max_eval"] = r.steps - evals
+            start = float(opt.step(closure).detach())
+            keep_best()
+            # progress: the loss at the start of the round's last iteration below the round's start (a
+            # round has at least two iterations, so a round that gained only in its last is judged stalled)
+            if opt.state[first].get("prev_loss", start) < start - 1e-12:
+                fresh = False
+            elif fresh:  # no progress from a fresh history: nothing left to gain
+                break
+            else:  # no progress: the history of the earlier penalised states misleads it; restart it
+                opt, fresh = lbfgs(), True
         keep_best()
     finally:
         bar.close()
@@ -277,7 +260,6 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
         x0_costs = [float(own_costs(a, x0)[0]) for a in (learner.actor, refined)]
     report = {
         "steps": r.steps,
-        "optimizer": r.optimizer,
         "evaluations": evals,
         "best_evaluation": best["evaluation"],  # the evaluations done when the returned actor was the current one
         "dtype": r.dtype,
