@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from sadp_mf.config import load_config
-from sadp_mf.errors import UserError
+from sadp_mf.errors import DivergenceError, UserError
 from sadp_mf.plants.auv import make_plant
 from sadp_mf.policy import save_module
 from sadp_mf.run import load_or_collect, train
@@ -66,11 +66,16 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as e:
         print(f"refine_again: error: {e}", file=sys.stderr)
         return 2
+    except DivergenceError as e:
+        print(f"refine_again: diverged: {e}", file=sys.stderr)
+        return 3
     o = v["optimality"]
     line = {
         "run": str(a.run),
         "sets": a.sets,
-        "refine": {k: report[k] for k in ("evaluations", "model_relative_cost_after", "max_excess", "seconds")},
+        "refine": {
+            k: report[k] for k in ("evaluations", "model_relative_cost_after", "max_excess", "stopped", "seconds")
+        },
         "failing": v["violations"],
         "states": a.states,
         **{k: round(100 * o[k], 2) for k in ("gap_mean", "gap_median", "gap_p90", "gap_max")},

@@ -134,6 +134,24 @@ def test_a_refinement_that_diverges_stops_with_a_divergence_error(learner, monke
         _refine(learner)
 
 
+def test_a_refinement_that_meets_a_non_finite_loss_later_returns_its_best(learner, monkeypatch):
+    """A line search's trial step may make the rollouts non-finite: after a finite evaluation the refinement
+    stops there and returns its best iterate, saying why, instead of failing the whole run."""
+    utility, calls = learner.utility, {"n": 0}
+
+    def late_nan(x, u, w):
+        calls["n"] += 1
+        out = utility(x, u, w)
+        return out * float("nan") if calls["n"] > 40 else out
+
+    monkeypatch.setattr(learner, "utility", late_nan)
+    actor, report = _refine(learner)
+    monkeypatch.setattr(learner, "utility", utility)
+    assert report["stopped"] is not None and "loss nan" in report["stopped"], report
+    assert report["evaluations"] < 60 and report["best_evaluation"] < report["evaluations"]
+    assert all(torch.isfinite(q).all() for q in actor.parameters())
+
+
 def test_float64_refines_too(learner):
     """The other precision lowers the cost over the starts and keeps the constraint states too."""
     _, f32 = _refine(learner)

@@ -208,6 +208,7 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
         loss.backward()
         return loss
 
+    stopped = None  # a non-finite loss after a finite best: the refinement stops there and returns its best
     try:
         keep_best()
 
@@ -238,6 +239,10 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
             else:  # no progress: the history of the earlier penalised states misleads it; restart it
                 opt, fresh = lbfgs(), True
         keep_best()
+    except DivergenceError as e:
+        if best["params"] is None:  # not one finite evaluation: nothing to return
+            raise
+        stopped = str(e)
     finally:
         bar.close()
     with torch.no_grad():  # the best actor by the whole objective
@@ -280,6 +285,7 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
         "penalised_states_last": int(near.numel()),
         "states_above_bound": int((excess > 0).sum()),
         "max_excess": float(excess.max()) if excess.numel() else 0.0,
+        "stopped": stopped,  # None, or why the refinement stopped before its steps (it returned its best)
         "seconds": time.perf_counter() - t0,
     }
     return refined, report
