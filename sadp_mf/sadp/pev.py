@@ -69,14 +69,26 @@ def evaluate_policy(
         if roll.x_boot is not None:
             boot = critic.features(roll.x_boot, actor(roll.x_boot), disturbance(roll.x_boot))
         v_prev = critic.head(features)
+
+    def target() -> torch.Tensor:
+        t = roll.ret.clone()  # Monte Carlo: no bootstrap
+        if roll.x_boot is not None:
+            t += gamma**n_p * critic.head(boot)  # eq. (44), V_{i,j-1} at x_{t+N_p}
+        return t
+
+    return inner_loop(critic, opt, features, v_prev, target, eps, max_iters, steps_per_iter, minibatch, gen)
+
+
+def inner_loop(critic, opt, features, v_prev, target, eps, max_iters, steps_per_iter, minibatch, gen) -> PEVResult:
+    """The inner iterations j of PEV: ``target()`` (evaluated without gradient, with the critic V_{i,j-1}) and a
+    regression of V_{i,j} on it (eqs. (43), (45)), until mean |V_{j+1} - V_j| < eps or max_iters iterations.
+    features (N, F) are the samples' fixed inputs, v_prev (N,) the critic's values on them before the loop."""
     residual, loss, j = float("inf"), float("nan"), 0
     for j in range(1, max_iters + 1):  # noqa: B007 - j is reported after the loop
         with torch.no_grad():
-            target = roll.ret.clone()  # Monte Carlo: no bootstrap
-            if roll.x_boot is not None:
-                target += gamma**n_p * critic.head(boot)  # eq. (44), V_{i,j-1} at x_{t+N_p}
-        batches = minibatches(target.shape[0], steps_per_iter, minibatch, gen)
-        loss = _regress(critic, opt, features, target, batches)  # eqs. (43), (45)
+            y = target()
+        batches = minibatches(y.shape[0], steps_per_iter, minibatch, gen)
+        loss = _regress(critic, opt, features, y, batches)  # eqs. (43), (45)
         with torch.no_grad():
             v = critic.head(features)
             residual = float((v - v_prev).abs().mean())

@@ -41,7 +41,7 @@ from sadp_mf.plants.base import Plant, StateBox
 from sadp_mf.problem import Utility
 from sadp_mf.sadp.adversary import Blocks, adversaries
 from sadp_mf.sadp.constraint import safe_cost
-from sadp_mf.sadp.pev import PEVResult, _regress, fit_constraint_cost, minibatches
+from sadp_mf.sadp.pev import PEVResult, fit_constraint_cost, inner_loop, minibatches
 from sadp_mf.sadp.rollout import Rollouts
 
 
@@ -179,20 +179,12 @@ def evaluate_on_episodes(
         xn = x[:, 1:].reshape(E * T, n)
         next_feats = critic.features(xn, actor(xn), disturbance(xn))
         v_prev = critic.head(feats)
-    residual, loss, j = float("inf"), float("nan"), 0
-    for j in range(1, max_iters + 1):  # noqa: B007 - j is reported after the loop
-        with torch.no_grad():
-            v_next = critic.head(next_feats).reshape(E, T)  # V_{i,j-1}(x_{t+1}, u_i, w_i)
-            target = lambda_returns(episodes[KEYS.U], v_next, gamma, lam).reshape(E * T)  # eqs. (40), (44)
-        batches = minibatches(E * T, steps_per_iter, minibatch, gen)
-        loss = _regress(critic, opt, feats, target, batches)  # eqs. (43), (45)
-        with torch.no_grad():
-            v = critic.head(feats)
-            residual = float((v - v_prev).abs().mean())
-            v_prev = v
-        if residual < eps:
-            break
-    return PEVResult(j, residual, loss)
+
+    def target() -> torch.Tensor:
+        v_next = critic.head(next_feats).reshape(E, T)  # V_{i,j-1}(x_{t+1}, u_i, w_i)
+        return lambda_returns(episodes[KEYS.U], v_next, gamma, lam).reshape(E * T)  # eqs. (40), (44)
+
+    return inner_loop(critic, opt, feats, v_prev, target, eps, max_iters, steps_per_iter, minibatch, gen)
 
 
 def constraint_windows(episodes: TensorDict, box: StateBox, n_c: int) -> Rollouts:
