@@ -17,8 +17,9 @@ ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "experiments" / "smoke.yaml"
 
 
-def cli_main(capsys, *args):
-    """``sadp-mf ARGS...`` in this process (no interpreter start): (exit code, stdout, stderr)."""
+def _exit_code(args) -> int:
+    """``sadp-mf ARGS...`` in this process: its exit code. Any exception other than SystemExit (what a traceback
+    would show in a separate process) propagates and fails the test."""
     import sys
 
     from sadp_mf.cli import main
@@ -26,13 +27,29 @@ def cli_main(capsys, *args):
     argv, sys.argv = sys.argv, ["sadp-mf", *map(str, args)]
     try:
         main()
-        code = 0
+        return 0
     except SystemExit as e:
-        code = e.code if isinstance(e.code, int) else 1
+        return e.code if isinstance(e.code, int) else 1
     finally:
         sys.argv = argv
+
+
+def cli_main(capsys, *args):
+    """``sadp-mf ARGS...`` in this process (no interpreter start): (exit code, stdout, stderr)."""
+    code = _exit_code(args)
     captured = capsys.readouterr()
     return code, captured.out, captured.err
+
+
+def cli_run(*args):
+    """``cli_main`` without capsys (a module-scoped fixture has none): the output captured here."""
+    import contextlib
+    import io
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = _exit_code(args)
+    return code, out.getvalue(), err.getvalue()
 
 
 @pytest.fixture
