@@ -1,7 +1,13 @@
-"""Smoke runs of the CLI entry points; user mistakes exit 2 with one line and no traceback."""
+"""Smoke runs of the CLI entry points; user mistakes exit 2 with one line and no traceback.
 
+One test runs the installed commands in processes of their own (``python -m sadp_mf.cli`` and the ``sadp-mf``
+script); the others call the CLI in this process (``cli_main``): the same exit codes and output without an
+interpreter start each, and an exception that escapes it (a traceback in a process) fails the test."""
+
+import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -9,47 +15,44 @@ import pytest
 
 from sadp_mf.plants.auv_model import eq67
 
-from .conftest import SMOKE
+from .conftest import SMOKE, cli_main
 
 
-def _cli(*args, cwd=None):
-    return subprocess.run(
-        [sys.executable, "-m", "sadp_mf.cli", *map(str, args)],
-        capture_output=True,
-        text=True,
-        cwd=cwd,
-        timeout=300,
-    )
+def _installed_script() -> str:
+    """The ``sadp-mf`` console script of this interpreter's environment (pip install -e . puts it there)."""
+    found = shutil.which("sadp-mf", path=str(Path(sys.executable).parent)) or shutil.which("sadp-mf")
+    assert found, f"no sadp-mf script beside {sys.executable} or on PATH: install the package (pip install -e .)"
+    return found
 
 
 @pytest.mark.slow  # CLI subprocesses
 def test_collect_and_info(tmp_path):
     out = tmp_path / "d.h5"
-    res = _cli("collect", SMOKE, "--out", out, "--transitions", 500, "--seed", 3)
+    cmd = [sys.executable, "-m", "sadp_mf.cli", "collect", SMOKE, "--out", out, "--transitions", 500, "--seed", 3]
+    res = subprocess.run(list(map(str, cmd)), capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     with h5py.File(out) as f:
         assert f["x"].shape == (500, 2) and f.attrs["seed"] == 3
         err = np.abs(eq67(f["x"][...], f["u"][...], f["w"][...]) - f["x_next"][...])
         assert err[:, 0].max() < 5e-3 and err[:, 1].max() < 2e-3
     assert (tmp_path / "d.config.yaml").is_file()
-    res = _cli("info", out)
-    assert res.returncode == 0 and "transitions  500" in res.stdout
+    res = subprocess.run([_installed_script(), "info", str(out)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0 and "transitions  500" in res.stdout, res.stderr
 
 
-@pytest.mark.slow  # CLI subprocesses
-def test_collect_refuses_to_overwrite(tmp_path):
+def test_collect_refuses_to_overwrite(capsys, tmp_path):
     out = tmp_path / "d.h5"
-    assert _cli("collect", SMOKE, "--out", out, "--transitions", 20).returncode == 0
+    assert cli_main(capsys, "collect", SMOKE, "--out", out, "--transitions", 20)[0] == 0
     before = out.read_bytes()
-    res = _cli("collect", SMOKE, "--out", out, "--transitions", 20)
-    assert res.returncode == 2
-    assert res.stderr.strip().count("\n") == 0 and "--force" in res.stderr and "Traceback" not in res.stderr
+    code, _, err = cli_main(capsys, "collect", SMOKE, "--out", out, "--transitions", 20)
+    assert code == 2
+    assert err.strip().count("\n") == 0 and "--force" in err and "Traceback" not in err
     assert out.read_bytes() == before
-    assert _cli("collect", SMOKE, "--out", out, "--transitions", 20, "--force", "--seed", 1).returncode == 0
+    assert cli_main(capsys, "collect", SMOKE, "--out", out, "--transitions", 20, "--force", "--seed", 1)[0] == 0
+    assert out.read_bytes() != before
 
 
-@pytest.mark.slow  # CLI subprocesses
-def test_user_mistakes_exit_2_with_one_line(tmp_path):
+def test_user_mistakes_exit_2_with_one_line(capsys, tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("problem:\n  gamma: 2\n")
     (tmp_path / "junk.h5").write_bytes(b"junk")
@@ -63,19 +66,20 @@ def test_user_mistakes_exit_2_with_one_line(tmp_path):
         ("bench", "--only", "latency", "--set", "constraint.steps=2"),  # --set is the PI-iteration benchmark's
     ]
     for args in cases:
-        res = _cli(*args)
-        assert res.returncode == 2, (args, res.stderr)
-        lines = [ln for ln in res.stderr.splitlines() if ln.startswith("sadp-mf: error:")]
-        assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+        code, _, err = cli_main(capsys, *args)
+        assert code == 2, (args, err)
+        lines = [ln for ln in err.splitlines() if ln.startswith("sadp-mf: error:")]
+        assert len(lines) == 1 and "Traceback" not in err, err
+    assert not (tmp_path / "x.h5").exists()
 
 
-@pytest.mark.slow  # trains a smoke run
-def test_run_refuses_a_buffer_of_another_plant(tmp_path):
+def test_run_refuses_a_buffer_of_another_plant(capsys, tmp_path):
     # D_M collected on a plant with scaled damping is not data of the nominal plant: refused, exit 2, one line
     buf = tmp_path / "other.h5"
-    res = _cli("collect", SMOKE, "--out", buf, "--transitions", 200, "--set", "plant.overrides.damping_scale=0.7")
-    assert res.returncode == 0, res.stderr
-    res = _cli("run", SMOKE, "--out", tmp_path / "run", "--set", f"data.buffer={buf}")
-    assert res.returncode == 2, res.stderr
-    assert "plant_xml_digest" in res.stderr and res.stderr.strip().count("\n") == 0
-    assert "Traceback" not in res.stderr
+    sets = ("--set", "plant.overrides.damping_scale=0.7")
+    code, _, err = cli_main(capsys, "collect", SMOKE, "--out", buf, "--transitions", 200, *sets)
+    assert code == 0, err
+    code, _, err = cli_main(capsys, "run", SMOKE, "--out", tmp_path / "run", "--set", f"data.buffer={buf}")
+    assert code == 2, err
+    assert "plant_xml_digest" in err and err.strip().count("\n") == 0
+    assert "Traceback" not in err
