@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -12,16 +10,10 @@ import yaml
 
 from sadp_mf.compare import ROW_KEYS, is_mpc
 
-from .conftest import SMOKE
+from .conftest import SMOKE, cli_main, cli_run
 
 FILES = ("compare.json", "compare.md", "robustness.md", "table2.md", "manifest.json", "latency.npz")
 FIGURES = ("fig3.png", "fig4.png", "fig5.png", "fig6.png", "fig7.png")
-
-
-def _cli(*args) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "sadp_mf.cli", *map(str, args)], capture_output=True, text=True, timeout=300
-    )
 
 
 def _mpc_yaml(directory: Path) -> Path:
@@ -33,17 +25,20 @@ def _mpc_yaml(directory: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def compared(tmp_path_factory) -> tuple[Path, Path, subprocess.CompletedProcess]:
+def compared(tmp_path_factory) -> tuple[Path, Path, tuple[int, str, str]]:
+    """``sadp-mf compare smoke.yaml smoke_mpc.yaml`` in this process: (DIR, the MPC config, (exit code, stdout,
+    stderr))."""
     tmp = tmp_path_factory.mktemp("compare")
     mpc = _mpc_yaml(tmp)
     out = tmp / "out"
-    return out, mpc, _cli("compare", SMOKE, mpc, "--out", out)
+    return out, mpc, cli_run("compare", SMOKE, mpc, "--out", out)
 
 
 @pytest.mark.slow  # trains smoke runs
 def test_compare_writes_rows_tables_and_figures(compared):
-    out, _, res = compared
-    assert res.returncode == 0, res.stderr
+    out, _, (code, stdout, err) = compared
+    assert code == 0, err
+    assert "| smoke_mpc | mpc |" in stdout and f"wrote 2 rows to {out}" in stdout
     rows = json.loads((out / "compare.json").read_text())["rows"]
     assert [r["config"] for r in rows] == ["smoke", "smoke_mpc"]
     for r in rows:
@@ -63,12 +58,12 @@ def test_compare_writes_rows_tables_and_figures(compared):
 
 
 @pytest.mark.slow  # trains smoke runs
-def test_compare_reuses_a_run_directory(compared, tmp_path):
-    out, _, res = compared
-    assert res.returncode == 0, res.stderr
+def test_compare_reuses_a_run_directory(capsys, compared, tmp_path):
+    out, _, (code, _, err) = compared
+    assert code == 0, err
     again = tmp_path / "again"
-    res = _cli("compare", SMOKE, "--out", again, "--reuse", out / "smoke")
-    assert res.returncode == 0, res.stderr
+    code, _, err = cli_main(capsys, "compare", SMOKE, "--out", again, "--reuse", out / "smoke")
+    assert code == 0, err
     (row,) = json.loads((again / "compare.json").read_text())["rows"]
     (first,) = [r for r in json.loads((out / "compare.json").read_text())["rows"] if r["config"] == "smoke"]
     assert row["closed_loop_discounted"] == first["closed_loop_discounted"]
@@ -77,7 +72,7 @@ def test_compare_reuses_a_run_directory(compared, tmp_path):
 
 
 @pytest.mark.slow  # trains smoke runs
-def test_compare_user_mistakes_exit_2_with_one_line(compared, tmp_path):
+def test_compare_user_mistakes_exit_2_with_one_line(capsys, compared, tmp_path):
     out, mpc, _ = compared
     bad = tmp_path / "not_a_run"
     bad.mkdir()
@@ -93,12 +88,12 @@ def test_compare_user_mistakes_exit_2_with_one_line(compared, tmp_path):
         ("compare", SMOKE, "--out", out),  # non-empty without --force
     ]
     for args in cases:
-        res = _cli(*args)
-        assert res.returncode == 2, (args, res.stderr)
-        assert res.stderr.startswith("sadp-mf: error: ") and res.stderr.strip().count("\n") == 0, res.stderr
-        assert "Traceback" not in res.stderr
+        code, _, err = cli_main(capsys, *args)
+        assert code == 2, (args, err)
+        assert err.startswith("sadp-mf: error: ") and err.strip().count("\n") == 0, err
+        assert "Traceback" not in err
     assert not any((tmp_path / f"o{k}").exists() for k in range(1, 6))
-    assert "--force" in _cli("compare", SMOKE, "--out", out).stderr
+    assert "--force" in cli_main(capsys, "compare", SMOKE, "--out", out)[2]
 
 
 def test_mpc_rule():
