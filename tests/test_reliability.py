@@ -15,15 +15,12 @@ from safetensors.numpy import load_file
 from sadp_mf.errors import UserError
 from sadp_mf.sadp.checkpoint import CHECKPOINT, load_checkpoint
 
-from .conftest import SMOKE, smoke_learner
+from .conftest import SMOKE, cli_main, cli_run, smoke_learner
 
 pytestmark = pytest.mark.slow  # trains smoke runs
 
-SETS = ["--set", "training.pi_iterations=8"]
-
-
-def _cli(*args, **kw):
-    return [sys.executable, "-m", "sadp_mf.cli", *map(str, args)]
+PI = 5  # PI iterations of the runs here: the kill lands after iteration 2 and before the last (a window of 3)
+SETS = ["--set", f"training.pi_iterations={PI}"]
 
 
 def _same_policy(a, b):
@@ -33,55 +30,75 @@ def _same_policy(a, b):
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
+    """``sadp-mf run smoke.yaml`` with PI iterations, in this process (the runs compared with it are in this
+    process and in another one)."""
     out = tmp_path_factory.mktemp("ref") / "run"
-    res = subprocess.run(_cli("run", SMOKE, "--out", out, *SETS), capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stderr
+    code, _, err = cli_run("run", SMOKE, "--out", out, *SETS)
+    assert code == 0, err
+    assert load_checkpoint(out)["iteration"] == PI  # not converged early: every iteration ran
     return out
 
 
-def test_runs_are_deterministic(reference, tmp_path):
+def test_runs_are_deterministic(capsys, reference, tmp_path):
     out = tmp_path / "again"
-    assert subprocess.run(_cli("run", SMOKE, "--out", out, *SETS), capture_output=True, timeout=600).returncode == 0
+    code, _, err = cli_main(capsys, "run", SMOKE, "--out", out, *SETS)
+    assert code == 0, err
     assert _same_policy(reference, out)
 
 
-def test_resume_after_kill_9_gives_the_same_policy(reference, tmp_path):
-    # killed with the J_c fit in its worker process, resumed without it (a result-neutral key, left out of the
-    # config digest): the same policy as the reference, which never had it
+def _iteration_when_changed(out, seen):
+    """The checkpoint's PI iteration if DIR/checkpoint.pt was replaced since ``seen`` (its last stat), else None."""
+    try:
+        st = os.stat(out / CHECKPOINT)
+    except FileNotFoundError:
+        return None
+    key = (st.st_ino, st.st_mtime_ns, st.st_size)
+    if key == seen.get("key"):
+        return None
+    seen["key"] = key
+    try:
+        return load_checkpoint(out)["iteration"]
+    except UserError:  # replaced again while it was read
+        seen.clear()
+        return None
+
+
+def test_resume_after_kill_9_gives_the_same_policy(capsys, reference, tmp_path):
+    # killed (in a process of its own) with the J_c fit in its worker process, resumed (in this process) without
+    # it (a result-neutral key, left out of the config digest): the same policy as the reference, which never had it
     sets = [*SETS, "--set", "training.constraint_worker=true"]
     out = tmp_path / "killed"
-    proc = subprocess.Popen(
-        _cli("run", SMOKE, "--out", out, *sets), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-    )
-    deadline = time.time() + 300
-    while time.time() < deadline:  # kill it in the middle of training, after at least two PI iterations
-        try:
-            if load_checkpoint(out)["iteration"] >= 2:
+    cmd = [sys.executable, "-m", "sadp_mf.cli", "run", str(SMOKE), "--out", str(out), *sets]
+    log = (tmp_path / "stderr").open("w+")
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log)
+    deadline, seen, it = time.time() + 300, {}, None
+    try:  # kill it in the middle of training, after at least two PI iterations
+        while time.time() < deadline and proc.poll() is None:
+            it = _iteration_when_changed(out, seen)
+            if it is not None and it >= 2:
                 break
-        except UserError:
-            pass
-        time.sleep(0.02)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+            time.sleep(0.01)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    log.seek(0)
+    assert proc.returncode == -signal.SIGKILL, f"the run ended before it was killed: {log.read()[-2000:]}"
     it = load_checkpoint(out)["iteration"]
-    assert 2 <= it < 8 and not (out / "metrics.json").exists()  # killed in the middle of training
-    res = subprocess.run(
-        _cli("run", SMOKE, "--out", out, "--resume", *SETS), capture_output=True, text=True, timeout=600
-    )
-    assert res.returncode == 0, res.stderr
+    assert 2 <= it < PI and not (out / "metrics.json").exists()  # killed in the middle of training
+    code, _, err = cli_main(capsys, "run", SMOKE, "--out", out, "--resume", *SETS)
+    assert code == 0, err
     assert _same_policy(reference, out)
 
 
-def test_existing_run_is_not_overwritten_and_resume_needs_same_config(reference, tmp_path):
-    res = subprocess.run(_cli("run", SMOKE, "--out", reference, *SETS), capture_output=True, text=True, timeout=600)
-    assert res.returncode == 2 and "--resume" in res.stderr
-    res = subprocess.run(
-        _cli("run", SMOKE, "--out", reference, "--resume", "--set", "training.pi_iterations=9"),
-        capture_output=True,
-        text=True,
-        timeout=600,
+def test_existing_run_is_not_overwritten_and_resume_needs_same_config(capsys, reference):
+    before = (reference / "policy.safetensors").read_bytes()
+    code, _, err = cli_main(capsys, "run", SMOKE, "--out", reference, *SETS)
+    assert code == 2 and "--resume" in err and err.strip().count("\n") == 0, err
+    code, _, err = cli_main(
+        capsys, "run", SMOKE, "--out", reference, "--resume", "--set", f"training.pi_iterations={PI + 1}"
     )
-    assert res.returncode == 2 and "config differs" in res.stderr
+    assert code == 2 and "config differs" in err and err.strip().count("\n") == 0, err
+    assert (reference / "policy.safetensors").read_bytes() == before
 
 
 def test_tampered_checkpoint_is_refused(tmp_path):
