@@ -1,7 +1,6 @@
 """SADP end to end with short budgets: mode separation, the run directory, the deployed policy."""
 
 import json
-import subprocess
 import sys
 
 import numpy as np
@@ -15,7 +14,7 @@ from sadp_mf.plants import auv_model
 from sadp_mf.policy import load_file_policy
 from sadp_mf.run import run_experiment
 
-from .conftest import SMOKE, smoke_learner
+from .conftest import SMOKE, cli_main, smoke_learner
 
 pytestmark = pytest.mark.slow  # trains smoke runs
 
@@ -124,16 +123,12 @@ def test_model_based_uses_the_analytic_model(monkeypatch, tmp_path):
         run_experiment(cfg, tmp_path / "run2")
 
 
-def test_run_directory_metrics_and_policy(tmp_path):
+def test_run_directory_metrics_and_policy(capsys, tmp_path):
     out = tmp_path / "run"
-    res = subprocess.run(
-        [sys.executable, "-m", "sadp_mf.cli", "run", str(SMOKE), "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert res.returncode == 0, res.stderr
+    code, stdout, err = cli_main(capsys, "run", SMOKE, "--out", out)
+    assert code == 0, err
     m = json.loads((out / "metrics.json").read_text())
+    assert json.loads(stdout.splitlines()[0])["closed_loop_discounted"] == m["closed_loop_discounted"]
     for key in (
         "mode",
         "closed_loop_cost",
@@ -156,13 +151,10 @@ def test_run_directory_metrics_and_policy(tmp_path):
     u = policy(x)
     assert u.shape == (64, 1) and u.dtype == np.float64 and np.abs(u).max() <= 0.79
     np.testing.assert_allclose(policy(np.zeros((1, 2))), 0.0, atol=1e-12)  # u(0) = 0 by construction
-    again = subprocess.run(
-        [sys.executable, "-m", "sadp_mf.cli", "run", str(SMOKE), "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert again.returncode == 2 and "--force" in again.stderr  # no silent overwrite
+    before = (out / "policy.safetensors").read_bytes()
+    code, _, err = cli_main(capsys, "run", SMOKE, "--out", out)
+    assert code == 2 and "--force" in err and err.strip().count("\n") == 0  # no silent overwrite
+    assert (out / "policy.safetensors").read_bytes() == before
 
 
 def test_deployed_policy_matches_torch_actor(tmp_path):
