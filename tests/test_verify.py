@@ -1,8 +1,6 @@
 """The robust viability kernel (sadp_mf.viability) and the closed-loop Monte-Carlo check ``sadp-mf verify``."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -13,7 +11,7 @@ from sadp_mf.plants.auv import make_plant
 from sadp_mf.verify import clopper_pearson_upper, verify_run
 from sadp_mf.viability import monotonicity_gap, viable_kernel
 
-from .conftest import SMOKE
+from .conftest import SMOKE, cli_main
 
 BOX = 0.348
 U_BAR = 0.79
@@ -190,17 +188,13 @@ def test_verify_run_refuses_user_mistakes(run_dir, tmp_path):
     assert rep["states"] == 5  # an iterate of the run, by its path inside the run directory
 
 
-def _cli(*args):
-    return subprocess.run(
-        [sys.executable, "-m", "sadp_mf.cli", "verify", *map(str, args)], capture_output=True, text=True, timeout=300
-    )
-
-
 @pytest.mark.slow  # trains a smoke run
-def test_verify_cli(run_dir, tmp_path):
-    res = _cli(run_dir, "--states", 16, "--steps", 10, "--disturbance", "worst", "--seed", 1)
-    assert res.returncode == 0, res.stderr
-    rep = json.loads(res.stdout)
+def test_verify_cli(capsys, run_dir, tmp_path):
+    code, out, err = cli_main(
+        capsys, "verify", run_dir, "--states", 16, "--steps", 10, "--disturbance", "worst", "--seed", 1
+    )
+    assert code == 0, err
+    rep = json.loads(out)
     assert set(rep) == KEYS and rep["states"] == 16 and rep["disturbance"] == "worst"
     for args in (
         (run_dir, "--disturbance", "wind:3"),
@@ -209,7 +203,7 @@ def test_verify_cli(run_dir, tmp_path):
         (run_dir, "--states", 0),
         (run_dir, "--kernel", "model"),  # a model-free run
     ):
-        res = _cli(*args)
-        assert res.returncode == 2, (args, res.stderr)
-        lines = res.stderr.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith("sadp-mf: error:"), res.stderr
+        code, _, err = cli_main(capsys, "verify", *args)
+        assert code == 2, (args, err)
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("sadp-mf: error:"), err
