@@ -3,7 +3,6 @@
 import re
 import shutil
 import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -22,6 +21,8 @@ from sadp_mf.export import (
 )
 from sadp_mf.nets import Actor
 from sadp_mf.policy import POLICY_FILE, load_policy, save_module
+
+from .conftest import cli_main
 
 CASES = {  # name: (hidden widths, activation)
     "relu-64-64": ([64, 64], "relu"),
@@ -151,15 +152,17 @@ def test_export_user_mistakes(runs, tmp_path):
         export_policy(bare, "c", tmp_path / "q.c")
 
 
-def test_cli_export_writes_once_and_refuses_to_overwrite(runs, tmp_path):
+def test_cli_export_writes_once_and_refuses_to_overwrite(capsys, runs, tmp_path):
     out = tmp_path / "c" / "policy.c"
-    cmd = [sys.executable, "-m", "sadp_mf.cli", "export", str(runs["elu-16"]), "--format", "c", "--out", str(out)]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-    assert res.returncode == 0, res.stderr
-    assert out.is_file() and out.with_suffix(".h").is_file() and "wrote" in res.stdout
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-    assert res.returncode == 2 and "Traceback" not in res.stderr
-    assert res.stderr.strip().count("\n") == 0 and res.stderr.startswith("sadp-mf: error: ")
+    args = ("export", runs["elu-16"], "--format", "c", "--out", out)
+    code, stdout, err = cli_main(capsys, *args)
+    assert code == 0, err
+    assert out.is_file() and out.with_suffix(".h").is_file() and "wrote" in stdout
+    before = out.read_bytes()
+    code, _, err = cli_main(capsys, *args)
+    assert code == 2 and "Traceback" not in err
+    assert err.strip().count("\n") == 0 and err.startswith("sadp-mf: error: ")
+    assert out.read_bytes() == before
 
 
 @needs_onnx
