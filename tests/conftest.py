@@ -13,6 +13,12 @@ if "SADP_MF_CACHE" not in os.environ:  # the optimality references of the tests 
 
 from sadp_mf.config import load_config  # noqa: E402
 
+# one torch thread, as every run sets it (training.threads: 1): the learners built in this process (smoke_learner)
+# otherwise take torch's default, a thread per core, until the first run of the session sets 1 - a test's speed
+# depended on the tests before it, and with the cores shared (another job, a busy CI machine) torch's spinning
+# threads made a smoke learner several times slower (measured 23 s against 4 s)
+torch.set_num_threads(1)
+
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "experiments" / "smoke.yaml"
 
