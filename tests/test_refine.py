@@ -43,19 +43,28 @@ def model_free_learner():
     return smoke_learner([])
 
 
+@pytest.fixture(scope="module")
+def refined(learner, model_free_learner):
+    """``_refine`` with the default settings, once per mode for the tests that need it: {mode: (learner, its
+    actor's parameters before, the refined actor, the report)}. The model-free refinement's constraint is the
+    learned model's rollouts: it runs with the J_c network's forward replaced by a failure (never asked)."""
+
+    def boom(*a, **k):
+        raise AssertionError("the refinement called the J_c network")
+
+    out = {}
+    for mode, lrn in (("model_based", learner), ("model_free", model_free_learner)):
+        before = [p.detach().clone() for p in lrn.actor.parameters()]
+        with pytest.MonkeyPatch.context() as mp:
+            if mode == "model_free":
+                mp.setattr(lrn.jc_net, "forward", boom)
+            out[mode] = (lrn, before, *_refine(lrn))
+    return out
+
+
 @pytest.mark.parametrize("mode", ["model_based", "model_free"])
-def test_refinement_lowers_the_cost_over_its_starts_and_keeps_the_constraint_states(
-    learner, model_free_learner, mode, monkeypatch
-):
-    learner = learner if mode == "model_based" else model_free_learner
-    if mode == "model_free":  # its constraint is the learned model's rollouts: the J_c network is never asked
-
-        def boom(*a, **k):
-            raise AssertionError("the refinement called the J_c network")
-
-        monkeypatch.setattr(learner.jc_net, "forward", boom)
-    before = [p.detach().clone() for p in learner.actor.parameters()]
-    actor, report = _refine(learner)
+def test_refinement_lowers_the_cost_over_its_starts_and_keeps_the_constraint_states(refined, mode):
+    learner, before, actor, report = refined[mode]
     assert report["model_relative_cost_after"] < report["model_relative_cost_before"] - 1e-3, report
     assert report["model_relative_cost_before"] == pytest.approx(1.0, abs=1e-6)  # no hidden: SADP's actor itself
     tol = learner.cfg.constraint.tolerance
@@ -71,9 +80,9 @@ def test_refinement_lowers_the_cost_over_its_starts_and_keeps_the_constraint_sta
     assert "learned model" in report["constraint"] if mode == "model_free" else "eq. (67)" in report["constraint"]
 
 
-def test_the_refinements_own_tolerance_sets_its_bound(model_free_learner):
+def test_the_refinements_own_tolerance_sets_its_bound(model_free_learner, refined):
     learner = model_free_learner
-    _, default = _refine(learner)
+    *_, default = refined["model_free"]
     actor, tighter = _refine(learner, "refine.tolerance=-0.05")
     assert default["tolerance"] == learner.cfg.constraint.tolerance and tighter["tolerance"] == -0.05
     with torch.no_grad():  # the tighter box's J_c (level -0.05) is what the refined policy keeps at its bound
@@ -83,8 +92,8 @@ def test_the_refinements_own_tolerance_sets_its_bound(model_free_learner):
     assert float(excess.max()) <= tighter["max_excess"] + 1e-12 and tighter["max_excess"] < 5e-3
 
 
-def test_without_the_penalty_the_refinement_leaves_the_constraint_states(learner):
-    _, kept = _refine(learner)
+def test_without_the_penalty_the_refinement_leaves_the_constraint_states(learner, refined):
+    *_, kept = refined["model_based"]
     _, free = _refine(learner, "refine.penalty=1e-9")
     assert free["model_relative_cost_after"] < kept["model_relative_cost_after"]
     assert free["states_above_bound"] > kept["states_above_bound"] and free["max_excess"] > 10 * max(
@@ -152,9 +161,9 @@ def test_a_refinement_that_meets_a_non_finite_loss_later_returns_its_best(learne
     assert all(torch.isfinite(q).all() for q in actor.parameters())
 
 
-def test_float64_refines_too(learner):
+def test_float64_refines_too(learner, refined):
     """The other precision lowers the cost over the starts and keeps the constraint states too."""
-    _, f32 = _refine(learner)
+    *_, f32 = refined["model_based"]
     _, f64 = _refine(learner, "refine.dtype=float64")
     assert f64["model_relative_cost_after"] < f64["model_relative_cost_before"] - 1e-3, f64
     assert f64["max_excess"] < 5e-3, f64
