@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
@@ -36,11 +36,13 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 
 from sadp_mf.config import Config, DisturbanceSpec, config_digest, load_config
+from sadp_mf.data.disturbance import disturbance_samples
 from sadp_mf.errors import UserError
+from sadp_mf.policy import load_policy, read_metrics
+from sadp_mf.verify import load_run_config
 
 if TYPE_CHECKING:  # heavy imports (MuJoCo, CasADi) only where used
     from sadp_mf.baselines.mpc import MPCController
-    from sadp_mf.evaluate import Trajectory
 
 ROW_KEYS = (
     "config",
@@ -101,9 +103,6 @@ def kind_of(cfg: Config, source: Path) -> Kind:
 
 def _load_reused(directory: Path) -> tuple[Config, dict]:
     """Config and metrics of a --reuse directory; UserError if it is not a finished run."""
-    from sadp_mf.policy import load_policy, read_metrics
-    from sadp_mf.verify import load_run_config
-
     if not directory.is_dir():
         raise UserError(f"--reuse {directory}: run directory not found")
     cfg = load_run_config(directory)
@@ -171,62 +170,10 @@ def plan(configs: Sequence[Path], out: Path, reuse: Sequence[Path] = (), *, forc
 # closed loops
 
 
-class ReplayProcess:
-    """A disturbance process that replays a fixed sequence: w_t = W[:, t] (W: (B, T, 1)), for common random
-    numbers across controllers."""
-
-    def __init__(self, W: np.ndarray):
-        self.W = np.asarray(W, dtype=np.float64)
-        self.t = 0
-
-    def __call__(self, x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        if x.shape[0] != self.W.shape[0] or self.t >= self.W.shape[1]:
-            raise ValueError(f"replay of {self.W.shape} asked for batch {x.shape[0]} at step {self.t}")
-        w = self.W[:, self.t]
-        self.t += 1
-        return w
-
-
-def disturbance_samples(spec: DisturbanceSpec, runs: int, steps: int, seed: int) -> np.ndarray:
-    """Seeded samples (runs, steps, 1) of a uniform or Gaussian spec; the same for every controller."""
-    rng = np.random.default_rng([seed, {"uniform": 0, "gauss": 1}[spec.kind]])
-    if spec.kind == "uniform":
-        return rng.uniform(-spec.amplitude, spec.amplitude, size=(runs, steps, 1))
-    return rng.normal(0.0, math.sqrt(spec.variance), size=(runs, steps, 1))
-
-
-def roll(
-    cfg: Config,
-    policy: Callable[[np.ndarray], np.ndarray],
-    W: np.ndarray | None = None,
-    steps: int | None = None,
-    *,
-    x0: Sequence[float] | np.ndarray | None = None,
-) -> Trajectory:
-    """Closed loop(s) of ``policy`` on the MuJoCo plant from x0 (default cfg.problem.x0), no disturbance or the
-    replayed samples W (B, >= steps, 1); B = 1 without W. Returns the Trajectory."""
-    from sadp_mf.data.disturbance import make_process
-    from sadp_mf.evaluate import closed_loop
-    from sadp_mf.plants.auv import make_plant
-
-    steps = cfg.eval_steps if steps is None else steps
-    x = np.atleast_2d(np.asarray(cfg.problem.x0 if x0 is None else x0, dtype=np.float64))
-    if W is None:
-        process = make_process(DisturbanceSpec(kind="none"))
-    else:
-        process = ReplayProcess(W[:, :steps])
-        x = np.repeat(x[:1], W.shape[0], axis=0)
-    plant = make_plant(cfg, threads=1 if x.shape[0] == 1 else None)
-    try:
-        return closed_loop(plant, policy, x, steps, cfg=cfg, disturbance=process, rng=np.random.default_rng(cfg.seed))
-    finally:
-        plant.close()
-
-
 def sadp_latency(entry: Entry, steps: int = LATENCY_STEPS) -> np.ndarray:
     """Seconds per control computation of the deployed policy (``load_policy``) at batch 1, one per step of a
     ``steps``-step closed loop from x0 with no disturbance; one untimed call before (first-call effects)."""
-    from sadp_mf.policy import load_policy
+    from sadp_mf.evaluate import roll  # torch, MuJoCo, CasADi where used: plan() tells a user's mistake in < 1 s
 
     policy = load_policy(entry.run_dir)
     policy(np.atleast_2d(np.asarray(entry.cfg.problem.x0, dtype=np.float64)))
@@ -244,7 +191,7 @@ def mpc_evaluation(cfg: Config) -> tuple[dict, np.ndarray]:
     """MPC in closed loop from x0, ``eval_steps`` steps, no disturbance: (metrics, latency in seconds per step).
 
     One untimed solve from x0 before, then ``reset()`` (the timed loop starts cold, as a deployment would)."""
-    from sadp_mf.evaluate import metrics
+    from sadp_mf.evaluate import metrics, roll
 
     mpc = mpc_controller(cfg)
     mpc(np.asarray(cfg.problem.x0, dtype=np.float64))
@@ -322,8 +269,7 @@ def robustness(entries: Sequence[Entry], runs: int = ROBUST_RUNS, seed: int = 0)
     N(0, 0.001) disturbances, ``eval_steps`` steps each. The samples are drawn once per disturbance (seeded) and
     replayed for every controller. Per disturbance: ``runs_violating`` (runs with any violating step),
     ``violating_steps`` (summed), ``max_abs_psi`` (over all runs and steps)."""
-    from sadp_mf.evaluate import violations
-    from sadp_mf.policy import load_policy
+    from sadp_mf.evaluate import roll, violations
 
     specs = {
         "uniform": DisturbanceSpec(kind="uniform", amplitude=ROBUST_UNIFORM),
@@ -471,8 +417,6 @@ def run_compare(
     Raises:
         UserError: see :func:`plan`.
     """
-    from sadp_mf.policy import read_metrics
-
     out = Path(out)
     entries = plan(configs, out, reuse, force=force)
     out.mkdir(parents=True, exist_ok=True)

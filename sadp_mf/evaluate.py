@@ -1,19 +1,22 @@
 """Closed-loop rollouts on the MuJoCo plant and their metrics (violations, costs, extremes).
 
 A policy here is any callable mapping states (B, n) to inputs (B, m) as numpy arrays (the deployed actor, MPC,
-...). Violations count steps with |x_i| > bound_i for any state constraint, or |u| > u_bar.
+...). Violations count steps with |x_i| > bound_i for any state constraint, or |u| > u_bar. :func:`closed_loop`
+runs a given plant; :func:`roll` makes the config's MuJoCo plant and runs from x0 (``sadp-mf compare``, the
+figures).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from sadp_mf.config import Config
-from sadp_mf.data.disturbance import Process
+from sadp_mf.config import Config, DisturbanceSpec
+from sadp_mf.data.disturbance import Process, ReplayProcess, make_process
+from sadp_mf.plants.auv import make_plant
 from sadp_mf.plants.base import Plant
 from sadp_mf.problem import make_utility
 
@@ -67,6 +70,30 @@ def closed_loop(
     return Trajectory(
         np.stack(xs, 1), np.stack(us, 1), np.stack(ws, 1), np.stack(Us, 1), np.array(lat), np.stack(asked, 1)
     )
+
+
+def roll(
+    cfg: Config,
+    policy: PolicyFn,
+    W: np.ndarray | None = None,
+    steps: int | None = None,
+    *,
+    x0: Sequence[float] | np.ndarray | None = None,
+) -> Trajectory:
+    """Closed loop(s) of ``policy`` on the MuJoCo plant from x0 (default cfg.problem.x0), no disturbance or the
+    replayed samples W (B, >= steps, 1); B = 1 without W. Returns the Trajectory."""
+    steps = cfg.eval_steps if steps is None else steps
+    x = np.atleast_2d(np.asarray(cfg.problem.x0 if x0 is None else x0, dtype=np.float64))
+    if W is None:
+        process = make_process(DisturbanceSpec(kind="none"))
+    else:
+        process = ReplayProcess(W[:, :steps])
+        x = np.repeat(x[:1], W.shape[0], axis=0)
+    plant = make_plant(cfg, threads=1 if x.shape[0] == 1 else None)
+    try:
+        return closed_loop(plant, policy, x, steps, cfg=cfg, disturbance=process, rng=np.random.default_rng(cfg.seed))
+    finally:
+        plant.close()
 
 
 def violations(traj: Trajectory, cfg: Config) -> np.ndarray:

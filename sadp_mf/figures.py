@@ -30,9 +30,19 @@ from matplotlib import cm  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.colors import Normalize  # noqa: E402
 
-from sadp_mf.config import Config, DisturbanceSpec  # noqa: E402
+from sadp_mf.config import Config, DisturbanceSpec, load_config  # noqa: E402
+from sadp_mf.data.disturbance import disturbance_samples  # noqa: E402
 from sadp_mf.errors import UserError  # noqa: E402
-from sadp_mf.policy import DeployedPolicy  # noqa: E402
+from sadp_mf.evaluate import roll, violations  # noqa: E402
+from sadp_mf.plants.auv import control_period, load_model  # noqa: E402
+from sadp_mf.policy import (  # noqa: E402
+    DeployedPolicy,
+    load_disturbance,
+    load_file_policy,
+    load_policy,
+    read_metrics,
+)
+from sadp_mf.verify import load_run_config  # noqa: E402
 
 DPI = 120
 BOUND_STYLE = {"color": "tab:red", "ls": "--", "lw": 1.0, "zorder": 1}
@@ -57,9 +67,6 @@ class Row:
 
 def load_rows(out: Path) -> list[Row]:
     """The rows of a compare directory (from manifest.json), with their configs."""
-    from sadp_mf.config import load_config
-    from sadp_mf.verify import load_run_config
-
     path = out / "manifest.json"
     if not path.is_file():
         raise UserError(f"{out}: no manifest.json (not a compare directory)")
@@ -74,8 +81,6 @@ def load_rows(out: Path) -> list[Row]:
 
 def _dt(cfg: Config) -> float:
     """Control period of the plant [s]."""
-    from sadp_mf.plants.auv import control_period, load_model
-
     return control_period(load_model(cfg.plant.xml, cfg.plant.overrides))
 
 
@@ -109,8 +114,6 @@ class _Stacked:
 def iterates(run_dir: Path) -> tuple[list[DeployedPolicy], list[int], bool]:
     """The actor of every PI iteration (iterates/policy_NNN.safetensors), their iteration numbers and True; or,
     for a run without iterates/, the final policy alone, [-1] and False."""
-    from sadp_mf.policy import load_file_policy, load_policy
-
     files = sorted((run_dir / "iterates").glob("policy_*.safetensors"))
     if files:
         return [load_file_policy(f) for f in files], [int(f.stem.split("_")[-1]) for f in files], True
@@ -119,8 +122,6 @@ def iterates(run_dir: Path) -> tuple[list[DeployedPolicy], list[int], bool]:
 
 def _metrics_of(run_dir: Path) -> dict:
     """A run's metrics.json, or {} where it cannot be read."""
-    from sadp_mf.policy import read_metrics
-
     try:
         return read_metrics(run_dir)
     except (UserError, OSError, ValueError):
@@ -144,8 +145,6 @@ def _save(fig, path: Path) -> Path:
 
 def fig3(rows: list[Row], out: Path) -> Path | None:
     """Fig. 3: states and input from x0 of every PI iterate, SADP (first SADP row) vs ADHDP (first ADHDP row)."""
-    from sadp_mf.compare import roll
-
     picks = [r for r in rows if r.kind == "sadp"][:1] + [r for r in rows if r.kind == "adhdp"][:1]
     if not picks:
         return None
@@ -212,8 +211,6 @@ def fig3(rows: list[Row], out: Path) -> Path | None:
 
 def fig4(rows: list[Row], out: Path) -> Path | None:
     """Fig. 4: the learned disturbance policy w(x) along the worst-case run and along the nominal run."""
-    from sadp_mf.policy import load_disturbance
-
     trained = [r for r in rows if r.kind != "mpc"]
     if not trained:
         return None
@@ -287,10 +284,6 @@ def fig5(rows: list[Row], out: Path) -> Path | None:
 
 def fig6(rows: list[Row], out: Path, seed: int = 0) -> Path | None:
     """Fig. 6: psi from x0 under uniform +-0.05 disturbances, 5 seeded sequences replayed for every controller."""
-    from sadp_mf.compare import disturbance_samples, roll
-    from sadp_mf.evaluate import violations
-    from sadp_mf.policy import load_policy
-
     picks = [r for r in rows if r.kind == "sadp"] + [r for r in rows if r.kind == "adhdp"]
     if not picks:
         return None

@@ -5,9 +5,8 @@ from pathlib import Path
 import numpy as np
 
 from sadp_mf.baselines.mpc import MPCController
-from sadp_mf.compare import roll
 from sadp_mf.config import Config, MPCConfig, load_config
-from sadp_mf.evaluate import metrics
+from sadp_mf.evaluate import metrics, roll
 from sadp_mf.plants.auv_model import eq67
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -2,10 +2,13 @@
 
 A process is a callable ``w = process(x, rng)`` with x: (B, n) -> w: (B, 1). Specs are the config's
 :class:`~sadp_mf.config.DisturbanceSpec` or the CLI strings ``none``, ``uniform:A``, ``gauss:VAR``, ``worst``.
+A fixed sequence (seeded samples, :func:`disturbance_samples`) is replayed by :class:`ReplayProcess`, so that
+several controllers meet the same disturbances.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -47,3 +50,27 @@ def parse_spec(text: str) -> DisturbanceSpec:
     except ValueError:
         pass
     raise UserError(f"--disturbance {text!r}: expected none, uniform:A, gauss:VAR or worst (A, VAR >= 0 numbers)")
+
+
+class ReplayProcess:
+    """A disturbance process that replays a fixed sequence: w_t = W[:, t] (W: (B, T, 1)), for common random
+    numbers across controllers."""
+
+    def __init__(self, W: np.ndarray):
+        self.W = np.asarray(W, dtype=np.float64)
+        self.t = 0
+
+    def __call__(self, x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        if x.shape[0] != self.W.shape[0] or self.t >= self.W.shape[1]:
+            raise ValueError(f"replay of {self.W.shape} asked for batch {x.shape[0]} at step {self.t}")
+        w = self.W[:, self.t]
+        self.t += 1
+        return w
+
+
+def disturbance_samples(spec: DisturbanceSpec, runs: int, steps: int, seed: int) -> np.ndarray:
+    """Seeded samples (runs, steps, 1) of a uniform or Gaussian spec; the same for every controller."""
+    rng = np.random.default_rng([seed, {"uniform": 0, "gauss": 1}[spec.kind]])
+    if spec.kind == "uniform":
+        return rng.uniform(-spec.amplitude, spec.amplitude, size=(runs, steps, 1))
+    return rng.normal(0.0, math.sqrt(spec.variance), size=(runs, steps, 1))
