@@ -6,6 +6,7 @@ One Ray cluster serves the module (its workers, once they have imported torch an
 the trials are smoke runs with tiny verifications.
 """
 
+import contextlib
 import json
 import logging
 import os
@@ -57,7 +58,11 @@ def _midway(out):
 
 def _kill_session(sid: int) -> None:
     """kill -9 every process of the session ``sid``: the sweep, its Ray and Ray's workers (each worker is a
-    process group of its own: a group's kill leaves it to finish its trial before it notices)."""
+    process group of its own: a group's kill leaves it to finish its trial before it notices). The sweep (the
+    session's leader) first: a worker killed before it would be recorded as killed by it (pids wrap around, so
+    /proc's order is not the order they were started in), and --resume runs a killed trial again."""
+    with contextlib.suppress(ProcessLookupError):  # it ended on its own: the caller says so
+        os.kill(sid, signal.SIGKILL)
     for pid in (int(p.name) for p in Path("/proc").iterdir() if p.name.isdigit()):
         try:
             if os.getsid(pid) == sid:
@@ -90,6 +95,7 @@ def killed(cluster, tmp_path_factory):
     assert alive and midway, f"the sweep ended before it could be killed midway: {err.seek(0) or err.read()[-2000:]}"
     kept = {p: p.read_text() for p in out.glob("trials/*/trial.json")}
     assert 1 <= len(kept) < 4
+    assert all(json.loads(text)["status"] == "finished" for text in kept.values()), kept  # resumed as they are
     ours = {n["NodeID"] for n in ray.nodes()}
     assert all(json.loads(text)["node"] not in ours for text in kept.values())  # its own Ray, not the cluster
     return out, midway, kept
