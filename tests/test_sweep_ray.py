@@ -2,8 +2,8 @@
 its own local Ray (the default) killed midway and resumed on the cluster to the same aggregate, a dead worker
 recorded as killed.
 
-One Ray cluster serves the module (its workers, once they have imported torch and MuJoCo, serve every test);
-the trials are smoke runs with tiny verifications.
+One Ray cluster serves the module (its workers, once they have imported torch and MuJoCo, serve every test: they
+start and import while the killed sweep runs); the trials are smoke runs with tiny verifications.
 """
 
 import contextlib
@@ -43,9 +43,24 @@ def cluster():
     c = Cluster(initialize_head=True, head_node_args={**small, "include_dashboard": False})
     c.add_node(**small)
     ray.init(address=c.address, log_to_driver=False, logging_level=logging.WARNING)
+    _start_workers()
     yield c
     ray.shutdown()
     c.shutdown()
+
+
+def _start_workers() -> None:
+    """A worker on each node of the cluster, started now and importing what a trial imports (torch, MuJoCo; about
+    6 s each), not waited for: the killed sweep's own Ray runs meanwhile on the other CPU, and the sweeps of this
+    process (the same Ray job) on the cluster find their workers started (an idle worker is kept, one per CPU)."""
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    @ray.remote(num_cpus=1, max_retries=0)
+    def start():
+        import sadp_mf.trial  # noqa: F401
+
+    for node in ray.nodes():
+        start.options(scheduling_strategy=NodeAffinitySchedulingStrategy(node["NodeID"], soft=False)).remote()
 
 
 def _midway(out):
@@ -73,15 +88,16 @@ def _kill_session(sid: int) -> None:
 
 @pytest.fixture(scope="module")
 def killed(cluster, tmp_path_factory):
-    """``sadp-mf sweep --cpus 2``, the default: a local Ray with 2 CPUs started by the command (not the module's
+    """``sadp-mf sweep --cpus 1`` on its default, a local Ray (with 1 CPU) started by the command (not the module's
     cluster, though this process is connected to it), killed with that Ray (kill -9 of its session) once a
-    trial has finished and another is in the middle of its training: (its directory, the runs left midway, the
-    records left {path: text}).
+    trial has finished and the next is in the middle of its training: (its directory, the runs left midway, the
+    records left {path: text}). One CPU: one worker to start, the trials one after the other (the first finished
+    and the second midway as with two CPUs, with half the work), the other CPU for the cluster's workers.
 
     It runs before the uninterrupted sweep, so that the resume here finds this process's workers started (Ray
     stops the idle workers beyond one per CPU while another job runs: they would import torch again)."""
     out = tmp_path_factory.mktemp("killed") / "s"
-    cmd = [sys.executable, "-m", "sadp_mf.cli", "sweep", str(SMOKE), "--seeds", SEEDS, "--grid", GRID, "--cpus", "2"]
+    cmd = [sys.executable, "-m", "sadp_mf.cli", "sweep", str(SMOKE), "--seeds", SEEDS, "--grid", GRID, "--cpus", "1"]
     cmd += ["--verify-states", VERIFY[0], "--verify-optimality", VERIFY[1], "--out", str(out)]
     err = (out.parent / "stderr").open("w+")
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
