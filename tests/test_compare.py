@@ -18,7 +18,7 @@ FIGURES = ("fig3.png", "fig4.png", "fig5.png", "fig6.png", "fig7.png")
 
 def _mpc_yaml(directory: Path) -> Path:
     raw = yaml.safe_load(SMOKE.read_text())
-    raw.update({"name": "smoke_mpc", "mpc": {"horizon": 15}, "eval_steps": 30})
+    raw.update({"name": "smoke_mpc", "mpc": {"horizon": 15}, "eval_steps": 15})  # an NLP per step: few steps
     path = directory / "smoke_mpc.yaml"
     path.write_text(yaml.safe_dump(raw))
     return path
