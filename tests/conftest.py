@@ -58,6 +58,16 @@ def cli_run(*args):
     return code, out.getvalue(), err.getvalue()
 
 
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory):
+    """``sadp-mf run smoke.yaml --out DIR`` in this process, once for the session: (DIR, what it printed). The
+    tests only read it (verify adds its kernel's cache file)."""
+    out = tmp_path_factory.mktemp("smoke_run") / "run"
+    code, stdout, err = cli_run("run", SMOKE, "--out", out)
+    assert code == 0, err
+    return out, stdout
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)

@@ -123,10 +123,8 @@ def test_model_based_uses_the_analytic_model(monkeypatch, tmp_path):
         run_experiment(cfg, tmp_path / "run2")
 
 
-def test_run_directory_metrics_and_policy(capsys, tmp_path):
-    out = tmp_path / "run"
-    code, stdout, err = cli_main(capsys, "run", SMOKE, "--out", out)
-    assert code == 0, err
+def test_run_directory_metrics_and_policy(capsys, smoke_run):
+    out, stdout = smoke_run  # sadp-mf run smoke.yaml --out DIR, exit 0 (shared with test_verify)
     m = json.loads((out / "metrics.json").read_text())
     assert json.loads(stdout.splitlines()[0])["closed_loop_discounted"] == m["closed_loop_discounted"]
     for key in (

@@ -43,12 +43,8 @@ def kernel(cfg):
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory, cfg):
-    from sadp_mf.run import run_experiment
-
-    out = tmp_path_factory.mktemp("verify") / "run"
-    run_experiment(cfg, out)
-    return out
+def run_dir(smoke_run):
+    return smoke_run[0]  # a finished smoke run, shared with test_sadp
 
 
 def _braking_excursion(cfg, r: np.ndarray, amplitude: float, steps: int = 60) -> np.ndarray:
