@@ -44,6 +44,5 @@ constraint:
   tolerance: -0.02         # margin for the learned J_c's error, as in auv_model_free.yaml
   ratchet_slack: 0.002
 pim:
-  initial_share: 0.5       # as in the paper experiments: half the PIM's state mass on the trajectory from x0
   max_infeasible: 20
   cut_rounds: 2             # pieces that rise above their bound outside the bundle join it (the pool is large)

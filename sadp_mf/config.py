@@ -354,17 +354,12 @@ class PIMConfig(_Section):
     """Cutting-plane rounds of the bundle: the states that end above their bound at the proposed step (pieces
     outside the bundle that rise at first order) join it, up to `pieces` per round, and the subproblem is solved
     again. 0: the bundle of the nearly active pieces only."""
+    newton: bool = False
+    """From a feasible point, shorten the step to the minimum of the objective's quadratic model along it (its
+    curvature from the critic by a double-backward pass) before the line search: the trust region bounds the
+    step instead of fixing its length at delta, so that the iterates can converge instead of circling the optimum."""
     max_infeasible: PositiveInt = 10
     """Consecutive infeasible (recovery) PIM steps that stop the run as diverged."""
-    initial_share: Annotated[float, Field(ge=0, lt=1)] = 0.0
-    """Probability mass of the PIM's state distribution (the objective (24) and the distance D (26)) on the
-    on-policy trajectory from problem.x0 (through the mode's source, under the disturbance policy), step t with
-    weight gamma^t: the discounted state distribution of the cost from x0, for which the objective's gradient is
-    the deterministic policy gradient of that cost. The rest is uniform over the buffer and rollout states. 0:
-    those only. The disturbance update (61) sees the same states, unweighted. It weighs one trajectory: 0.5 gave
-    +9.8 % mean gap over 200 kernel states against +8.6 % at 0 (model-based seed 0, SADP alone)."""
-    initial_horizon: Annotated[int, Field(ge=2)] = 100
-    """Steps of that trajectory (gamma^100 = 0.006 at gamma 0.95)."""
 
 
 class RefineConfig(_Section):
@@ -467,20 +462,16 @@ class TrainingConfig(_Section):
     that loses the fewest states is returned and metrics.json's selection_screen says so. None: no screen."""
     threads: PositiveInt = 1
     """Torch threads of the learner (and of the whole run's torch work). Its tensors are small (batches of a few
-    thousand rows through 16-64-unit layers), where a second thread costs more in synchronisation than it saves:
-    model-free 1.47-1.56 s per PI iteration at 1 thread vs 1.67-1.70 s at 2 (measured; model-based the same
-    within noise). The MuJoCo rollout pool has its own, ``data.threads``."""
+    thousand rows through 16-64-unit layers), where a second thread costs more in synchronisation than it saves
+    (docs/design.md). The MuJoCo rollout pool has its own, ``data.threads``."""
     constraint_worker: bool = False
     """Model-free: fit the J_c network (its rollout targets through the learned model and its Adam steps) in a
     worker process while PEV runs, on a second core: the fit reads the policy, not the critic. The run is bit
     for bit the same as without the worker (every random number is drawn by the learner). No effect with
     targets: monte_carlo (the fit's rollouts are on the plant, which the worker has not), model-based or with
-    pim.method: gradient (no J_c network is fitted). On in the model-free experiment. What it gains depends on
-    what the second core adds: on the project's 2-vCPU machine on 2026-12-16 two processes ran at 1.9 times
-    one's throughput and the worker took the iteration from 1.73 to 1.08 s (``sadp-mf bench --only
-    pi_iteration``); on earlier days the same machine gave 1.2 times and the worker nothing (1.29 against
-    1.20 s). Left out of the config digest (RESULT_NEUTRAL): a run can be resumed, or reused by compare, with
-    it switched."""
+    pim.method: gradient (no J_c network is fitted). What it gains depends on what a second core adds
+    (``sadp-mf bench --only pi_iteration``; docs/design.md). Left out of the config digest (RESULT_NEUTRAL): a
+    run can be resumed, or reused by compare, with it switched."""
     min_pi_iterations: Annotated[int, Field(ge=0)] = 5
     """Iterations run before the convergence test may stop the loop."""
     delta_v_eps: PositiveFloat = 1e-6

@@ -319,3 +319,34 @@ def test_nonnegative_qp_of_a_slightly_indefinite_matrix_stays_finite():
     np.testing.assert_allclose(lam, [1.0, 1e-3 / 1e-12], rtol=1e-6)  # the clipped optimum, -p_2 / floor
     lam = _nnqp(np.array([[2.0, 1.0], [1.0, 2.0]]))(np.array([-1.0, 1.0]))  # positive definite: the exact optimum
     np.testing.assert_allclose(lam, [0.5, 0.0], atol=1e-9)
+
+
+@pytest.mark.parametrize("newton", [False, True])
+def test_newton_length_lands_on_a_quadratic_objectives_minimum_inside_the_trust_region(newton):
+    # u(x) = theta'x (linear in its weights) and J = E (u(x) - u*(x))^2 with u* reachable: J is quadratic with the
+    # Hessian of D itself, so the trust-region direction is Newton's and its minimum is u*, well inside a large
+    # trust region. The Newton length stops there; the plain step runs to the boundary and the line search takes
+    # whatever first lowers J (here: overshoots to the far side of u*).
+    torch.manual_seed(0)
+    actor = torch.nn.Linear(2, 1, bias=False).double()
+    states = torch.rand(256, 2, dtype=torch.float64) * 2 - 1
+    target = states @ torch.tensor([[0.3], [-0.2]], dtype=torch.float64) + actor(states).detach()
+
+    def objective(a):
+        return ((a(states) - target) ** 2).mean()
+
+    def constraint(a, index):  # one piece, far from its bound
+        v = 0.0 * a(states[:1])[:, 0] - 1.0
+        return v if index is None else v[index]
+
+    from sadp_mf.sadp.improvement import improve_policy
+
+    log = improve_policy(
+        actor, states, objective=objective, constraint=constraint, delta=1.0, damping=1e-6, cg_iters=10,
+        backtracks=15, backtrack_ratio=0.7, newton=newton,
+    )  # fmt: skip
+    assert log.accepted
+    if newton:
+        assert log.objective_after < 1e-6 * log.objective_before
+    else:
+        assert log.objective_after > 1e-2 * log.objective_before

@@ -303,13 +303,6 @@ class SADP:
         x1 = self.source.first(x0, self.actor(x0), disturbance(x0))
         return torch.cat([x0, self.source.rollout(x1, steps, self.actor, disturbance)[0]])
 
-    def _initial_states(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The on-policy trajectory x_0..x_{T-1} from problem.x0 (the mode's source, under (u_i, w_i)), T =
-        pim.initial_horizon, and its discounted state distribution gamma^t / sum_s gamma^s: (T, n), (T,)."""
-        traj = self._from_x0(self.cfg.pim.initial_horizon - 1, self.disturbance)
-        p = self.cfg.problem.gamma ** torch.arange(traj.shape[0], dtype=DTYPE)
-        return traj, p / p.sum()
-
     @torch.no_grad()
     def predicted_cost(self) -> tuple[float, float]:
         """The current actor's discounted nominal cost sum_t gamma^t U(x_t, u_t, 0) from problem.x0 over eval_steps
@@ -492,14 +485,7 @@ class SADP:
             pev, jc_mae, jc_max, states = self._evaluate_on_episodes(i)  # steps 2-5 on the plant's episodes
         else:
             pev, jc_mae, jc_max, states = self._evaluate_by_rollouts(i)  # steps 2-5 through the model
-        # step 6: PIM on those states and, with pim.initial_share, the trajectory from x0 (not filtered: it is the
-        # policy's own path)
-        weights = None  # uniform
-        if cfg.pim.initial_share > 0:  # the discounted state distribution of the cost from x0, a share of it
-            traj, p_traj = self._initial_states()
-            uniform = torch.full((states.shape[0],), (1 - cfg.pim.initial_share) / states.shape[0], dtype=DTYPE)
-            states = torch.cat([states, traj])
-            weights = torch.cat([uniform, cfg.pim.initial_share * p_traj])
+        # step 6: PIM on those states, uniformly weighted
         cstates = self.cstates  # the robustly viable states fixed at initialisation
         tol = cfg.constraint.tolerance
         with torch.no_grad():
@@ -530,8 +516,7 @@ class SADP:
                 self.active_margin = pieces_now  # J_c - bound per constraint state, for the next J_c fit
 
         def objective(actor: nn.Module) -> torch.Tensor:
-            v = self.critic(states, actor(states), w_states)  # V_i(x, u(x), w_i(x)), eq. (24), its expectation
-            return v.mean() if weights is None else v @ weights
+            return self.critic(states, actor(states), w_states).mean()  # E V_i(x, u(x), w_i(x)), eq. (24)
 
         def constraint(actor: nn.Module, index: torch.Tensor | None) -> torch.Tensor:
             # eq. (12) as ONE inequality for all constraint states: c = max_x (J_c(x) - bound(x)) <= 0; the PIM
@@ -558,7 +543,7 @@ class SADP:
                 window=cfg.pim.piece_window,
                 constraint_now=pieces_now,
                 cut_rounds=cfg.pim.cut_rounds,
-                weights=weights,
+                newton=cfg.pim.newton,
             )
         for name in ("lambda1", "lambda2", "q", "s", "c") if constrained else ("objective_after",):
             self._check(f"PIM {name}", getattr(pim, name), i)

@@ -93,15 +93,13 @@ def improve_policy(
     window: float = 0.0,
     constraint_now: torch.Tensor | None = None,
     cut_rounds: int = 0,
-    weights: torch.Tensor | None = None,
+    newton: bool = False,
 ) -> PIMLog:
     """One constrained trust-region step of the actor's parameters (problem (47), dual (55)/(58)).
 
     Args:
         actor: the policy u_i; updated in place to u_{i+1} (eq. 52) if the line search accepts a step.
-        states: x ~ theta_x, the states of the distance D (eq. 26), (B, n).
-        weights: the probabilities of the states in D, (B,) summing to 1; None: uniform. The objective is the
-            caller's and should weight the states the same way.
+        states: x ~ theta_x, the states of the distance D (eq. 26), uniformly weighted, (B, n).
         objective, constraint: see the module docstring; the line search checks the actual c <= 0.
         delta: trust-region size of D(u, u_i) <= delta (eq. 27).
         damping: added to H so that it is positive definite.
@@ -113,6 +111,9 @@ def improve_policy(
         constraint_now: ``constraint(actor, None)`` at u_i if the caller has already computed it.
         cut_rounds: rounds of cutting planes: the pieces that end above their bound at the proposed step are added
             to the bundle (up to `pieces` per round) and the subproblem is solved again.
+        newton: from a feasible point, the step is shortened to the minimum of the objective's quadratic model
+            along it (``newton_fraction``) before the line search: the trust region bounds the step instead of
+            fixing its length, so that the iterates converge instead of circling the optimum at distance delta.
     """
     params = [p for p in actor.parameters()]
     theta0 = flat_params(actor)
@@ -132,16 +133,12 @@ def improve_policy(
         order = torch.argsort(values, descending=True)[:pieces]
         index = order[values[order] >= c - window]
     J = _output_jacobian(actor, states)  # (N m, P): d u(x_j) / d theta at theta0
-    # J's rows are state-major: (N m,) weights, or the uniform 1 / N as a scalar
-    row_w = 1.0 / states.shape[0] if weights is None else weights.repeat_interleave(u_old.shape[-1])
+    N = states.shape[0]
 
     def hvp(V: torch.Tensor) -> torch.Tensor:  # eq. (51): H V with H the Hessian of D (eq. 26) at theta0
-        # D = sum_j p_j ||u(x_j) - u_i(x_j)||^2 vanishes at theta0 with its residuals, so its Hessian there is
-        # the Gauss-Newton matrix 2 J' diag(p) J: products J'(p J V), never H itself
-        if weights is None:
-            return (2.0 * row_w) * (J.T @ (J @ V)) + damping * V
-        JV = J @ V  # (N m,) or (N m, K)
-        return 2.0 * (J.T @ (JV * (row_w if JV.dim() == 1 else row_w[:, None]))) + damping * V
+        # D = 1/N sum_j ||u(x_j) - u_i(x_j)||^2 vanishes at theta0 with its residuals, so its Hessian there is
+        # the Gauss-Newton matrix 2 J'J / N: products J'(J V), never H itself
+        return (2.0 / N) * (J.T @ (J @ V)) + damping * V
 
     Hinv_g = conjugate_gradient(hvp, g, cg_iters)
 
@@ -185,16 +182,19 @@ def improve_policy(
     def evaluate(step: torch.Tensor) -> tuple[float, float, float]:
         set_flat_params(actor, theta0 + step)
         with torch.no_grad():
-            sq = ((actor(states) - u_old) ** 2).sum(-1)
-            d = float(sq.mean() if weights is None else sq @ weights)  # actual D (26), not 1/2 D'HD
+            d = float(((actor(states) - u_old) ** 2).sum(-1).mean())  # actual D (26), not 1/2 D'HD
             values = constraint(actor, None)
             return float(objective(actor)), float(values.max()) if values.numel() else -1.0, d
 
-    if sol.case == "degenerate" or not torch.isfinite(sol.step).all():
+    step, newton_frac = sol.step, 1.0
+    if newton and sol.case in ("unconstrained", "active") and c <= 0 and torch.isfinite(step).all():
+        newton_frac = newton_fraction(objective, actor, params, theta0, g, step)
+        step = newton_frac * step
+    if sol.case == "degenerate" or not torch.isfinite(step).all():
         ls_ok, frac, k, obj1, con1, d1 = False, 0.0, 0, float(obj.detach()), c, 0.0
     else:
         res = line_search(
-            sol.step,
+            step,
             evaluate,
             objective0=float(obj.detach()),
             constraint0=c,
@@ -211,7 +211,7 @@ def improve_policy(
             res.constraint,
             res.distance,
         )
-    set_flat_params(actor, theta0 + frac * sol.step if ls_ok else theta0)  # eq. (52)
+    set_flat_params(actor, theta0 + frac * step if ls_ok else theta0)  # eq. (52)
     return PIMLog(
         sol.case,
         sol.lambda1,
@@ -220,7 +220,7 @@ def improve_policy(
         sol.r,
         sol.s,
         c,
-        frac,
+        frac * newton_frac,
         k,
         ls_ok,
         float(obj.detach()),
@@ -229,6 +229,21 @@ def improve_policy(
         d1,
         B.shape[1] if index is not None else 0,
     )
+
+
+def newton_fraction(
+    objective: Scalar, actor: nn.Module, params: list, theta0: torch.Tensor, g: torch.Tensor, step: torch.Tensor
+) -> float:
+    """min(1, t*) with t* = -g'd / d'(grad^2 J)d the minimiser of the objective's quadratic model J(theta0 + t d)
+    ~ J + t g'd + t^2 / 2 d'(grad^2 J)d along the step d (its curvature by one double-backward pass); 1 where the
+    model has no minimum along d (g'd >= 0 or curvature <= 0): the trust region alone bounds the step."""
+    slope = float(g @ step)
+    if slope >= 0:
+        return 1.0
+    set_flat_params(actor, theta0)
+    grad = _flat_grad(objective(actor), params, create_graph=True)
+    curvature = float(_flat_grad(grad @ step, params) @ step)  # d' (grad^2 J) d
+    return min(1.0, -slope / curvature) if curvature > 0 else 1.0
 
 
 def gradient_step(actor: nn.Module, opt: torch.optim.Optimizer, objective: Scalar, steps: int) -> PIMLog:
