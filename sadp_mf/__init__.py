@@ -16,6 +16,6 @@ def load_policy(directory):
 
     Pure numpy (no torch in the loop). See :mod:`sadp_mf.policy`.
     """
-    from sadp_mf.policy import load_policy as _load
+    from sadp_mf.policy import load_policy as _load  # lazily: every `import sadp_mf.X` runs this file first
 
     return _load(directory)

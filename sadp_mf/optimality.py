@@ -25,11 +25,15 @@ import os
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from sadp_mf.atomic import atomic_write
+from sadp_mf.baselines.mpc import ReferenceNLP
 from sadp_mf.config import Config, DisturbanceSpec
 from sadp_mf.data.disturbance import make_process
 from sadp_mf.evaluate import PolicyFn, closed_loop, violations
+from sadp_mf.plants.auv import _ASSET, _xml_digest, make_plant
+from sadp_mf.viability import viable_kernel
 
 _FORMAT = "sadp-mf-optimum-1"
 _DRAW = 4096  # states drawn per chunk of a fixed sequence, so that a smaller N is a prefix of a larger one
@@ -45,8 +49,6 @@ def cache_dir() -> Path:
 
 def reference_key(cfg: Config, horizon: int) -> str:
     """SHA-256 of what J*(x) depends on: the problem, the plant (MJCF bytes and overrides), T, the NLP's method."""
-    from sadp_mf.plants.auv import _ASSET, _xml_digest
-
     xml = Path(cfg.plant.xml) if cfg.plant.xml is not None else _ASSET
     payload = {
         "format": _FORMAT,
@@ -95,10 +97,6 @@ def reference_costs(
     table = _load(path, key) if cache else {}
     todo = [i for i, s in enumerate(states) if s.tobytes() not in table]
     if todo:
-        from tqdm import tqdm
-
-        from sadp_mf.baselines.mpc import ReferenceNLP
-
         nlp = ReferenceNLP(cfg, horizon)
         for i in tqdm(todo, desc="reference optima", unit="state", disable=not progress):
             sol = nlp.solve(states[i])
@@ -113,8 +111,6 @@ def draw_states(cfg: Config, n: int, seed: int = 0, *, cache_in: Path | None = N
     """n initial states uniform in the robust viability kernel for |w| <= problem.omega_max; the first n of one
     fixed sequence (drawn in chunks of 4096), so a smaller n is a prefix of a larger one. Returns the states
     (n, 2) and the kernel."""
-    from sadp_mf.viability import viable_kernel
-
     kernel = viable_kernel(cfg, cfg.problem.omega_max, cache_dir=cache_in, threads=threads)
     rng = np.random.default_rng(seed)
     chunks = [kernel.sample(_DRAW, rng) for _ in range(max(1, math.ceil(n / _DRAW)))]
@@ -152,8 +148,6 @@ def optimality_report(
     whose nominal run left the box), ``unsolved`` (references IPOPT did not solve), ``worst`` (the largest gaps:
     state, J_pi, J*), ``gain_at_origin``, ``odd_error``; and, under ``_arrays``, the states (n, 2), gaps (n,) and
     the kernel for a figure (not JSON)."""
-    from sadp_mf.plants.auv import make_plant
-
     steps = cfg.eval_steps if steps is None else steps
     x0, kernel = draw_states(cfg, n, seed, cache_in=kernel_cache)
     j_star, solved = reference_costs(cfg, x0, steps, cache=cache, progress=progress)
@@ -202,7 +196,7 @@ def optimality_report(
 
 def plot_gap_map(report: dict, path: str | Path, title: str = "") -> Path:
     """The gap over the (psi, r) plane, the kernel's edge drawn on it; violating or unsolved states as crosses."""
-    import matplotlib
+    import matplotlib  # ~1 s to import, for this figure only: run and sweep trials compute reports without it
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

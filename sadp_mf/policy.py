@@ -13,6 +13,8 @@ from math import isfinite
 from pathlib import Path
 
 import numpy as np
+from safetensors import safe_open
+from safetensors.numpy import save_file
 
 from sadp_mf.atomic import atomic_write
 from sadp_mf.errors import UserError
@@ -199,7 +201,7 @@ def _odd_layers(linears) -> list[tuple[np.ndarray, np.ndarray]]:
 def export_module(module, kind: str) -> tuple[dict[str, np.ndarray], dict[str, str]]:
     """Tensors and metadata of an Actor/Disturbance module (torch), with the centring (or, for an odd actor, the
     mirror image) folded in: the deployed policy is one plain MLP either way."""
-    import torch
+    import torch  # a module's export only: loading and evaluating a policy is numpy alone (no torch loaded)
 
     linears = [m for m in module.net if isinstance(m, torch.nn.Linear)]
     tensors: dict[str, np.ndarray] = {}
@@ -229,16 +231,12 @@ def export_module(module, kind: str) -> tuple[dict[str, np.ndarray], dict[str, s
 
 def save_module(module, path: Path, kind: str) -> None:
     """Write an exported actor/disturbance atomically."""
-    from safetensors.numpy import save_file
-
     tensors, meta = export_module(module, kind)
     atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=meta))
 
 
 def load_file_policy(path: str | Path) -> DeployedPolicy:
     """Read one exported network."""
-    from safetensors import safe_open
-
     path = Path(path)
     if not path.is_file():
         raise UserError(f"{path}: policy file not found")

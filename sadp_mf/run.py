@@ -19,13 +19,17 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
+from sadp_mf.atomic import atomic_write
 from sadp_mf.config import (
     Config,
     DisturbanceSpec,
     check_trainable,
     config_digest,
+    config_from_dict,
     config_to_dict,
+    read_config_file,
     write_resolved,
 )
 from sadp_mf.data.buffer import load_h5, save_h5
@@ -33,6 +37,9 @@ from sadp_mf.data.collect import collect
 from sadp_mf.data.disturbance import make_process
 from sadp_mf.errors import DivergenceError, UserError
 from sadp_mf.evaluate import closed_loop, cost_to_go, metrics
+from sadp_mf.nets import DynamicsEnsemble
+from sadp_mf.optimality import cache_dir, optimality_report, public
+from sadp_mf.outputs import MANIFEST, Manifest, check_writable_dir
 from sadp_mf.plants.auv import make_plant
 from sadp_mf.plants.meter import PlantMeter
 from sadp_mf.policy import (
@@ -44,6 +51,10 @@ from sadp_mf.policy import (
     load_policy,
     save_module,
 )
+from sadp_mf.sadp.algorithm import SADP
+from sadp_mf.sadp.checkpoint import CHECKPOINT, load_checkpoint, save_checkpoint
+from sadp_mf.sadp.dynamics import fit_dynamics
+from sadp_mf.sadp.refine import refine_policy
 
 # what a run writes into its directory (removed first by --force)
 OUTPUTS = (
@@ -105,9 +116,6 @@ def _prepare_dir(
     directory's own config.yaml. --resume on a directory with nothing in it yet, or without a checkpoint yet (a
     run stopped before its first one), starts from scratch and says so (``notify``).
     """
-    from sadp_mf.config import config_from_dict, read_config_file
-    from sadp_mf.outputs import MANIFEST, Manifest, check_writable_dir
-
     notify = notify or (lambda msg: None)
     planned = planned_outputs(cfg)
     keep = [Path(cfg.data.buffer)] if cfg.data.buffer is not None else []  # reused data, never an output
@@ -129,8 +137,6 @@ def _prepare_dir(
             )
         manifest.add(planned)  # a run directory of an earlier version (no manifest): its files are the run's
         manifest.remove_stray_temporaries(planned)
-        from sadp_mf.sadp.checkpoint import CHECKPOINT
-
         if not (out / CHECKPOINT).is_file():
             notify(f"{out}: no checkpoint yet (the run stopped before its first one): starting from scratch")
             return False
@@ -236,16 +242,13 @@ def make_dynamics(cfg: Config, data, gen: torch.Generator, *, fit: bool = True):
     """The rollout model of the mode: eq. (67), the learned ensemble, or none (Monte-Carlo on the plant).
     With fit=False the ensemble is built untrained (its weights come from a checkpoint)."""
     if cfg.mode == "model_based":
+        # only a model-based run imports the analytic model (tests/test_sadp.py: model-free runs with it blocked)
         from sadp_mf.plants.auv_model import AnalyticModel
 
         return AnalyticModel(), None
     if cfg.training.targets == "monte_carlo":
         return None, None
-    from sadp_mf.sadp.dynamics import fit_dynamics
-
     if not fit:
-        from sadp_mf.nets import DynamicsEnsemble
-
         n, m, k = data["x"].shape[1], data["u"].shape[1], data["w"].shape[1]
         net = cfg.networks
         model = DynamicsEnsemble(torch.ones(n + m + k), torch.ones(n), net.dynamics, net.dynamics_members)
@@ -263,11 +266,6 @@ def train(cfg: Config, data, plant, *, out: Path | None = None, resume: bool = F
     With resume, the learner is restored from out/checkpoint.pt and continues where it stopped; the result is the
     same policy as an uninterrupted run with the same seed. Returns (sadp, info).
     """
-    from tqdm import tqdm
-
-    from sadp_mf.sadp.algorithm import SADP
-    from sadp_mf.sadp.checkpoint import load_checkpoint, save_checkpoint
-
     t0 = time.perf_counter()
     state = load_checkpoint(out) if resume else None
     dynamics, report = make_dynamics(cfg, data, torch.Generator().manual_seed(cfg.seed + 1), fit=state is None)
@@ -356,8 +354,6 @@ def refine(cfg: Config, plant, sadp, out: Path, *, progress: bool = False) -> di
     """Refine the returned policy over initial states (refine.steps > 0, see sadp/refine.py): SADP's own policy is
     kept as DIR/policy_sadp.safetensors and evaluated nominally from x0 on the plant, the refined actor replaces the
     learner's. Returns the report for metrics.json."""
-    from sadp_mf.sadp.refine import refine_policy
-
     save_module(sadp.actor, out / SADP_POLICY_FILE, "actor")
     own = closed_loop(
         plant,
@@ -417,7 +413,6 @@ def optimality(cfg: Config, plant, out: Path, refined: bool) -> dict:
     policy and, when refined, of SADP's own; {} with eval_gap_states 0."""
     if not cfg.eval_gap_states:
         return {}
-    from sadp_mf.optimality import cache_dir, optimality_report, public
 
     def report(path: Path) -> dict:
         policy = load_file_policy(path)  # the kernel is cached beside the references, not in the run directory
@@ -508,14 +503,12 @@ def run_experiment(
         "plant_budget": plant_budget(buffer_budget, meter.count("rollouts")),
         "run_seconds": time.perf_counter() - t_start,  # this call's wall time: collection to evaluation
     }
-    from sadp_mf.atomic import atomic_write
-
     bad = _non_finite(result)
     if bad:  # never an exit 0 beside a NaN or an Infinity (NaN compares false: "violations": 0 would pass)
         raise DivergenceError(f"the evaluation's {', '.join(bad[:4])} is not finite")
     text = json.dumps(result, indent=2, allow_nan=False)
     atomic_write(out / "metrics.json", lambda tmp: Path(tmp).write_text(text))  # its presence marks a finished run
-    from sadp_mf.plots import plot_run
+    from sadp_mf.plots import plot_run  # matplotlib (~1 s) only here: make_dynamics' callers (bench) never plot
 
     plot_run(out)
     return result

@@ -21,6 +21,7 @@ from typing import Any
 
 import yaml
 
+from sadp_mf.atomic import atomic_write
 from sadp_mf.config import check_trainable, config_from_dict, config_to_dict, load_config
 from sadp_mf.errors import UserError
 
@@ -323,8 +324,6 @@ def _absolute_files(resolved: dict) -> dict:
 
 
 def write_plan(plan: Plan, directory: Path) -> None:
-    from sadp_mf.atomic import atomic_write
-
     text = json.dumps(plan.to_json(), indent=1)
     atomic_write(directory / PLAN_FILE, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
 

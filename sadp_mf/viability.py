@@ -54,6 +54,8 @@ import numpy as np
 
 from sadp_mf.config import Config
 from sadp_mf.errors import UserError
+from sadp_mf.plants.auv import make_plant
+from sadp_mf.plants.auv_model import eq67
 
 INTERP_TOL = 1e-6  # in node spacings: a next r this close to a node counts as on it
 BOX_TOL = 1e-9  # absolute slack on the r bound, as in sadp_mf.evaluate
@@ -240,11 +242,7 @@ def _box_bounds(cfg: Config) -> np.ndarray:
 def _step_fn(cfg: Config, dynamics: Dynamics, threads: int):
     """(transition(x (B, 2), u (B, 1), w (B, 1)) -> (B, 2), digest of the dynamics, close)."""
     if dynamics == "eq67":
-        from sadp_mf.plants.auv_model import eq67
-
         return eq67, "eq67", lambda: None
-    from sadp_mf.plants.auv import make_plant
-
     plant = make_plant(cfg, threads=threads)
 
     def step(x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:

@@ -26,6 +26,7 @@ from torchrl.data.replay_buffers import RandomSampler
 from sadp_mf.atomic import atomic_write
 from sadp_mf.data.h5read import read_h5
 from sadp_mf.errors import UserError
+from sadp_mf.outputs import check_free_space, check_writable_dir
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # silence its per-buffer INFO line
 
@@ -75,8 +76,6 @@ def make_replay_buffer(
 
 def save_h5(path: str | Path, data: TensorDict, *, attrs: dict, force: bool = False) -> Path:
     """Write D_M atomically (temporary file, then rename). Refuses to overwrite without force."""
-    from sadp_mf.outputs import check_free_space, check_writable_dir
-
     path = Path(path)
     if path.exists() and not force:
         raise UserError(f"{path}: file exists; pass --force to overwrite it")

@@ -5,6 +5,7 @@ Physical constants live in ``assets/auv_yaw.xml``; nothing here repeats them. St
 
 from __future__ import annotations
 
+import hashlib
 from importlib import resources
 from pathlib import Path
 
@@ -15,6 +16,7 @@ from mujoco import rollout
 from sadp_mf.config import Config, PlantOverrides
 from sadp_mf.errors import UserError
 from sadp_mf.plants.base import Plant, StateBox
+from sadp_mf.problem import make_box
 
 _ASSET = Path(str(resources.files("sadp_mf.assets") / "auv_yaw.xml"))  # assets/ (see pyproject.toml)
 _JOINT = "yaw"
@@ -58,8 +60,6 @@ def control_period(model: mujoco.MjModel) -> float:
 
 
 def _xml_digest(path: Path, overrides: PlantOverrides | None) -> str:
-    import hashlib
-
     h = hashlib.sha256(path.read_bytes())
     if overrides is not None:
         h.update(overrides.model_dump_json().encode())
@@ -147,8 +147,6 @@ class AUVPlant(Plant):
 
 def make_plant(cfg: Config, threads: int | None = None) -> AUVPlant:
     """The plant of an experiment config."""
-    from sadp_mf.problem import make_box
-
     plant = AUVPlant(
         make_box(cfg),
         xml=cfg.plant.xml,

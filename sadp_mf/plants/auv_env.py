@@ -144,6 +144,6 @@ def make_env(
 
 def make_torchrl_env(cfg: Config, *, rng: np.random.Generator, **kwargs):
     """The same environment as a TorchRL ``DMControlWrapper`` (observation key ``x``, action ``delta_r``)."""
-    from torchrl.envs import DMControlWrapper
+    from torchrl.envs import DMControlWrapper  # ~3 s to import; only this wrapper needs it, not make_env
 
     return DMControlWrapper(make_env(cfg, rng=rng, **kwargs))
