@@ -3,19 +3,23 @@
 from __future__ import annotations
 
 import statistics
+import subprocess
+import tempfile
 import time
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
-from sadp_mf.config import Config, load_config, parse_overrides
+from sadp_mf.config import Config, load_config, parse_overrides, write_resolved
 from sadp_mf.errors import UserError
+from sadp_mf.export import CPolicy, compile_c, onnx_bytes, onnx_session, read_source, write_c
+from sadp_mf.policy import POLICY_FILE, save_module
 
 
 def bench_collection(cfg: Config, transitions: int, repeats: int) -> dict:
     """Seconds to collect ``transitions`` transitions on the MuJoCo plant (median of repeats)."""
-    from sadp_mf.data.collect import collect
+    from sadp_mf.data.collect import collect  # torch, MuJoCo, CasADi per benchmark: a bad config is told first
     from sadp_mf.plants.auv import make_plant
 
     plant = make_plant(cfg)
@@ -94,10 +98,6 @@ C_BUILDS = {"c_loop": ("-O2",), "c_loop_native": ("-O3", "-march=native")}  # po
 def bench_c_loop(source: Path, box: float, flags: tuple[str, ...], calls: int, repeats: int) -> list[float]:
     """ns per call of the exported C policy in a C loop (one figure per repeat), the harness built with ``flags``
     beside ``source`` (NAME.c with its sadp_policy.h)."""
-    import subprocess
-
-    from sadp_mf.export import compile_c
-
     main = source.parent / "bench_main.c"
     main.write_text(f"#define BOX {box!r}\n{C_HARNESS}")
     exe = compile_c([main, source], source.parent / ("bench_" + "_".join(f.strip("-=") for f in flags)), flags=flags)
@@ -146,14 +146,9 @@ def bench_latency(
     eq. (67) from x0 (the call from Python, and ``*_in_solver``: the time inside CasADi's solver). Medians and
     p99 in microseconds, and each one's ratio to the C loop (-O2). A case whose tool is missing (no C compiler, no
     onnxruntime) is listed under ``skipped`` with the reason."""
-    import tempfile
-
     import torch
 
-    from sadp_mf.config import write_resolved
-    from sadp_mf.export import CPolicy, compile_c, onnx_bytes, onnx_session, read_source, write_c
     from sadp_mf.nets import Actor
-    from sadp_mf.policy import POLICY_FILE, save_module
 
     torch.manual_seed(0)
     # the experiment's deployed actor: the refined one's widths where the experiment refines, else SADP's

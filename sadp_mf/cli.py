@@ -18,6 +18,11 @@ import typer
 
 from sadp_mf.errors import DivergenceError, Terminated, UserError
 
+try:  # the click exception types typer uses (typer >= 0.25 vendors click as typer._click)
+    from typer._click import exceptions as _click
+except ImportError:  # pragma: no cover - older typer
+    from click import exceptions as _click
+
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
@@ -32,7 +37,7 @@ SetOpt = Annotated[list[str] | None, typer.Option("--set", help="override a conf
 
 
 def _load(config: Path, seed: int | None, sets: list[str] | None):
-    from sadp_mf.config import load_config
+    from sadp_mf.config import load_config  # each command imports what it runs: --help and mistakes stay fast
 
     overrides = list(sets or [])
     if seed is not None:
@@ -340,12 +345,8 @@ def export(
 
 
 def _click_exceptions():
-    """The click exception types typer uses (typer >= 0.25 vendors click as typer._click)."""
-    try:
-        from typer._click import exceptions
-    except ImportError:  # pragma: no cover - older typer
-        from click import exceptions
-    return getattr(exceptions, "ClickException", ()), getattr(exceptions, "NoArgsIsHelpError", ())
+    """The click exception types typer uses: its usage error and bare-command help (``()`` where missing)."""
+    return getattr(_click, "ClickException", ()), getattr(_click, "NoArgsIsHelpError", ())
 
 
 def _on_signal(signum, frame) -> None:

@@ -22,10 +22,12 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import logging
 import os
 import re
 import shutil
 import subprocess
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -33,8 +35,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from sadp_mf.atomic import atomic_write
+from sadp_mf.config import config_digest
 from sadp_mf.errors import UserError
 from sadp_mf.policy import POLICY_FILE, DeployedPolicy, load_file_policy
+from sadp_mf.verify import load_run_config
 
 if TYPE_CHECKING:  # torch and onnxruntime are imported where used
     import onnxruntime
@@ -95,9 +99,6 @@ class Source:
 
 def read_source(directory: str | Path) -> Source:
     """The policy and config digest of a finished run directory (DIR/policy.safetensors, DIR/config.yaml)."""
-    from sadp_mf.config import config_digest
-    from sadp_mf.verify import load_run_config
-
     directory = Path(directory)
     if not directory.is_dir():
         raise UserError(f"{directory}: run directory not found")
@@ -294,7 +295,7 @@ class CPolicy:
 def torch_module(src: Source) -> torch.nn.Module:
     """The deployed policy as a float64 torch module (B, n_in) -> (B, n_out), built from the folded weights, with
     each activation in the primitive operators onnxruntime implements in double (Elu and Softplus it does not)."""
-    import torch
+    import torch  # torch (seconds to import) only for ONNX: the C export and a user's mistake never load it
     from torch import nn
 
     class Act(nn.Module):
@@ -336,9 +337,6 @@ def torch_module(src: Source) -> torch.nn.Module:
 def onnx_bytes(src: Source) -> bytes:
     """The serialised ONNX model (float64, input ``x`` (B, n_in), output ``u`` (B, n_out), batch dynamic), the
     conventions as metadata properties and the doc string."""
-    import logging
-    import warnings
-
     import torch
 
     module = torch_module(src)
@@ -373,7 +371,7 @@ def onnx_bytes(src: Source) -> bytes:
 
 def onnx_session(model: bytes | Path) -> onnxruntime.InferenceSession:
     """An onnxruntime session of a model (CPU, one thread: a control loop's setting)."""
-    import onnxruntime as ort
+    import onnxruntime as ort  # the optional [onnx] extra
 
     options = ort.SessionOptions()
     options.intra_op_num_threads = options.inter_op_num_threads = 1

@@ -26,6 +26,7 @@ import numpy as np
 from sadp_mf.config import Config, DisturbanceSpec, config_from_dict, read_config_file
 from sadp_mf.data.disturbance import make_process, parse_spec
 from sadp_mf.errors import UserError
+from sadp_mf.policy import load_disturbance, load_file_policy, load_policy
 
 MAX_FAILING = 50  # failing initial states listed in the output
 # keys of earlier versions' refinements (2026-12-18 and before), ignored in their run directories' configs
@@ -39,7 +40,7 @@ def clopper_pearson_upper(k: int, n: int, confidence: float = 0.95) -> float:
         raise ValueError(f"need 0 <= k <= n and n >= 1, got k={k}, n={n}")
     if k == n:
         return 1.0
-    from scipy.stats import beta
+    from scipy.stats import beta  # ~1 s to import: load_run_config's callers (export, compare) never need it
 
     return float(beta.ppf(confidence, k + 1, n - k))
 
@@ -157,7 +158,6 @@ def verify_run(
     # imported after the checks above, so that a user mistake is reported without loading torch and MuJoCo
     from sadp_mf.evaluate import closed_loop, violations
     from sadp_mf.plants.auv import make_plant
-    from sadp_mf.policy import load_disturbance, load_file_policy, load_policy
     from sadp_mf.viability import viable_kernel
 
     if policy_file is not None:
