@@ -1,0 +1,108 @@
+"""The README's headline block from a finished sweep: the sweep's summary table (mean over seeds [bootstrap
+interval]) and one row per trial (gap from x0, the gap over kernel states, failing runs, SADP's own policy, the
+plant's data budget), written between ``<!-- gap-table -->`` and ``<!-- /gap-table -->`` of a file.
+
+    python benchmarks/headline.py runs/sweep_headline [--out README.md]
+
+It reads only the sweep's files (sweep.json, trials/*/trial.json, trials/*/verify.json, trials/*/run/metrics.json;
+``sadp-mf sweep ... --verify-states N --verify-optimality M`` writes them); without --out it prints the block.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from sadp_mf.aggregate import markdown
+from sadp_mf.errors import UserError
+from sadp_mf.sweep_plan import read_plan
+
+MARK = ("<!-- gap-table -->", "<!-- /gap-table -->")
+MODES = {"model_free/learned_dynamics": "model-free", "model_free/monte_carlo": "model-free (MC returns)"}
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:+.2f} %"
+
+
+def trial_rows(sweep: Path) -> list[str]:
+    """One markdown row per finished trial with a verification, in the sweep's trial order."""
+    rows = []
+    for t in read_plan(sweep).trials:
+        d = sweep / "trials" / t.id
+        rec = json.loads((d / "trial.json").read_text()) if (d / "trial.json").is_file() else None
+        if rec is None or rec["status"] != "finished" or not (d / "verify.json").is_file():
+            continue
+        v = json.loads((d / "verify.json").read_text())
+        o, m = v["optimality"], json.loads((d / "run" / "metrics.json").read_text())
+        own = m.get("optimality_sadp") or {}
+        budget = (m.get("plant_budget") or {}).get("transitions")
+        rows.append(
+            "| "
+            + " | ".join(
+                [
+                    MODES.get(m["mode"], m["mode"].replace("_", "-")),
+                    str(t.seed),
+                    _pct(rec["summary"]["gap_x0"]),
+                    _pct(o["gap_mean"]),
+                    _pct(o["gap_median"]),
+                    _pct(o["gap_p90"]),
+                    f"{100 * o['gap_max']:+.1f} %",
+                    f"{v['violations']} of {v['states']}",
+                    "-" if not own else f"{100 * own['gap_mean']:+.1f} % ({own['states']})",
+                    "-" if budget is None else f"{budget:,}",
+                ]
+            )
+            + " |"
+        )
+    return rows
+
+
+def block(sweep: Path) -> str:
+    """The text between the markers: the summary table, then the per-trial table."""
+    result = json.loads((sweep / "sweep.json").read_text())
+    summary = [ln for ln in markdown(result).splitlines() if ln.startswith("|")]
+    n = result["verify"]["optimality"]
+    head = [
+        "mode",
+        "seed",
+        "from x0",
+        f"mean over {n} states",
+        "median",
+        "p90",
+        "max",
+        "failing (uniform +-0.05)",
+        "SADP's own, mean (states)",
+        "plant transitions",
+    ]
+    per_trial = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |", *trial_rows(sweep)]
+    return "\n".join([*summary, "", "Per seed:", "", *per_trial])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("sweep", type=Path, help="a finished sweep directory (sadp-mf sweep --out)")
+    ap.add_argument("--out", type=Path, help="replace the block between the markers of this file (e.g. README.md)")
+    a = ap.parse_args()
+    if not (a.sweep / "sweep.json").is_file():
+        sys.exit(f"headline.py: error: {a.sweep}: no sweep.json (not a finished sweep directory)")
+    try:
+        text = block(a.sweep)
+    except UserError as e:
+        sys.exit(f"headline.py: error: {e}")
+    if a.out is None:
+        print(text)
+        return
+    doc = a.out.read_text()
+    if MARK[0] not in doc or MARK[1] not in doc:
+        sys.exit(f"headline.py: error: {a.out}: no {MARK[0]} ... {MARK[1]} block to replace")
+    head, rest = doc.split(MARK[0], 1)
+    _, tail = rest.split(MARK[1], 1)
+    a.out.write_text(f"{head}{MARK[0]}\n{text}\n{MARK[1]}{tail}")
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
