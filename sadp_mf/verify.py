@@ -29,8 +29,12 @@ from sadp_mf.errors import UserError
 from sadp_mf.policy import load_disturbance, load_file_policy, load_policy
 
 MAX_FAILING = 50  # failing initial states listed in the output
-# keys of earlier versions' refinements (2026-12-18 and before), ignored in their run directories' configs
-RETIRED_REFINE_KEYS = ("proximal", "proximal_states", "optimizer", "lr")
+# keys of earlier versions (2026-12-18 and before) by section, ignored in their run directories' configs: the
+# refinement from x0 and its optimiser, the PIM's share of state mass on the trajectory from x0
+RETIRED_KEYS = {
+    "refine": ("proximal", "proximal_states", "optimizer", "lr"),
+    "pim": ("initial_share", "initial_horizon"),
+}
 GAUSS_SDS = 3.0  # kernel amplitude for gauss:VAR, in standard deviations
 
 
@@ -74,12 +78,13 @@ def load_run_config(directory: Path) -> Config:
     if not path.is_file():
         raise UserError(f"{directory}: no config.yaml (not a finished run directory)")
     raw = read_config_file(path)  # UTF-8 text of a sane size, well-formed YAML, a mapping (one-line errors)
+    for section, retired in RETIRED_KEYS.items():  # keys of earlier versions that no longer exist
+        if isinstance(raw.get(section), dict):
+            raw = {**raw, section: {k: v for k, v in raw[section].items() if k not in retired}}
     refine = raw.get("refine")
-    if isinstance(refine, dict):  # keys of earlier versions' refinement (from x0) that no longer exist
-        refine = {k: v for k, v in refine.items() if k not in RETIRED_REFINE_KEYS}
-        if refine.get("states_file") is not None and not Path(str(refine["states_file"])).is_file():
-            refine["states_file"] = None  # the states it was refined over are not needed to verify its policy
-        raw = {**raw, "refine": refine}
+    if isinstance(refine, dict) and refine.get("states_file") is not None:
+        if not Path(str(refine["states_file"])).is_file():  # the states it was refined over: not needed to verify
+            raw = {**raw, "refine": {**refine, "states_file": None}}
     data = raw.get("data")
     if isinstance(data, dict) and data.get("buffer") is not None and not Path(str(data["buffer"])).is_file():
         # the buffer the run was trained on is not needed to verify its policy, and may have moved

@@ -203,3 +203,22 @@ def test_verify_cli(capsys, run_dir, tmp_path):
         assert code == 2, (args, err)
         lines = err.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("sadp-mf: error:"), err
+
+
+def test_a_run_directory_of_an_earlier_version_still_loads(tmp_path):
+    # keys that no longer exist (the refinement from x0, the PIM's share on x0's path) are ignored in a run's
+    # config.yaml, which is only read to verify its policy; an unknown key that never existed is still an error
+    import yaml
+
+    from sadp_mf.verify import RETIRED_KEYS, load_run_config
+
+    raw = yaml.safe_load(SMOKE.read_text())
+    raw["pim"] = {**raw.get("pim", {}), "initial_share": 0.5, "initial_horizon": 100}
+    raw["refine"] = {"proximal": 1.0, "lr": 0.01}
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(raw))
+    cfg = load_run_config(tmp_path)
+    assert cfg.pim.disturbance_steps == 5 and set(RETIRED_KEYS["pim"]) == {"initial_share", "initial_horizon"}
+    raw["pim"]["never_a_key"] = 1
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(raw))
+    with pytest.raises(UserError, match="never_a_key"):
+        load_run_config(tmp_path)
