@@ -1,8 +1,8 @@
 """Smoke runs of the CLI entry points; user mistakes exit 2 with one line and no traceback.
 
-One test runs the installed commands in processes of their own (``python -m sadp_mf.cli`` and the ``sadp-mf``
-script); the others call the CLI in this process (``cli_main``): the same exit codes and output without an
-interpreter start each, and an exception that escapes it (a traceback in a process) fails the test."""
+One test runs the installed ``sadp-mf`` script in a process of its own (``python -m sadp_mf.cli`` runs in the
+kill -9 and SIGTERM tests); the others call the CLI in this process (``cli_main``): the same exit codes and output
+without an interpreter start each, and an exception that escapes it (a traceback in a process) fails the test."""
 
 import shutil
 import subprocess
@@ -25,19 +25,19 @@ def _installed_script() -> str:
     return found
 
 
-@pytest.mark.slow  # CLI subprocesses
-def test_collect_and_info(tmp_path):
+@pytest.mark.slow  # a CLI subprocess
+def test_collect_and_info(capsys, tmp_path):
     out = tmp_path / "d.h5"
-    cmd = [sys.executable, "-m", "sadp_mf.cli", "collect", SMOKE, "--out", out, "--transitions", 500, "--seed", 3]
+    cmd = [_installed_script(), "collect", SMOKE, "--out", out, "--transitions", 500, "--seed", 3]
     res = subprocess.run(list(map(str, cmd)), capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr
+    assert res.returncode == 0 and f"wrote 500 transitions to {out}" in res.stdout, res.stderr
     with h5py.File(out) as f:
         assert f["x"].shape == (500, 2) and f.attrs["seed"] == 3
         err = np.abs(eq67(f["x"][...], f["u"][...], f["w"][...]) - f["x_next"][...])
         assert err[:, 0].max() < 5e-3 and err[:, 1].max() < 2e-3
     assert (tmp_path / "d.config.yaml").is_file()
-    res = subprocess.run([_installed_script(), "info", str(out)], capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0 and "transitions  500" in res.stdout, res.stderr
+    code, stdout, err = cli_main(capsys, "info", out)
+    assert code == 0 and "transitions  500" in stdout, err
 
 
 def test_collect_refuses_to_overwrite(capsys, tmp_path):
