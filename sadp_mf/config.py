@@ -357,7 +357,9 @@ class PIMConfig(_Section):
     newton: bool = False
     """From a feasible point, shorten the step to the minimum of the objective's quadratic model along it (its
     curvature from the critic by a double-backward pass) before the line search: the trust region bounds the
-    step instead of fixing its length at delta, so that the iterates can converge instead of circling the optimum."""
+    step instead of fixing its length at delta, so that the iterates can converge instead of circling the optimum
+    (needed on the LQR oracle; on the constrained AUV it trades safety at the kernel's edge for cost:
+    docs/results.md). Off: the paper's step to the trust region's boundary."""
     max_infeasible: PositiveInt = 10
     """Consecutive infeasible (recovery) PIM steps that stop the run as diverged."""
 
