@@ -393,6 +393,7 @@ def test_sigterm_and_ctrl_c_say_where_the_run_can_be_resumed(capsys, monkeypatch
     assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before  # handlers restored
 
 
+@pytest.mark.slow  # a real training run in a subprocess
 def test_sigterm_in_a_real_run_leaves_no_temporary_file(tmp_path):
     # the kill lands while iteration 0's checkpoint or iterate is written or during the first PI iteration: it
     # left a .checkpoint.pt.*.tmp (the default SIGTERM action runs no cleanup)

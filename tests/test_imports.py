@@ -14,6 +14,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import sadp_mf
 
 PACKAGE = Path(sadp_mf.__file__).resolve().parent
@@ -121,6 +123,7 @@ def test_no_import_cycle_among_the_package_modules():
     assert cycle is None, "import cycle: " + " -> ".join(cycle)
 
 
+@pytest.mark.slow  # a fresh interpreter importing torch, MuJoCo, CasADi
 def test_every_module_imports_in_a_fresh_interpreter():
     names = sorted(modules())
     code = (
