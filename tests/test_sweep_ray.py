@@ -87,27 +87,32 @@ def _kill_session(sid: int) -> None:
 
 
 @pytest.fixture(scope="module")
-def killed(cluster, tmp_path_factory):
+def killed(request, tmp_path_factory):
     """``sadp-mf sweep --cpus 1`` on its default, a local Ray (with 1 CPU) started by the command (not the module's
     cluster, though this process is connected to it), killed with that Ray (kill -9 of its session) once a
     trial has finished and the next is in the middle of its training: (its directory, the runs left midway, the
     records left {path: text}). One CPU: one worker to start, the trials one after the other (the first finished
     and the second midway as with two CPUs, with half the work), the other CPU for the cluster's workers.
 
-    It runs before the uninterrupted sweep, so that the resume here finds this process's workers started (Ray
-    stops the idle workers beyond one per CPU while another job runs: they would import torch again)."""
+    It starts before the module's cluster, which starts meanwhile (the sweep reaches its second trial well after;
+    should it be further on, a later trial is the one caught midway). It runs before the uninterrupted sweep, so
+    that the resume here finds this process's workers started (Ray stops the idle workers beyond one per CPU while
+    another job runs: they would import torch again)."""
     out = tmp_path_factory.mktemp("killed") / "s"
     cmd = [sys.executable, "-m", "sadp_mf.cli", "sweep", str(SMOKE), "--seeds", SEEDS, "--grid", GRID, "--cpus", "1"]
     cmd += ["--verify-states", VERIFY[0], "--verify-optimality", VERIFY[1], "--out", str(out)]
     err = (out.parent / "stderr").open("w+")
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
-    deadline, midway = time.time() + 240, []
-    while time.time() < deadline and proc.poll() is None and not midway:
-        midway = _midway(out)
-        time.sleep(0.01)
-    alive = proc.poll() is None
-    _kill_session(proc.pid)
-    proc.wait()
+    try:
+        request.getfixturevalue("cluster")
+        deadline, midway = time.time() + 240, []
+        while time.time() < deadline and proc.poll() is None and not midway:
+            midway = _midway(out)
+            time.sleep(0.01)
+        alive = proc.poll() is None
+    finally:
+        _kill_session(proc.pid)
+        proc.wait()
     assert alive and midway, f"the sweep ended before it could be killed midway: {err.seek(0) or err.read()[-2000:]}"
     kept = {p: p.read_text() for p in out.glob("trials/*/trial.json")}
     assert 1 <= len(kept) < 4
@@ -118,7 +123,7 @@ def killed(cluster, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def uninterrupted(killed, tmp_path_factory):
+def uninterrupted(killed, cluster, tmp_path_factory):  # killed first: it starts before the cluster
     out = tmp_path_factory.mktemp("sweep") / "s"
     return out, run_sweep(_plan(), out)
 
