@@ -188,7 +188,7 @@ def improve_policy(
 
     step, newton_frac = sol.step, 1.0
     if newton and sol.case in ("unconstrained", "active") and c <= 0 and torch.isfinite(step).all():
-        newton_frac = newton_fraction(objective, actor, params, theta0, g, step)
+        newton_frac = newton_fraction(objective, actor, params, g, step)
         step = newton_frac * step
     if sol.case == "degenerate" or not torch.isfinite(step).all():
         ls_ok, frac, k, obj1, con1, d1 = False, 0.0, 0, float(obj.detach()), c, 0.0
@@ -231,16 +231,15 @@ def improve_policy(
     )
 
 
-def newton_fraction(
-    objective: Scalar, actor: nn.Module, params: list, theta0: torch.Tensor, g: torch.Tensor, step: torch.Tensor
-) -> float:
+def newton_fraction(objective: Scalar, actor: nn.Module, params: list, g: torch.Tensor, step: torch.Tensor) -> float:
     """min(1, t*) with t* = -g'd / d'(grad^2 J)d the minimiser of the objective's quadratic model J(theta0 + t d)
     ~ J + t g'd + t^2 / 2 d'(grad^2 J)d along the step d (its curvature by one double-backward pass); 1 where the
-    model has no minimum along d (g'd >= 0 or curvature <= 0): the trust region alone bounds the step."""
+    model has no minimum along d (g'd >= 0 or curvature <= 0): the trust region alone bounds the step. The actor
+    is at theta0; its gradient is taken again with a graph (the first one's graph would not survive the cutting
+    planes, which write the parameters in place)."""
     slope = float(g @ step)
     if slope >= 0:
         return 1.0
-    set_flat_params(actor, theta0)
     grad = _flat_grad(objective(actor), params, create_graph=True)
     curvature = float(_flat_grad(grad @ step, params) @ step)  # d' (grad^2 J) d
     return min(1.0, -slope / curvature) if curvature > 0 else 1.0
