@@ -69,6 +69,14 @@ def markdown(rows: list[dict], states: int) -> str:
     return "\n".join(lines)
 
 
+def replace_block(text: str, table: str) -> str | None:
+    """``text`` with the block between the gap-table markers replaced by ``table``; None if it has no block."""
+    pattern = re.compile(re.escape(MARK[0]) + ".*?" + re.escape(MARK[1]), re.S)
+    if not pattern.search(text):
+        return None
+    return pattern.sub(lambda _: f"{MARK[0]}\n{table}\n{MARK[1]}", text, count=1)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", type=Path)
@@ -83,11 +91,9 @@ def main() -> None:
     if a.json:
         a.json.write_text(json.dumps(rows, indent=2))
     if a.out:
-        block = f"{MARK[0]}\n{table}\n{MARK[1]}"
         text = a.out.read_text() if a.out.is_file() else ""
-        pattern = re.compile(re.escape(MARK[0]) + ".*?" + re.escape(MARK[1]), re.S)
-        text = pattern.sub(lambda _: block, text) if pattern.search(text) else text + "\n" + block + "\n"
-        a.out.write_text(text)
+        replaced = replace_block(text, table)
+        a.out.write_text(replaced if replaced is not None else f"{text}\n{MARK[0]}\n{table}\n{MARK[1]}\n")
 
 
 if __name__ == "__main__":

@@ -15,11 +15,12 @@ import json
 import sys
 from pathlib import Path
 
+from gap_table import MARK, replace_block  # the marked block, shared with benchmarks/gap_table.py (beside it)
+
 from sadp_mf.aggregate import markdown
 from sadp_mf.errors import UserError
 from sadp_mf.sweep_plan import read_plan
 
-MARK = ("<!-- gap-table -->", "<!-- /gap-table -->")
 MODES = {"model_free/learned_dynamics": "model-free", "model_free/monte_carlo": "model-free (MC returns)"}
 
 
@@ -95,12 +96,10 @@ def main() -> None:
     if a.out is None:
         print(text)
         return
-    doc = a.out.read_text()
-    if MARK[0] not in doc or MARK[1] not in doc:
+    doc = replace_block(a.out.read_text(), text)
+    if doc is None:
         sys.exit(f"headline.py: error: {a.out}: no {MARK[0]} ... {MARK[1]} block to replace")
-    head, rest = doc.split(MARK[0], 1)
-    _, tail = rest.split(MARK[1], 1)
-    a.out.write_text(f"{head}{MARK[0]}\n{text}\n{MARK[1]}{tail}")
+    a.out.write_text(doc)
     print(f"wrote {a.out}")
 
 
