@@ -3,7 +3,7 @@
     python benchmarks/refine_again.py RUNDIR --out DIR [--set refine.KEY=VALUE ...] [--states 4000] [--gap 200]
 
 The run's learner is restored from RUNDIR/checkpoint.pt (its policy iteration is not repeated), refined by
-``sadp.refine.refine_policy`` with the run's config plus the overrides and the run's own refinement generator
+``sadp.refine.refine`` (refine.method's) with the run's config plus the overrides and the run's own refinement generator
 (seed + 2, as ``sadp-mf run``), and the refined policy is written to DIR (a new directory, with the run's config,
 disturbance player and viability kernel) and checked by ``verify --states N --optimality M``. One JSON line
 with the refinement's report and the gap and safety figures is printed. RUNDIR is only read.
@@ -21,13 +21,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sadp_mf.config import load_config
 from sadp_mf.errors import DivergenceError, UserError
 from sadp_mf.plants.auv import make_plant
 from sadp_mf.policy import save_module
 from sadp_mf.run import load_or_collect, train
-from sadp_mf.sadp.refine import refine_policy
-from sadp_mf.verify import verify_run
+from sadp_mf.sadp.refine import refine
+from sadp_mf.verify import load_run_config, verify_run
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -43,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
             raise UserError(f"{a.run}: no checkpoint.pt (not a finished run directory)")
         if a.out.exists():
             raise UserError(f"--out {a.out}: exists (choose a new directory)")
-        cfg = load_config(a.run / "config.yaml", a.sets)
+        cfg = load_run_config(a.run, a.sets)  # keys retired since the run are dropped
         if cfg.refine.steps == 0:
             raise UserError("refine.steps is 0: nothing to refine (--set refine.steps=300)")
         torch.set_num_threads(cfg.training.threads)
@@ -55,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         shutil.copy(a.run / "checkpoint.pt", work / "checkpoint.pt")
         learner, _ = train(cfg, data, plant, out=work, resume=True)
         t0 = time.perf_counter()
-        actor, report = refine_policy(learner, cfg, torch.Generator().manual_seed(cfg.seed + 2))
+        actor, report = refine(learner, cfg, torch.Generator().manual_seed(cfg.seed + 2))
         report["seconds"] = time.perf_counter() - t0
         learner.close()
         shutil.rmtree(work)
@@ -74,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
         "run": str(a.run),
         "sets": a.sets,
         "refine": {
-            k: report[k] for k in ("evaluations", "model_relative_cost_after", "max_excess", "stopped", "seconds")
+            k: report.get(k)
+            for k in ("method", "evaluations", "rounds", "model_relative_cost_after", "max_excess", "stopped", "seconds")
         },
         "failing": v["violations"],
         "states": a.states,

@@ -33,11 +33,12 @@ eval_steps: 300
 pim:
   constraint_margin: 0.02  # J_c through eq. (67) is exact for the model: steps along the active pieces aim 0.02 inside
 refine:
-  # Beyond the paper: after SADP, the mean cost over 512 viable initial states (each relative to SADP's)
-  # minimised through eq. (67), the constraint states' J_c by its rollouts kept at their bounds (sadp/refine.py),
-  # on a 2-64-64-1 actor distilled from SADP's; figures: docs/results.md.
-  steps: 300
+  # Beyond the paper: after SADP, a 2-64-64-1 actor fitted to open-loop optimal trajectories through eq. (67)
+  # from 1024 viable states, each start's box tightened where the actor's closed loop (J_c by eq. (67)'s
+  # rollouts) ends above its bound (sadp/refine.py); figures: docs/results.md.
+  method: trajectories
+  steps: 200               # L-BFGS iterations of the first round's trajectories
+  starts: 1024
   hidden: [64, 64]
-  tolerance: -0.01         # a margin for eq. (67)'s error (its disturbance gain 0.01, the plant's 0.014): 0 failed 7 of 4000
-  temperature: 0.0005      # the max over the horizon nearly exact: mean gap 2.4 % against 2.8 % at 0.002
-  active: 0.01
+  tolerance: -0.01         # a margin for eq. (67)'s error (its disturbance gain 0.01, the plant's 0.014)
+  temperature: 0.0005      # the max over the horizon nearly exact

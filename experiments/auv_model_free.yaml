@@ -50,12 +50,13 @@ pim:
   max_infeasible: 20
   cut_rounds: 2             # pieces that rise above their bound outside the bundle join it (the pool is large)
 refine:
-  # Beyond the paper: after SADP, the mean cost over 512 viable initial states (each relative to SADP's)
-  # minimised through the learned model (never eq. 67), the states SADP keeps held at their J_c by its rollouts
-  # (sadp/refine.py), on a 2-64-64-1 actor distilled from SADP's; figures: docs/results.md.
-  steps: 300
+  # Beyond the paper: after SADP, a 2-64-64-1 actor fitted to open-loop optimal trajectories through the learned
+  # model (never eq. 67) from 1024 learner-viable states, each start's box tightened where the actor's closed
+  # loop (J_c by the same model's rollouts) ends above its bound (sadp/refine.py); figures: docs/results.md.
+  method: trajectories
+  steps: 200               # L-BFGS iterations of the first round's trajectories
+  starts: 1024
   hidden: [64, 64]
-  active: 0.01
-  tolerance: 0.0           # the learned model's own rollouts need no margin for a network's error: 0 of 4000 failing
-  temperature: 0.0005      # the max over the horizon nearly exact (a smaller margin at the edge)
-  gamma_c: 1.0             # every step in the box, no CBF decay: mean gap 2.0 / 2.8 / 0.9 % against 2.3 / 3.2 / 1.4 %
+  tolerance: 0.0           # the learned model's own rollouts need no margin for a network's error
+  temperature: 0.0005      # the max over the horizon nearly exact
+  gamma_c: 1.0             # every step in the box, no CBF decay

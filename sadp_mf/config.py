@@ -370,14 +370,24 @@ class RefineConfig(_Section):
     (eq. (67) model-based, the learned ensemble model-free), with the constraint states' J_c, by N_c-step rollouts
     through the same model, kept at their bounds by a penalty (see sadp/refine.py)."""
 
+    method: Literal["closed_loop", "trajectories"] = "closed_loop"
+    """closed_loop: the policy's own closed-loop cost minimised with J_c held by a penalty; trajectories: an actor
+    fitted to open-loop optimal trajectories in a tightened box, tightened further where its closed loop's J_c
+    ends above its bound (sadp/refine.py)."""
     steps: Annotated[int, Field(ge=0)] = 0
-    """Loss evaluations (a forward and backward pass each: Adam's steps, L-BFGS's evaluations including its line
-    searches') of the refinement; 0: off (the returned policy is SADP's)."""
+    """closed_loop: loss evaluations (a forward and backward pass each, L-BFGS's line searches' included);
+    trajectories: L-BFGS iterations of the first round's trajectories (later rounds, warm-started: half).
+    0: off (the returned policy is SADP's)."""
+    margin: PositiveFloat = 0.01
+    """trajectories: the box of a start's trajectory is tolerance - margin, lowered by margin each round its
+    closed loop ends above its bound (h units)."""
+    rounds: PositiveInt = 5
+    """trajectories: at most this many rounds of trajectories, fit and check."""
     hidden: list[PositiveInt] | None = None
     """Hidden widths of the refined actor, distilled from SADP's before the refinement (e.g. [64, 64]); None:
     SADP's actor itself is refined."""
     distil_steps: PositiveInt = 3000
-    """Adam steps of the distillation onto the wider actor (with hidden)."""
+    """Adam steps of the distillation onto the wider actor (with hidden); trajectories: of each round's fit."""
     penalty: PositiveFloat = 1e4
     """Weight of sum_x relu(J_c(x) - bound(x))^2 over the constraint states."""
     dtype: Literal["float32", "float64"] = "float32"
@@ -774,10 +784,14 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
             out-of-range value; the message names the file and the key.
     """
     path = Path(path)
-    raw = read_config_file(path)
+    return config_from_dict(apply_overrides(read_config_file(path), overrides, str(path)), source=str(path))
+
+
+def apply_overrides(raw: dict, overrides: list[str] | None, source: str) -> dict:
+    """``raw`` (a config's plain dict) with the ``key.sub=value`` strings applied, in place; returns it."""
     for key, value in parse_overrides(overrides):
-        _apply(raw, key, value, Config, str(path))
-    return config_from_dict(raw, source=str(path))
+        _apply(raw, key, value, Config, source)
+    return raw
 
 
 def config_from_dict(raw: dict, source: str = "<config>") -> Config:

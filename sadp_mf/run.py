@@ -54,7 +54,7 @@ from sadp_mf.policy import (
 from sadp_mf.sadp.algorithm import SADP
 from sadp_mf.sadp.checkpoint import CHECKPOINT, load_checkpoint, save_checkpoint
 from sadp_mf.sadp.dynamics import fit_dynamics
-from sadp_mf.sadp.refine import refine_policy
+from sadp_mf.sadp.refine import refine as refine_actor
 
 # what a run writes into its directory (removed first by --force)
 OUTPUTS = (
@@ -364,7 +364,7 @@ def refine(cfg: Config, plant, sadp, out: Path, *, progress: bool = False) -> di
         disturbance=make_process(DisturbanceSpec(kind="none"), None),
         rng=np.random.default_rng(cfg.seed),
     )
-    sadp.actor, report = refine_policy(sadp, cfg, torch.Generator().manual_seed(cfg.seed + 2), progress=progress)
+    sadp.actor, report = refine_actor(sadp, cfg, torch.Generator().manual_seed(cfg.seed + 2), progress=progress)
     own_metrics = metrics(own, cfg)
     return {
         **report,

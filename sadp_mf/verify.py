@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sadp_mf.config import Config, DisturbanceSpec, config_from_dict, read_config_file
+from sadp_mf.config import Config, DisturbanceSpec, apply_overrides, config_from_dict, read_config_file
 from sadp_mf.data.disturbance import make_process, parse_spec
 from sadp_mf.errors import UserError
 from sadp_mf.policy import load_disturbance, load_file_policy, load_policy
@@ -72,8 +72,8 @@ def spec_text(spec: DisturbanceSpec) -> str:
     return "worst"
 
 
-def load_run_config(directory: Path) -> Config:
-    """The validated config of a run directory (DIR/config.yaml)."""
+def load_run_config(directory: Path, overrides: list[str] | None = None) -> Config:
+    """The validated config of a run directory (DIR/config.yaml), with ``key.sub=value`` overrides applied."""
     path = directory / "config.yaml"
     if not path.is_file():
         raise UserError(f"{directory}: no config.yaml (not a finished run directory)")
@@ -89,7 +89,7 @@ def load_run_config(directory: Path) -> Config:
     if isinstance(data, dict) and data.get("buffer") is not None and not Path(str(data["buffer"])).is_file():
         # the buffer the run was trained on is not needed to verify its policy, and may have moved
         raw = {**raw, "data": {**data, "buffer": None}}
-    return config_from_dict(raw, source=str(path))
+    return config_from_dict(apply_overrides(raw, overrides, str(path)), source=str(path))
 
 
 def verify_run(

@@ -44,6 +44,35 @@ from sadp_mf.errors import DivergenceError
 from sadp_mf.nets import Actor
 from sadp_mf.sadp.adversary import adversaries
 from sadp_mf.sadp.rollout import model_safe_cost, rollout_model
+from sadp_mf.sadp.trajectories import optimal_trajectories
+
+
+def new_actor(like: Actor, hidden: list[int], activation: str, gen: torch.Generator, odd: bool | None = None) -> Actor:
+    """A freshly initialised actor with ``like``'s input scale, input bound and dtype and the given hidden widths
+    (odd by construction with ``odd``; None: as ``like``), its weights drawn from ``gen`` (the global RNG untouched)."""
+    dtype = next(like.parameters()).dtype
+    with torch.random.fork_rng():
+        torch.manual_seed(int(torch.randint(2**31 - 1, (1,), generator=gen)))
+        return Actor(like.scale, like.bound, hidden, activation, odd=like.odd if odd is None else odd).to(dtype)
+
+
+def fit_actor(actor: Actor, states: torch.Tensor, targets: torch.Tensor, steps: int, gen: torch.Generator, lr: float = 3e-3) -> float:
+    """Fit ``actor`` to the inputs ``targets`` (N, m) at ``states`` (N, n) by Adam on the squared difference,
+    minibatches of 2048, the step size annealed from ``lr`` to 0 (cosine) over ``steps``; in place. Returns the rms
+    error over all N (rad)."""
+    dtype = next(actor.parameters()).dtype
+    states, targets = states.to(dtype), targets.to(dtype)
+    opt = torch.optim.Adam(actor.parameters(), lr=lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    for _ in range(steps):
+        idx = torch.randint(states.shape[0], (min(2048, states.shape[0]),), generator=gen)
+        loss = ((actor(states[idx]) - targets[idx]) ** 2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        schedule.step()
+    with torch.no_grad():
+        return float(((actor(states) - targets) ** 2).mean().sqrt())
 
 
 def distil(
@@ -61,9 +90,7 @@ def distil(
     Returns (actor, rms of the last minibatch, rad)."""
     dtype = next(actor.parameters()).dtype
     states = states.to(dtype)
-    with torch.random.fork_rng():  # initial weights from the run's generator, global RNG untouched
-        torch.manual_seed(int(torch.randint(2**31 - 1, (1,), generator=gen)))
-        new = Actor(actor.scale, actor.bound, hidden, activation, odd=actor.odd if odd is None else odd).to(dtype)
+    new = new_actor(actor, hidden, activation, gen, odd)
     opt = torch.optim.Adam(new.parameters(), lr=3e-3)
     with torch.no_grad():
         target = actor(states)
@@ -289,3 +316,109 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
         "seconds": time.perf_counter() - t0,
     }
     return refined, report
+
+
+def refine_by_trajectories(learner, cfg: Config, gen: torch.Generator, progress: bool = False) -> tuple[Actor, dict]:
+    """Refine ``learner.actor`` by imitation of optimal trajectories (``refine.method: trajectories``):
+
+    1. from each start x_0^b, the open-loop optimum through the learner's model (sadp/trajectories.py) in the box
+       tightened to level_b = tolerance - margin;
+    2. an actor (``refine.hidden``, or SADP's widths) fitted to the inputs u_t at the states x_t of those
+       trajectories, t < T - log(0.1) / log(gamma) (the steps whose optimum the truncation at T hardly bends);
+    3. the actor's own closed loop checked by J_c (eq. (64), N_c-step rollouts through the same model against the
+       adversaries of constraint.adversary): at each start where it ends above max(tolerance, J_c of SADP's policy),
+       level_b is lowered by ``margin`` and 1-3 repeat, ``rounds`` times at most (warm-started).
+
+    The policy is learned where the optimum is smooth (the interior) from the optimum itself, and the margin grows
+    only where the closed loop needs it (the kernel's edge). Model-free: the learned model's rollouts only, never
+    eq. (67). Returns the actor in the learner's dtype and a report."""
+    r, c, p = cfg.refine, cfg.constraint, cfg.problem
+    t0 = time.perf_counter()
+    tolerance = c.tolerance if r.tolerance is None else r.tolerance
+    tau = c.temperature if r.temperature is None else r.temperature
+    gamma_c = c.gamma_c if r.gamma_c is None else r.gamma_c
+    dtype, own_dtype = getattr(torch, r.dtype), next(learner.actor.parameters()).dtype
+    model = rollout_model(learner.dynamics, dtype)
+    sadp_actor = copy.deepcopy(learner.actor).to(dtype)
+    u_bound, w_dim = learner.u_bound.to(dtype), learner.w_bound.numel()
+    starts_own = start_states(learner, r.starts, gen, r.states_file)
+    x0 = starts_own.to(dtype)
+    B, T = x0.shape[0], r.horizon
+    keep = max(1, T - math.ceil(math.log(0.1) / math.log(p.gamma))) if p.gamma < 1 else T  # gamma^(T-t) >= 0.1
+    with torch.no_grad():  # the warm start: SADP's closed loop through the model
+        calm, x, us = torch.zeros(B, w_dim, dtype=dtype), x0, []
+        for _ in range(T):
+            us.append(sadp_actor(x))
+            x = model(x, us[-1], calm)
+        u_init = torch.stack(us, 1)
+        # no start may end worse than the policy iteration left it
+        bound = learner._model_safe_cost(starts_own, learner.actor, level=tolerance, tau=tau, gamma_c=gamma_c)
+        bound = bound.clamp(min=tolerance)
+    hidden = list(r.hidden) if r.hidden is not None else list(cfg.networks.actor)
+    actor = new_actor(sadp_actor, hidden, cfg.networks.actor_activation, gen, odd=cfg.networks.actor_odd)
+    level = torch.full((B,), tolerance - r.margin, dtype=dtype)
+    rounds, bar = [], tqdm(total=r.rounds, desc="refine", unit="round", disable=not progress)
+    for k in range(r.rounds):
+        traj = optimal_trajectories(
+            model, learner.utility, learner.box, x0, u_init, level,
+            gamma=p.gamma, u_bound=u_bound, w_dim=w_dim,
+            iterations=r.steps if k == 0 else max(1, r.steps // 2), penalty=r.penalty,
+        )  # fmt: skip
+        n = x0.shape[1]
+        rms = fit_actor(
+            actor, traj.x[:, :keep].reshape(-1, n), traj.u[:, :keep].reshape(B * keep, -1), r.distil_steps, gen,
+            lr=3e-3 if k == 0 else 1e-3,
+        )  # fmt: skip
+        with torch.no_grad():
+            own = copy.deepcopy(actor).to(own_dtype)
+            own.bound.copy_(learner.u_bound)
+            excess = learner._model_safe_cost(starts_own, own, level=tolerance, tau=tau, gamma_c=gamma_c) - bound
+        failing = excess > 0
+        rounds.append(
+            {"fit_rms": rms, "starts_above_bound": int(failing.sum()), "lowest_level": float(level.min()),
+             "trajectory_cost": float(traj.cost.mean()), "seconds": time.perf_counter() - t0}
+        )  # fmt: skip
+        bar.update()
+        if not failing.any():
+            break
+        level = torch.where(failing.to(level.device), level - r.margin, level)
+        u_init = traj.u
+    bar.close()
+    refined = own
+    with torch.no_grad():
+        x0_own = torch.tensor([p.x0], dtype=own_dtype)
+
+        def own_costs(a: Actor, x: torch.Tensor) -> torch.Tensor:
+            return discounted_costs(a, learner.source.model, learner.utility, x, w_dim, T, p.gamma)
+
+        ref = own_costs(learner.actor, starts_own).clamp(min=1e-12)
+        after = own_costs(refined, starts_own) / ref
+        x0_costs = [float(own_costs(a, x0_own)[0]) for a in (learner.actor, refined)]
+    report = {
+        "method": "trajectories",
+        "steps": r.steps,
+        "rounds": rounds,
+        "dtype": r.dtype,
+        "hidden": hidden,
+        "starts": B,
+        "fitted_steps": keep,
+        "model_relative_cost_after": float(after.mean()),  # the mean over the starts of the cost relative to SADP's
+        "model_relative_cost_worst": float(after.max()),
+        "model_cost_x0_sadp": x0_costs[0],  # for reference only: x0 is not the objective
+        "model_cost_x0_after": x0_costs[1],
+        "tolerance": tolerance,
+        "temperature": tau,
+        "gamma_c": gamma_c,
+        "constraint": "J_c by N_c-step rollouts through "
+        + ("eq. (67)" if cfg.mode == "model_based" else "the learned model"),
+        "states_above_bound": rounds[-1]["starts_above_bound"],  # of the starts, by the learner's own model
+        "max_excess": float(excess.max()),
+        "seconds": time.perf_counter() - t0,
+    }
+    return refined, report
+
+
+def refine(learner, cfg: Config, gen: torch.Generator, progress: bool = False) -> tuple[Actor, dict]:
+    """The refinement ``refine.method`` names: ``refine_policy`` (closed_loop) or ``refine_by_trajectories``."""
+    method = refine_by_trajectories if cfg.refine.method == "trajectories" else refine_policy
+    return method(learner, cfg, gen, progress)
