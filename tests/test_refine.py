@@ -8,7 +8,7 @@ import torch
 
 from sadp_mf.config import load_config
 from sadp_mf.errors import UserError
-from sadp_mf.sadp.refine import distil, refine_policy, start_states
+from sadp_mf.sadp.refine import distil, refine_by_trajectories, refine_policy, start_states
 
 from .conftest import SMOKE, smoke_learner
 
@@ -202,3 +202,35 @@ def test_the_refined_policy_has_no_dead_zone_near_the_origin(learner):
         for _ in range(150):  # through the learner's own model, no disturbance
             z = learner.source.model(z, actor(z), torch.zeros(z.shape[0], 1, dtype=z.dtype))
     assert float((z.norm(dim=1) / x.norm(dim=1)).max()) < 0.5, z  # measured 0.11; a dead zone holds them at 1
+
+
+@pytest.mark.parametrize("mode", ["model_based", "model_free"])
+def test_trajectory_refinement_beats_sadp_over_its_starts_and_reports_their_constraint(learner, model_free_learner, mode):
+    """refine.method: trajectories, both modes: the fitted actor's cost over the starts below SADP's; the report's
+    count of starts above their bound recomputed by the learner's own rollouts; the learner untouched; model-free,
+    the J_c network never asked (the learned model's rollouts are the constraint)."""
+    lrn = learner if mode == "model_based" else model_free_learner
+    sets = [f"mode={mode}", "refine.method=trajectories", "refine.steps=40", "refine.starts=128"]
+    cfg = load_config(SMOKE, [*sets, "refine.horizon=60", "refine.distil_steps=400", "refine.rounds=2"])
+    before = [p.detach().clone() for p in lrn.actor.parameters()]
+
+    def boom(*a, **k):
+        raise AssertionError("the refinement called the J_c network")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(lrn.jc_net, "forward", boom)
+        actor, report = refine_by_trajectories(lrn, cfg, torch.Generator().manual_seed(0))
+    assert report["method"] == "trajectories" and 1 <= len(report["rounds"]) <= 2
+    assert report["fitted_steps"] == 60 - 45  # gamma^(T - t) >= 0.1 at gamma 0.95: the last 45 steps are not fitted
+    assert report["model_relative_cost_after"] < 1.0, report
+    starts = start_states(lrn, 128, torch.Generator().manual_seed(0))  # the refinement's first draw
+    tol = cfg.refine.tolerance if cfg.refine.tolerance is not None else cfg.constraint.tolerance
+    with torch.no_grad():
+        bound = lrn._model_safe_cost(starts, lrn.actor, level=tol, tau=report["temperature"], gamma_c=report["gamma_c"])
+        excess = lrn._model_safe_cost(starts, actor, level=tol, tau=report["temperature"], gamma_c=report["gamma_c"])
+        excess = excess - bound.clamp(min=tol)
+    assert int((excess > 0).sum()) == report["states_above_bound"] == report["rounds"][-1]["starts_above_bound"]
+    if report["states_above_bound"]:  # a start above its bound after the last round had its level lowered each round
+        assert report["rounds"][-1]["lowest_level"] < tol - cfg.refine.margin + 1e-6
+    assert all(torch.equal(a, b) for a, b in zip(before, lrn.actor.parameters(), strict=True))
+    assert torch.equal(actor.bound, lrn.actor.bound) and next(actor.parameters()).dtype == torch.float64

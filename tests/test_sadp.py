@@ -77,14 +77,18 @@ MC = ["training.initial_gain=[[5.0, 10.0]]", "training.pool_states=omega", "trai
 MC += ["returns.episodes=32", "returns.episode_steps=6", "returns.constraint_episodes=16"]
 
 
-@pytest.mark.parametrize("targets", ["learned_dynamics", "monte_carlo"])
-def test_model_free_never_calls_the_analytic_model(monkeypatch, tmp_path, targets):
+@pytest.mark.parametrize(
+    ("targets", "method"),
+    [("learned_dynamics", "closed_loop"), ("learned_dynamics", "trajectories"), ("monte_carlo", None)],
+)
+def test_model_free_never_calls_the_analytic_model(monkeypatch, tmp_path, targets, method):
     _forbid_analytic_model(monkeypatch)  # a call of eq. (67) fails the run ...
     _block_analytic_import(monkeypatch)  # ... and so does an import of its module
     if targets == "monte_carlo":
         _forbid_learned_models(monkeypatch)  # ... and, with Monte-Carlo returns, any model but the plant
-    # with the learned model, the refinement from x0 after the policy iteration runs too (through that model)
-    refine = ["refine.steps=3", "refine.hidden=[16]", "refine.distil_steps=20"] if targets == "learned_dynamics" else []
+    # with the learned model, each refinement after the policy iteration runs too (through that model)
+    refine = ["refine.steps=3", "refine.hidden=[16]", "refine.distil_steps=20", f"refine.method={method}"]
+    refine = refine if targets == "learned_dynamics" else []
     cfg = load_config(
         SMOKE,
         [

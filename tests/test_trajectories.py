@@ -36,7 +36,7 @@ def solve(box: StateBox, x0: torch.Tensor, level: float, u_bound: float = 10.0, 
     return optimal_trajectories(
         Linear(), utility, box, x0, torch.zeros(x0.shape[0], T, 1, dtype=x0.dtype),
         torch.full((x0.shape[0],), level, dtype=x0.dtype),
-        gamma=0.95, u_bound=torch.tensor([u_bound], dtype=x0.dtype), w_dim=1, iterations=300, penalty=1e4,
+        gamma=0.95, u_bound=torch.tensor([u_bound], dtype=x0.dtype), w_dim=1, iterations=150, penalty=1e4,
     )  # fmt: skip
 
 
