@@ -25,6 +25,7 @@ from direct_optimum import load_learner
 from safetensors.numpy import load_file
 
 from sadp_mf.sadp.algorithm import DTYPE, constraint_cost_net
+from sadp_mf.sadp.constraint_set import robust
 from sadp_mf.sadp.pev import fit_constraint_cost, minibatches
 
 
@@ -55,7 +56,7 @@ def near_edge_error(learner, net) -> tuple[float, float, float]:
     x = learner.cstates
     u = learner.actor(x)
     _, target = learner.jc_fit.targets(x, u)
-    target = learner._robust(target, x.shape[0])
+    target = robust(target, x.shape[0])
     advs = learner._adversaries(learner.actor)
     pred = torch.stack([net(x, u, a(x)) for a in advs]).amax(0).to(target.dtype)
     e = (pred - target)[target > -0.1]

@@ -14,6 +14,7 @@ from safetensors.numpy import load_file
 
 from sadp_mf.errors import UserError
 from sadp_mf.sadp.checkpoint import CHECKPOINT, load_checkpoint
+from sadp_mf.sadp.constraint_set import PoolSpec, draw_pool
 
 from .conftest import SMOKE, cli_main, cli_run, smoke_learner
 
@@ -157,7 +158,7 @@ def test_repeated_infeasible_pim_steps_stop_the_run(monkeypatch):
 def test_constraint_pool_takes_its_share_from_the_boundary_layer():
     sadp = smoke_learner(["training.constraint_pool=200", "training.pool_edge_fraction=0.25"])
     assert sadp.inside_states.shape[0] > 200
-    pool = sadp._draw_pool()
+    pool = draw_pool(sadp.inside_states, sadp.box, sadp.gen, PoolSpec.from_config(sadp.cfg.training, sadp.cfg.problem))
     h = sadp.box.h(pool)
     assert pool.shape[0] == 200 and bool((h <= 0).all()) and torch.unique(pool, dim=0).shape[0] == 200
     layer = int((h > -0.05).sum())
@@ -167,7 +168,7 @@ def test_constraint_pool_takes_its_share_from_the_boundary_layer():
 
 def test_constraint_pool_drawn_uniformly_over_omega():
     sadp = smoke_learner(["training.constraint_pool=4000", "training.pool_states=omega"])
-    pool = sadp._draw_pool()
+    pool = draw_pool(sadp.inside_states, sadp.box, sadp.gen, PoolSpec.from_config(sadp.cfg.training, sadp.cfg.problem))
     assert pool.shape[0] == 4000 and bool((sadp.box.h(pool) <= 0).all())
     high_r = float((pool[:, 1].abs() > 0.9 * 0.348).float().mean())
     assert abs(high_r - 0.1) < 0.02  # uniform: |r| > 0.9 b_r is a tenth of the box (binomial sd 0.005)

@@ -19,12 +19,13 @@ from torch import nn
 
 from sadp_mf.config import Config
 from sadp_mf.data.buffer import make_replay_buffer
-from sadp_mf.errors import DivergenceError, UserError
+from sadp_mf.errors import DivergenceError
 from sadp_mf.nets import Actor, ConstraintCost, Critic, Disturbance
 from sadp_mf.plants.base import Plant
 from sadp_mf.problem import make_box, make_utility
 from sadp_mf.sadp.adversary import ConstantDisturbance, adversaries, extremes
 from sadp_mf.sadp.constraint_fit import ConstraintFit, ConstraintFitWorker
+from sadp_mf.sadp.constraint_set import BoundRule, PoolSpec, admit, bounds, draw_pool, fit_picks, robust
 from sadp_mf.sadp.improvement import gradient_step, improve_policy, update_disturbance
 from sadp_mf.sadp.initial import fit_initial_actor, initial_gain
 from sadp_mf.sadp.pev import evaluate_policy, minibatches
@@ -129,6 +130,7 @@ class SADP:
         self.candidates: list[dict] = []  # the admissible iterates (training.select: model_cost)
         self.screened: list[dict] = []  # the selection screen's record (select_policy)
         self.screen_states: torch.Tensor | None = None  # training.select_screen_steps
+        self.bound_rule = BoundRule.from_config(cfg.constraint)  # each constraint state's bound (constraint_set)
         self.active_margin: torch.Tensor | None = None  # J_c - bound per constraint state at the last PIM
         self.jc_fitted = cfg.mode == "model_free" and cfg.pim.method == "trust_region"  # the J_c network is used
         self.jc_fit = ConstraintFit(
@@ -148,11 +150,10 @@ class SADP:
     def initialise(self) -> dict:
         """Fit the actor to the initial admissible policy (see sadp/initial.py) and fix the constraint states.
 
-        The constraint states are the states of a pool drawn inside the box where the initial policy's J_c is
-        <= ``constraint.admission`` (default: the tolerance), by rollouts from the mode's source under the
-        constraint adversaries (``_adversaries``). The PIM keeps J_c <= tolerance on them in every iteration; a
-        state above the tolerance is held at its current J_c (the ratchet; or pushed back by recovery steps without
-        it); none is ever dropped.
+        The constraint states (sadp/constraint_set.py) are the states of a pool drawn inside the box where the
+        initial policy's J_c is <= ``constraint.admission`` (default: the tolerance), by rollouts from the mode's
+        source under the constraint adversaries (``_adversaries``). The PIM keeps J_c <= bound on them in every
+        iteration (``constraint_set.bounds``); none is ever dropped.
         """
         cfg = self.cfg
         self._start_worker()  # it boots while the initial policy is fitted
@@ -160,7 +161,7 @@ class SADP:
         rms = fit_initial_actor(
             self.actor, K, self.inside_states, self.u_bound, cfg.training.initial_fit_steps, self.gen
         )
-        pool = self._draw_pool()
+        pool = draw_pool(self.inside_states, self.box, self.gen, PoolSpec.from_config(cfg.training, cfg.problem))
 
         with torch.no_grad():
             if self.returns is not None:  # episodes on the plant from every pool state, kept for the J_c fits
@@ -168,10 +169,8 @@ class SADP:
             else:
                 _, jc = self.jc_fit.targets(pool, self.actor(pool))
         admission = cfg.constraint.tolerance if cfg.constraint.admission is None else cfg.constraint.admission
-        # also reported (not used) by the unconstrained ADHDP
-        jc_pool = self._robust(jc, pool.shape[0])
-        self.cstates = pool[jc_pool <= admission]
-        self.c_init = jc_pool[jc_pool <= admission]  # the initial policy's J_c there (rollouts), for the ceiling
+        # also reported (not used) by the unconstrained ADHDP; c_init: the initial policy's J_c there (rollouts)
+        self.cstates, self.c_init = admit(pool, robust(jc, pool.shape[0]), admission)
         self.active_margin = None
         if self.jc_fitted and self.cstates.shape[0]:  # before the first PIM
             if self.returns is not None:  # on every pool episode of the initial policy
@@ -192,37 +191,9 @@ class SADP:
         return self.init_info
 
     # -- helpers -----------------------------------------------------------------------------------------------
-    def _draw_pool(self) -> torch.Tensor:
-        """training.constraint_pool states inside the box: a share pool_edge_fraction from the boundary layer
-        h > -pool_edge_width, the rest uniformly over the candidates: the buffer's inside states, or as many (at least
-        twice the pool) drawn uniformly over Omega's part of the box (training.pool_states). (N, n)."""
-        t, x = self.cfg.training, self.inside_states
-        if t.pool_states == "omega":  # uniform in the rectangle Omega and the box have in common
-            lo, hi = (torch.tensor(b, dtype=DTYPE) for b in (self.cfg.problem.omega_low, self.cfg.problem.omega_high))
-            idx = list(self.box.hard_index)
-            bound = torch.tensor(self.box.hard_bound, dtype=DTYPE)
-            lo[idx], hi[idx] = torch.maximum(lo[idx], -bound), torch.minimum(hi[idx], bound)
-            if bool((hi <= lo).any()):
-                raise UserError("training.pool_states: omega: Omega and the state box do not overlap")
-            n = max(x.shape[0], 2 * t.constraint_pool)
-            x = lo + (hi - lo) * torch.rand((n, lo.shape[0]), generator=self.gen, dtype=DTYPE)
-        edge = self.box.h(x) > -t.pool_edge_width
-        n_edge = min(int(round(t.pool_edge_fraction * t.constraint_pool)), int(edge.sum()))  # the rest uniform
-        parts = []
-        if n_edge:
-            layer = x[edge]
-            parts.append(layer[torch.randperm(layer.shape[0], generator=self.gen)[:n_edge]])
-            x = x[~edge]
-        parts.append(x[torch.randperm(x.shape[0], generator=self.gen)[: t.constraint_pool - n_edge]])
-        return torch.cat(parts)
-
     def _adversaries(self, actor: nn.Module) -> list[nn.Module]:
         """The disturbance policies of the J_c rollouts (``constraint.adversary``, see sadp/adversary.py)."""
         return adversaries(self.cfg.constraint.adversary, actor, self.disturbance, self.w_bound)
-
-    def _robust(self, jc: torch.Tensor, n: int) -> torch.Tensor:
-        """Per-state max over the adversaries of J_c given adversary-major, (S * n,) -> (n,)."""
-        return jc.reshape(-1, n).amax(0)
 
     def _jc_inputs(self, x0: torch.Tensor, steps: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The J_c network's training tuples, where the constraint is queried: half the start states, half
@@ -232,10 +203,7 @@ class SADP:
         cfg = self.cfg
         n = x0.shape[0] // 2
         if self.cstates.shape[0]:
-            pick = torch.randint(self.cstates.shape[0], (n,), generator=self.gen)
-            k = min(int(cfg.constraint.fit_active_share * n), self.cstates.shape[0])
-            if k and self.active_margin is not None:  # the states nearest their bound at the last PIM
-                pick[:k] = torch.topk(self.active_margin, k).indices
+            pick = fit_picks(self.cstates.shape[0], self.active_margin, n, cfg.constraint.fit_active_share, self.gen)
             pool = self.cstates[pick]
             xc = torch.cat([x0[:n], pool])
         else:
@@ -460,11 +428,8 @@ class SADP:
         mc.value_episodes(self.actor, self.disturbance, i)  # step 2
         jc_mae, jc_max = float("nan"), float("nan")
         if self.jc_fitted and self.cstates.shape[0]:  # steps 3-4, eqs. (62)-(65)
-            n = cfg.returns.constraint_episodes
-            pick = torch.randint(self.cstates.shape[0], (n,), generator=self.gen)
-            k = min(int(cfg.constraint.fit_active_share * n), self.cstates.shape[0])
-            if k and self.active_margin is not None:  # the states nearest their bound at the last PIM
-                pick[:k] = torch.topk(self.active_margin, k).indices
+            n, share = cfg.returns.constraint_episodes, cfg.constraint.fit_active_share
+            pick = fit_picks(self.cstates.shape[0], self.active_margin, n, share, self.gen)
             mc.constraint_episodes(self.cstates[pick], self.actor, self.disturbance, i, noise=True)
             jc_mae, jc_max = mc.fit_jc(self.jc_net, self.jc_opt, cfg.constraint.steps)
             self._check("J_c fit error", jc_mae, i)
@@ -473,6 +438,22 @@ class SADP:
         if pev.residual > cfg.pev.max_residual:
             raise DivergenceError(f"PI iteration {i}: PEV residual {pev.residual:.3g} exceeds {cfg.pev.max_residual}")
         return pev, jc_mae, jc_max, mc.pim_states(cfg.training.batch)
+
+    def _constraint_bounds(self) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Each constraint state's bound for this PIM (``constraint_set.bounds``: the tolerance, or the ratchet on
+        the current J_c) and, where the bounds read the current J_c, J_c - bound at u_i: the PIM's constraint now
+        (else None: the PIM computes it), kept as ``active_margin`` for the next J_c fit. (S,), (S,) or None."""
+        rule, x = self.bound_rule, self.cstates
+        if not (rule.reads_current and x.shape[0]):
+            return bounds(rule, self.c_init), None
+        with torch.no_grad():
+            now = self.safe_cost_now(x, self.actor)  # as the PIM's constraint reads it: model or network
+            rollouts = None
+            if rule.reads_rollouts:  # the ceiling by N_c-step rollouts of u_i through the source
+                rollouts = robust(self.jc_fit.targets(x, self.actor(x))[1], x.shape[0])
+            bound = bounds(rule, self.c_init, now, rollouts)
+        self.active_margin = now - bound
+        return bound, self.active_margin
 
     # -- one PI iteration --------------------------------------------------------------------------------------
     def step(self) -> dict:
@@ -487,33 +468,9 @@ class SADP:
             pev, jc_mae, jc_max, states = self._evaluate_by_rollouts(i)  # steps 2-5 through the model
         # step 6: PIM on those states, uniformly weighted
         cstates = self.cstates  # the robustly viable states fixed at initialisation
-        tol = cfg.constraint.tolerance
         with torch.no_grad():
             w_states = self.disturbance(states)
-            # each state's bound: the tolerance, or its current J_c where that is higher (the ratchet: a state
-            # the current J_c (model or network) puts above the tolerance may not get worse than + ratchet_slack).
-            # The slack can accumulate over iterations unless constraint.ratchet_ceiling caps it (capping it at
-            # the admission level stalled the model-free run at cost 5.1, measured); `sadp-mf verify` checks.
-            bound, pieces_now = tol, None
-            if cfg.constraint.ratchet and cstates.shape[0]:
-                jc_now = self.safe_cost_now(cstates, self.actor)
-                slack = torch.full_like(jc_now, cfg.constraint.ratchet_slack)
-                room = None
-                if cfg.constraint.ratchet_ceiling is not None:  # the rise stops at the ceiling
-                    ceiling = self.c_init.clamp(min=tol) + cfg.constraint.ratchet_ceiling
-                    if cfg.constraint.ceiling_by == "rollouts":  # the ceiling measured by rollouts of u_i
-                        _, jc_roll = self.jc_fit.targets(cstates, self.actor(cstates))
-                        room = ceiling - self._robust(jc_roll, cstates.shape[0])
-                        slack = torch.minimum(slack, room.clamp(min=0.0))
-                    else:
-                        slack = torch.minimum(slack, (ceiling - jc_now).clamp(min=0.0))
-                bound = torch.where(jc_now > tol, jc_now + slack, torch.full_like(jc_now, tol))
-                if room is not None:  # above its ceiling by the rollouts, whatever the network says: pushed back,
-                    # even below the tolerance (the network under-estimates there)
-                    push = room.clamp(min=-cfg.constraint.ratchet_slack)  # by at most the slack per PIM
-                    bound = torch.where(room < 0, torch.minimum(bound, jc_now + push), bound)
-                pieces_now = jc_now - bound  # the constraint at u_i, reused by the PIM
-                self.active_margin = pieces_now  # J_c - bound per constraint state, for the next J_c fit
+        bound, pieces_now = self._constraint_bounds()  # eq. (12): each constraint state's bound on J_c
 
         def objective(actor: nn.Module) -> torch.Tensor:
             return self.critic(states, actor(states), w_states).mean()  # E V_i(x, u(x), w_i(x)), eq. (24)
@@ -523,7 +480,7 @@ class SADP:
             # linearises the max by its nearly active pieces (see solve_bundle).
             if index is None:
                 return self.safe_cost_now(cstates, actor) - bound
-            return self.safe_cost_now(cstates[index], actor) - (bound[index] if cfg.constraint.ratchet else bound)
+            return self.safe_cost_now(cstates[index], actor) - bound[index]
 
         if not constrained:  # ADHDP: plain gradient descent on the critic, no state constraint
             pim = gradient_step(self.actor, self.actor_opt, objective, cfg.pim.actor_steps)
