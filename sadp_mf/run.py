@@ -345,7 +345,7 @@ def train(cfg: Config, data, plant, *, out: Path | None = None, resume: bool = F
         "initial_policy": sadp.init_info,
         "dynamics": dyn_info,
         "selected_iteration": selected,
-        "selection_screen": sadp.screened,  # training.select_screen_steps: the iterates screened, cheapest first
+        "selection_screen": sadp.selection.screened,  # select_screen_steps: the iterates screened, cheapest first
     }
     return sadp, info
 

@@ -325,7 +325,7 @@ def test_selection_screen_rejects_an_iterate_that_loses_a_state_the_initial_poli
     iterate that loses one of them is not selected, one that keeps them all is."""
     T = 30
     sadp = smoke_learner(["training.select=model_cost", f"training.select_screen_steps={T}"])
-    kept = sadp.screen_states
+    kept = sadp.selection.screen_states
     assert 0 < kept.shape[0] <= sadp.cstates.shape[0]
 
     def hand_max_h(x):  # the closed loop by hand, both held extremes
@@ -343,18 +343,18 @@ def test_selection_screen_rejects_an_iterate_that_loses_a_state_the_initial_poli
     # iteration 1 keeps the initial actor; iteration 2 is a do-nothing actor that lets the state drift out of the
     # box: the cheapest by the scripted predictions, rejected by the screen
     initial = {k: v.clone() for k, v in sadp.actor.state_dict().items()}
-    sadp._consider(1, 1.0, -0.1, feasible=True)
+    sadp.selection.consider(1, 1.0, -0.1, feasible=True)
     with torch.no_grad():
         sadp.actor.net[-1].weight.zero_()  # u(x) = 0 everywhere (the actor is centred)
     lost = int((hand_max_h(kept) > 0).sum())
     assert lost > 0
-    sadp._consider(2, 0.5, -0.1, feasible=True)
+    sadp.selection.consider(2, 0.5, -0.1, feasible=True)
     assert sadp.select_policy() == 1  # not 0: the initial policy's predicted cost is above 1.0
-    assert [(s["iteration"], s["lost"]) for s in sadp.screened] == [(2, lost), (1, 0)]
+    assert [(s["iteration"], s["lost"]) for s in sadp.selection.screened] == [(2, lost), (1, 0)]
     assert all(torch.equal(sadp.actor.state_dict()[k], v) for k, v in initial.items())
     # if no candidate passes, the one that loses the fewest is returned, and the record says so
-    sadp.candidates = [c for c in sadp.candidates if c["iteration"] == 2]
-    assert sadp.select_policy() == 2 and sadp.screened[-1]["fallback"]
+    sadp.selection.candidates = [c for c in sadp.selection.candidates if c["iteration"] == 2]
+    assert sadp.select_policy() == 2 and sadp.selection.screened[-1]["fallback"]
 
 
 def test_model_free_rollouts_use_the_ensemble_mean_and_follow_a_loaded_model():

@@ -23,7 +23,7 @@ from sadp_mf.errors import DivergenceError
 from sadp_mf.nets import Actor, ConstraintCost, Critic, Disturbance
 from sadp_mf.plants.base import Plant
 from sadp_mf.problem import make_box, make_utility
-from sadp_mf.sadp.adversary import ConstantDisturbance, adversaries, extremes
+from sadp_mf.sadp.adversary import adversaries
 from sadp_mf.sadp.constraint_fit import ConstraintFit, ConstraintFitWorker
 from sadp_mf.sadp.constraint_set import BoundRule, PoolSpec, admit, bounds, draw_pool, fit_picks, robust
 from sadp_mf.sadp.improvement import gradient_step, improve_policy, update_disturbance
@@ -38,6 +38,7 @@ from sadp_mf.sadp.rollout import (
     rollout_model,
     rollout_targets,
 )
+from sadp_mf.sadp.selection import Selection, predicted_cost, screen_max_h
 
 DTYPE = torch.float64
 
@@ -127,9 +128,7 @@ class SADP:
         self.v_prev = math.inf
         self.infeasible_run = 0
         self.log: list[dict] = []
-        self.candidates: list[dict] = []  # the admissible iterates (training.select: model_cost)
-        self.screened: list[dict] = []  # the selection screen's record (select_policy)
-        self.screen_states: torch.Tensor | None = None  # training.select_screen_steps
+        self.selection = Selection(self.actor, self.disturbance, by_cost=cfg.training.select == "model_cost")
         self.bound_rule = BoundRule.from_config(cfg.constraint)  # each constraint state's bound (constraint_set)
         self.active_margin: torch.Tensor | None = None  # J_c - bound per constraint state at the last PIM
         self.jc_fitted = cfg.mode == "model_free" and cfg.pim.method == "trust_region"  # the J_c network is used
@@ -177,11 +176,11 @@ class SADP:
                 self.returns.fit_jc(self.jc_net, self.jc_opt, cfg.constraint.warmup_steps, pool_episodes)
             else:
                 self._fit_jc(self.rb.sample()["x"].to(DTYPE), cfg.constraint.warmup_steps)
-        self.screen_states = None
+        self.selection.screen_states = None
         if cfg.training.select_screen_steps is not None:  # the states the initial policy keeps by the source
             # a hair inside the box, so that no state flips on a different batch's float rounding
-            self.screen_states = self.cstates[self._screen_max_h(self.cstates) <= -1e-6]
-        self._consider(0, *self.predicted_cost(), feasible=True)
+            self.selection.screen_states = self.cstates[self._screen_max_h(self.cstates) <= -1e-6]
+        self.selection.consider(0, *self.predicted_cost(), feasible=True)
         self.init_info = {
             "initial_gain": K.tolist(),
             "initial_fit_rms": rms,
@@ -264,77 +263,22 @@ class SADP:
         u = actor(x)
         return torch.stack([self.jc_net(x, u, adversary(x)) for adversary in self._adversaries(actor)]).amax(0)
 
-    @torch.no_grad()
-    def _from_x0(self, steps: int, disturbance: nn.Module) -> torch.Tensor:
-        """x_0 .. x_steps from problem.x0 under (u_i, disturbance) through the mode's source: (steps + 1, n)."""
-        x0 = torch.tensor([self.cfg.problem.x0], dtype=DTYPE)
-        x1 = self.source.first(x0, self.actor(x0), disturbance(x0))
-        return torch.cat([x0, self.source.rollout(x1, steps, self.actor, disturbance)[0]])
-
-    @torch.no_grad()
     def predicted_cost(self) -> tuple[float, float]:
-        """The current actor's discounted nominal cost sum_t gamma^t U(x_t, u_t, 0) from problem.x0 over eval_steps
-        and the max of h along that trajectory, both as the learner's source predicts them (eq. (67), the learned
-        model, or the plant with monte_carlo targets)."""
-        cfg = self.cfg
-        calm = ConstantDisturbance(torch.zeros(1, self.w_bound.numel(), dtype=DTYPE))
-        xs = self._from_x0(cfg.eval_steps, calm)  # x_0 .. x_T, (T + 1, n)
-        U = self.utility(xs[:-1], self.actor(xs[:-1]), calm(xs[:-1]))  # U_0 .. U_{T-1}, as the evaluation sums
-        cost = float(U @ cfg.problem.gamma ** torch.arange(U.shape[0], dtype=DTYPE))
-        return cost, float(self.box.h(xs[1:]).max())  # x_1 .. x_T, the states the evaluation checks
+        """The current actor's discounted nominal cost from problem.x0 over eval_steps and the max of h along that
+        path, as the learner's source predicts them (``selection.predicted_cost``)."""
+        x0, steps, gamma = torch.tensor([self.cfg.problem.x0], dtype=DTYPE), self.cfg.eval_steps, self.cfg.problem.gamma
+        return predicted_cost(self.source, self.actor, self.utility, self.box, self.w_bound, x0, steps, gamma)
 
-    @torch.no_grad()
     def _screen_max_h(self, x: torch.Tensor) -> torch.Tensor:
-        """max_t h(x_t) (the box as one inequality, eq. (12)) over t = 1..T of the current actor's closed loop
-        from each state through the mode's source (eq. (67), the learned model or the plant), under each extreme
-        disturbance w = +-omega_m held for T = training.select_screen_steps steps; the max over both.
-        (B, n) -> (B,)."""
-        T, worst = self.cfg.training.select_screen_steps, None
-        for held in extremes(self.w_bound):
-            xs = self.source.rollout(self.source.first(x, self.actor(x), held(x)), T, self.actor, held)
-            m = self.box.h(xs).amax(1)
-            worst = m if worst is None else torch.maximum(worst, m)
-        return worst
-
-    def _consider(self, iteration: int, cost: float, max_h: float, *, feasible: bool) -> None:
-        """Keep the actor (and its disturbance player) as a candidate for the selection if it is admissible."""
-        if self.cfg.training.select != "model_cost" or not (feasible and max_h <= 0 and math.isfinite(cost)):
-            return
-        copy = lambda net: {k: v.clone() for k, v in net.state_dict().items()}  # noqa: E731
-        # the disturbance player of the same iteration (updated against this actor), for the worst-case runs
-        self.candidates.append(
-            {"iteration": iteration, "cost": cost, "actor": copy(self.actor), "disturbance": copy(self.disturbance)}
-        )
+        """The selection's screen of the current actor from the states x (B, n) over training.select_screen_steps
+        (``selection.screen_max_h``). (B,)."""
+        return screen_max_h(self.source, self.actor, self.box, self.w_bound, x, self.cfg.training.select_screen_steps)
 
     def select_policy(self) -> int | None:
-        """Load the selected iterate (actor and its disturbance player) into the learner (training.select:
-        model_cost): the admissible iterate with the lowest predicted cost from x0, and with
-        training.select_screen_steps the cheapest that also keeps every screening state (``_screen_max_h``; the
-        iterates are screened cheapest first, each screen recorded in ``self.screened``; the initial policy keeps
-        them by construction). Returns its iteration, or None if there is none (select: last, or no admissible
-        iterate: the last iterate stays)."""
-
-        def load(cand: dict) -> int:
-            self.actor.load_state_dict(cand["actor"])
-            self.disturbance.load_state_dict(cand["disturbance"])
-            return int(cand["iteration"])
-
-        self.screened = []
-        for cand in sorted(self.candidates, key=lambda c: (c["cost"], c["iteration"])):
-            load(cand)
-            if self.screen_states is not None:
-                lost = int((self._screen_max_h(self.screen_states) > 0).sum())
-                self.screened.append({"iteration": cand["iteration"], "predicted_cost": cand["cost"], "lost": lost})
-                if lost:
-                    continue
-            return int(cand["iteration"])
-        if not self.candidates:
-            return None
-        # none passed (the initial policy keeps its screening states, but it is a candidate only if its predicted
-        # path from x0 stays in the box): the one that loses the fewest, the cheaper on ties, said in the record
-        pick = min(self.screened, key=lambda r: (r["lost"], r["predicted_cost"]))
-        self.screened.append({"iteration": pick["iteration"], "fallback": "no candidate kept every screening state"})
-        return load(next(c for c in self.candidates if c["iteration"] == pick["iteration"]))
+        """Load the selected iterate (actor and its disturbance player) into the learner (sadp/selection.py).
+        Returns its iteration, or None if there is none (select: last, or no admissible iterate: the last
+        iterate stays)."""
+        return self.selection.select(self._screen_max_h)
 
     def _start_tuples(self):
         batch = self.rb.sample()
@@ -523,7 +467,7 @@ class SADP:
         self.iteration = i
         x0_cost, x0_max_h = self.predicted_cost()
         feasible = not constrained or pim.constraint_after <= 0  # the PIM constraint (with the ratchet's bounds)
-        self._consider(i, x0_cost, x0_max_h, feasible=feasible)
+        self.selection.consider(i, x0_cost, x0_max_h, feasible=feasible)
         row = {
             "iteration": i,
             "pev_iterations": pev.iterations,
@@ -572,8 +516,8 @@ class SADP:
             "active_margin": self.active_margin,
             "monitor": self.monitor,
             "init_info": getattr(self, "init_info", {}),
-            "candidates": self.candidates,
-            "screen_states": self.screen_states,
+            "candidates": self.selection.candidates,
+            "screen_states": self.selection.screen_states,
             "returns": None if self.returns is None else self.returns.state_dict(),  # the episode buffers
         }
 
@@ -597,10 +541,10 @@ class SADP:
         self.cstates = state["cstates"]
         self.c_init = state["c_init"]
         self.active_margin = state["active_margin"]
-        self.screen_states = state["screen_states"]
+        self.selection.screen_states = state["screen_states"]
         self.monitor = state["monitor"]
         self.init_info = dict(state["init_info"])
-        self.candidates = state["candidates"]
+        self.selection.candidates = state["candidates"]
         if self.returns is not None:
             self.returns.load_state_dict(state["returns"])
 

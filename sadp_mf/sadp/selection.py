@@ -1,0 +1,117 @@
+"""The selection of the returned iterate (training.select; beyond the paper, whose Algorithm 1 returns the last).
+
+``last``: the last iterate is returned. ``model_cost``: every admissible iterate (its PIM ended feasible, its
+predicted path from x0 stays in the box, its predicted cost is finite; the initial policy included) is kept as a
+candidate, actor and disturbance player, and at the end the one with the lowest predicted cost from x0
+(``predicted_cost``) is loaded. With training.select_screen_steps the candidates are screened cheapest first and
+the first that keeps every screening state is loaded: the constraint states the initial policy keeps in the box
+for T steps under each held extreme disturbance (``screen_max_h``); if none keeps them all, the one that loses
+the fewest. The predictions are the learner's source's: eq. (67), the learned model, or the plant.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+from torch import nn
+
+from sadp_mf.plants.base import StateBox
+from sadp_mf.problem import Utility
+from sadp_mf.sadp.adversary import ConstantDisturbance, extremes
+
+
+@torch.no_grad()
+def predicted_cost(
+    source,
+    actor: nn.Module,
+    utility: Utility,
+    box: StateBox,
+    w_bound: torch.Tensor,
+    x0: torch.Tensor,
+    steps: int,
+    gamma: float,
+) -> tuple[float, float]:
+    """The actor's discounted nominal cost sum_t gamma^t U(x_t, u_t, 0), t < steps, from x0 (1, n) through the
+    source (sadp/rollout.py), and the max of h over x_1 .. x_steps, the states the evaluation checks; w_bound
+    (k,) gives the disturbance's size."""
+    calm = ConstantDisturbance(torch.zeros(1, w_bound.numel(), dtype=x0.dtype))
+    x1 = source.first(x0, actor(x0), calm(x0))
+    xs = torch.cat([x0, source.rollout(x1, steps, actor, calm)[0]])  # x_0 .. x_T, (T + 1, n)
+    U = utility(xs[:-1], actor(xs[:-1]), calm(xs[:-1]))  # U_0 .. U_{T-1}, as the evaluation sums
+    cost = float(U @ gamma ** torch.arange(U.shape[0], dtype=x0.dtype))
+    return cost, float(box.h(xs[1:]).max())
+
+
+@torch.no_grad()
+def screen_max_h(
+    source, actor: nn.Module, box: StateBox, w_bound: torch.Tensor, x: torch.Tensor, steps: int
+) -> torch.Tensor:
+    """max_t h(x_t) (the box as one inequality, eq. (12)) over t = 1..steps of the actor's closed loop from each
+    state x (B, n) through the source, under each extreme disturbance w = +-omega_m held; the max over both.
+    (B,)."""
+    worst = None
+    for held in extremes(w_bound):
+        xs = source.rollout(source.first(x, actor(x), held(x)), steps, actor, held)
+        m = box.h(xs).amax(1)
+        worst = m if worst is None else torch.maximum(worst, m)
+    return worst
+
+
+def _copy(net: nn.Module) -> dict:
+    return {k: v.clone() for k, v in net.state_dict().items()}
+
+
+class Selection:
+    """The candidates of a run and the pick at its end, for the learner's actor and disturbance player.
+
+    Args:
+        actor, disturbance: the learner's policy pair (copied into a candidate, loaded from the one selected).
+        by_cost: training.select is model_cost (else nothing is kept and ``select`` returns None).
+
+    ``candidates`` (dicts: iteration, cost, actor, disturbance) and ``screen_states`` ((N, n) or None: no screen)
+    are checkpointed; ``screened`` records the last ``select``'s screen, cheapest first.
+    """
+
+    def __init__(self, actor: nn.Module, disturbance: nn.Module, by_cost: bool):
+        self.actor, self.disturbance, self.by_cost = actor, disturbance, by_cost
+        self.candidates: list[dict] = []
+        self.screen_states: torch.Tensor | None = None
+        self.screened: list[dict] = []
+
+    def consider(self, iteration: int, cost: float, max_h: float, *, feasible: bool) -> None:
+        """Keep the current actor (and its disturbance player) as a candidate if it is admissible."""
+        if not self.by_cost or not (feasible and max_h <= 0 and math.isfinite(cost)):
+            return
+        # the disturbance player of the same iteration (updated against this actor), for the worst-case runs
+        self.candidates.append(
+            {"iteration": iteration, "cost": cost, "actor": _copy(self.actor), "disturbance": _copy(self.disturbance)}
+        )
+
+    def select(self, max_h: Callable[[torch.Tensor], torch.Tensor]) -> int | None:
+        """Load the selected candidate into the actor and the disturbance player; ``max_h(x)`` is the screen of
+        the loaded actor (``screen_max_h``), read only with screen states. Returns its iteration, or None without
+        candidates (select: last, or no admissible iterate: the last iterate stays)."""
+
+        def load(cand: dict) -> int:
+            self.actor.load_state_dict(cand["actor"])
+            self.disturbance.load_state_dict(cand["disturbance"])
+            return int(cand["iteration"])
+
+        self.screened = []
+        for cand in sorted(self.candidates, key=lambda c: (c["cost"], c["iteration"])):
+            load(cand)
+            if self.screen_states is not None:
+                lost = int((max_h(self.screen_states) > 0).sum())
+                self.screened.append({"iteration": cand["iteration"], "predicted_cost": cand["cost"], "lost": lost})
+                if lost:
+                    continue
+            return int(cand["iteration"])
+        if not self.candidates:
+            return None
+        # none passed (the initial policy keeps its screening states, but it is a candidate only if its predicted
+        # path from x0 stays in the box): the one that loses the fewest, the cheaper on ties, said in the record
+        pick = min(self.screened, key=lambda r: (r["lost"], r["predicted_cost"]))
+        self.screened.append({"iteration": pick["iteration"], "fallback": "no candidate kept every screening state"})
+        return load(next(c for c in self.candidates if c["iteration"] == pick["iteration"]))
