@@ -5,6 +5,11 @@ The two modes share this loop; they differ only in where targets and constraint 
   * model_free:  rollouts through the learned dynamics model (``targets: learned_dynamics``) or on the MuJoCo
     plant (``targets: monte_carlo``); the PIM constraint uses the learned J_c network only.
 The objective gradient comes from the action-dependent critic in both modes.
+
+``SADP.step`` is one PI iteration, a call per step: ``_evaluate_by_rollouts`` / ``_evaluate_on_episodes`` (steps
+2-5), ``_constraint_bounds`` (the bounds of eq. (12), sadp/constraint_set.py), ``_improve_policy`` (step 6, u),
+``update_disturbance`` (step 6, w, eq. (61)), ``_bookkeeping`` (step 7). sadp/selection.py chooses the iterate
+the run returns.
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from typing import NamedTuple
 
 import torch
 from tensordict import TensorDict
@@ -26,9 +32,9 @@ from sadp_mf.problem import make_box, make_utility
 from sadp_mf.sadp.adversary import adversaries
 from sadp_mf.sadp.constraint_fit import ConstraintFit, ConstraintFitWorker
 from sadp_mf.sadp.constraint_set import BoundRule, PoolSpec, admit, bounds, draw_pool, fit_picks, robust
-from sadp_mf.sadp.improvement import gradient_step, improve_policy, update_disturbance
+from sadp_mf.sadp.improvement import PIMLog, gradient_step, improve_policy, update_disturbance
 from sadp_mf.sadp.initial import fit_initial_actor, initial_gain
-from sadp_mf.sadp.pev import evaluate_policy, minibatches
+from sadp_mf.sadp.pev import PEVResult, evaluate_policy, minibatches
 from sadp_mf.sadp.returns import MonteCarloReturns
 from sadp_mf.sadp.rollout import (
     ModelSource,
@@ -41,6 +47,16 @@ from sadp_mf.sadp.rollout import (
 from sadp_mf.sadp.selection import Selection, predicted_cost, screen_max_h
 
 DTYPE = torch.float64
+
+
+class Evaluation(NamedTuple):
+    """What steps 2-5 give the PIM: PEV's result, the J_c fit's mean absolute error and max target (nan where
+    J_c is not fitted), and the PIM's states, (N, n)."""
+
+    pev: PEVResult
+    jc_mae: float
+    jc_max: float
+    states: torch.Tensor
 
 
 def constraint_cost_net(cfg: Config, scale: torch.Tensor, box, head: str | None = None) -> ConstraintCost:
@@ -131,7 +147,8 @@ class SADP:
         self.selection = Selection(self.actor, self.disturbance, by_cost=cfg.training.select == "model_cost")
         self.bound_rule = BoundRule.from_config(cfg.constraint)  # each constraint state's bound (constraint_set)
         self.active_margin: torch.Tensor | None = None  # J_c - bound per constraint state at the last PIM
-        self.jc_fitted = cfg.mode == "model_free" and cfg.pim.method == "trust_region"  # the J_c network is used
+        self.constrained = cfg.pim.method == "trust_region"  # the PIM of problem (47); else ADHDP's gradient step
+        self.jc_fitted = cfg.mode == "model_free" and self.constrained  # the J_c network is used
         self.jc_fit = ConstraintFit(
             cfg,
             self.source,
@@ -308,9 +325,9 @@ class SADP:
         if not math.isfinite(value):
             raise DivergenceError(f"PI iteration {i}: {name} is {value}")
 
-    def _evaluate_by_rollouts(self, i: int):
+    def _evaluate_by_rollouts(self, i: int) -> Evaluation:
         """Steps 2-5 with targets by rollouts through the model (eq. (67) or the learned one): the start tuples,
-        the J_c fit, PEV. Returns (PEV result, J_c fit error, max J_c target, the PIM's states)."""
+        the J_c fit, PEV."""
         cfg = self.cfg
         x0, u0, w0, x1 = self._start_tuples()  # step 2
         jc_mae, jc_max = float("nan"), float("nan")
@@ -362,12 +379,11 @@ class SADP:
         visited = roll.visited[self.box.h(roll.visited) <= 0]
         visited = visited[torch.randperm(visited.shape[0], generator=self.gen)[: x0.shape[0]]]
         states = torch.cat([x0[self.box.h(x0) <= 0], visited])
-        return pev, jc_mae, jc_max, states
+        return Evaluation(pev, jc_mae, jc_max, states)
 
-    def _evaluate_on_episodes(self, i: int):
+    def _evaluate_on_episodes(self, i: int) -> Evaluation:
         """Steps 2-5 of the Monte-Carlo-return mode (sadp/returns.py): new value episodes and constraint episodes on
-        the plant into their buffers, the J_c fit and PEV on everything the buffers hold. Returns as
-        ``_evaluate_by_rollouts``."""
+        the plant into their buffers, the J_c fit and PEV on everything the buffers hold."""
         cfg, mc = self.cfg, self.returns
         mc.value_episodes(self.actor, self.disturbance, i)  # step 2
         jc_mae, jc_max = float("nan"), float("nan")
@@ -381,7 +397,20 @@ class SADP:
         self._check("PEV loss", pev.loss, i)
         if pev.residual > cfg.pev.max_residual:
             raise DivergenceError(f"PI iteration {i}: PEV residual {pev.residual:.3g} exceeds {cfg.pev.max_residual}")
-        return pev, jc_mae, jc_max, mc.pim_states(cfg.training.batch)
+        return Evaluation(pev, jc_mae, jc_max, mc.pim_states(cfg.training.batch))
+
+    # -- one PI iteration --------------------------------------------------------------------------------------
+    def step(self) -> dict:
+        """Steps 2-7 of Algorithm 1: PI iteration i = self.iteration + 1. Returns the iteration's log row."""
+        i, t0 = self.iteration + 1, time.perf_counter()
+        # steps 2-5: start states, rollouts, the J_c fit (eq. (62)) and PEV (eq. (45)); on the plant or a model
+        ev = self._evaluate_on_episodes(i) if self.returns is not None else self._evaluate_by_rollouts(i)
+        bound, constraint_now = self._constraint_bounds()  # eq. (12): each constraint state's bound on J_c
+        pim = self._improve_policy(i, ev.states, bound, constraint_now)  # step 6: u_{i+1}, dual (55), (58)
+        v_dist = update_disturbance(
+            self.disturbance, self.dist_opt, self.critic, self.actor, ev.states, self.cfg.pim.disturbance_steps
+        )  # step 6: w_{i+1}, eq. (61)
+        return self._bookkeeping(i, t0, ev, pim, v_dist)  # step 7
 
     def _constraint_bounds(self) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Each constraint state's bound for this PIM (``constraint_set.bounds``: the tolerance, or the ratchet on
@@ -399,84 +428,81 @@ class SADP:
         self.active_margin = now - bound
         return bound, self.active_margin
 
-    # -- one PI iteration --------------------------------------------------------------------------------------
-    def step(self) -> dict:
-        """Steps 2-7 of Algorithm 1. Returns the iteration's log row."""
-        cfg = self.cfg
-        i = self.iteration + 1
-        t0 = time.perf_counter()
-        constrained = cfg.pim.method == "trust_region"
-        if self.returns is not None:
-            pev, jc_mae, jc_max, states = self._evaluate_on_episodes(i)  # steps 2-5 on the plant's episodes
-        else:
-            pev, jc_mae, jc_max, states = self._evaluate_by_rollouts(i)  # steps 2-5 through the model
-        # step 6: PIM on those states, uniformly weighted
-        cstates = self.cstates  # the robustly viable states fixed at initialisation
+    def _improve_policy(
+        self, i: int, states: torch.Tensor, bound: torch.Tensor, constraint_now: torch.Tensor | None
+    ) -> PIMLog:
+        """Step 6, u_{i+1}: on the PIM's states (N, n), uniformly weighted, the trust-region step of problem (47)
+        by its dual (55), (58) under eq. (12) as ONE inequality over the constraint states x_k,
+        c = max_k (J_c(x_k) - bound_k) <= 0 (bound (S,); constraint_now: its pieces at u_i, (S,), or None);
+        ADHDP (pim.method: gradient): gradient descent on the critic, unconstrained. Raises DivergenceError on a
+        non-finite result or pim.max_infeasible infeasible steps in a row that do not reduce the constraint."""
+        cfg, cstates = self.cfg, self.cstates
         with torch.no_grad():
             w_states = self.disturbance(states)
-        bound, pieces_now = self._constraint_bounds()  # eq. (12): each constraint state's bound on J_c
 
         def objective(actor: nn.Module) -> torch.Tensor:
             return self.critic(states, actor(states), w_states).mean()  # E V_i(x, u(x), w_i(x)), eq. (24)
 
         def constraint(actor: nn.Module, index: torch.Tensor | None) -> torch.Tensor:
-            # eq. (12) as ONE inequality for all constraint states: c = max_x (J_c(x) - bound(x)) <= 0; the PIM
-            # linearises the max by its nearly active pieces (see solve_bundle).
+            # the pieces J_c(x_k) - bound_k, all or those of `index`; the PIM linearises the max by its nearly
+            # active pieces (see solve_bundle)
             if index is None:
                 return self.safe_cost_now(cstates, actor) - bound
             return self.safe_cost_now(cstates[index], actor) - bound[index]
 
-        if not constrained:  # ADHDP: plain gradient descent on the critic, no state constraint
+        if not self.constrained:  # ADHDP: plain gradient descent on the critic, no state constraint
             pim = gradient_step(self.actor, self.actor_opt, objective, cfg.pim.actor_steps)
         else:
+            p = cfg.pim
             pim = improve_policy(
                 self.actor,
                 states,
                 objective=objective,
                 constraint=constraint,
-                delta=cfg.pim.delta,
-                damping=cfg.pim.damping,
-                cg_iters=cfg.pim.cg_iters,
-                backtracks=cfg.pim.backtracks,
-                backtrack_ratio=cfg.pim.backtrack_ratio,
-                margin=cfg.pim.constraint_margin,
-                pieces=cfg.pim.pieces,
-                window=cfg.pim.piece_window,
-                constraint_now=pieces_now,
-                cut_rounds=cfg.pim.cut_rounds,
-                newton=cfg.pim.newton,
+                delta=p.delta,
+                damping=p.damping,
+                cg_iters=p.cg_iters,
+                backtracks=p.backtracks,
+                backtrack_ratio=p.backtrack_ratio,
+                margin=p.constraint_margin,
+                pieces=p.pieces,
+                window=p.piece_window,
+                constraint_now=constraint_now,
+                cut_rounds=p.cut_rounds,
+                newton=p.newton,
             )
-        for name in ("lambda1", "lambda2", "q", "s", "c") if constrained else ("objective_after",):
+        for name in ("lambda1", "lambda2", "q", "s", "c") if self.constrained else ("objective_after",):
             self._check(f"PIM {name}", getattr(pim, name), i)
         stalled = pim.c > 0 and (not pim.accepted or pim.constraint_after >= pim.c)  # infeasible and not mending
-        self.infeasible_run = self.infeasible_run + 1 if constrained and stalled else 0
+        self.infeasible_run = self.infeasible_run + 1 if self.constrained and stalled else 0
         if self.infeasible_run >= cfg.pim.max_infeasible:
             raise DivergenceError(
                 f"PI iteration {i}: {self.infeasible_run} infeasible PIM steps in a row that did not "
                 "reduce the constraint"
             )
-        v_dist = update_disturbance(
-            self.disturbance, self.dist_opt, self.critic, self.actor, states, cfg.pim.disturbance_steps
-        )  # eq. (61)
+        return pim
 
-        with torch.no_grad():  # step 7
+    def _bookkeeping(self, i: int, t0: float, ev: Evaluation, pim: PIMLog, v_dist: float) -> dict:
+        """Step 7: V_{i+1} on the monitor states (``converged`` tests |V_{i+1} - V_i| < DeltaV_eps), the
+        prediction from x0, the iterate offered to the selection, the log row (returned and appended)."""
+        with torch.no_grad():
             v_mon = float(self.critic(self.monitor, self.actor(self.monitor), self.disturbance(self.monitor)).mean())
         self._check("V", v_mon, i)
         dv = abs(v_mon - self.v_prev)
         self.v_prev = v_mon
         self.iteration = i
         x0_cost, x0_max_h = self.predicted_cost()
-        feasible = not constrained or pim.constraint_after <= 0  # the PIM constraint (with the ratchet's bounds)
+        feasible = not self.constrained or pim.constraint_after <= 0  # the PIM constraint, with these bounds
         self.selection.consider(i, x0_cost, x0_max_h, feasible=feasible)
         row = {
             "iteration": i,
-            "pev_iterations": pev.iterations,
-            "pev_residual": pev.residual,
-            "pev_loss": pev.loss,
-            "jc_fit_mae": jc_mae,
-            "jc_target_max": jc_max,
-            "constraint_states": int(cstates.shape[0]),
-            "pim_states": int(states.shape[0]),
+            "pev_iterations": ev.pev.iterations,
+            "pev_residual": ev.pev.residual,
+            "pev_loss": ev.pev.loss,
+            "jc_fit_mae": ev.jc_mae,
+            "jc_target_max": ev.jc_max,
+            "constraint_states": int(self.cstates.shape[0]),
+            "pim_states": int(ev.states.shape[0]),
             **{f"pim_{k}": v for k, v in pim.as_dict().items()},
             "v_disturbance": v_dist,
             "v_monitor": v_mon,
