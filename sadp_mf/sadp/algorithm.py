@@ -5,6 +5,11 @@ The two modes share this loop; they differ only in where targets and constraint 
   * model_free:  rollouts through the learned dynamics model (``targets: learned_dynamics``) or on the MuJoCo
     plant (``targets: monte_carlo``); the PIM constraint uses the learned J_c network only.
 The objective gradient comes from the action-dependent critic in both modes.
+
+``SADP.step`` is one PI iteration, a call per step: ``_evaluate_by_rollouts`` / ``_evaluate_on_episodes`` (steps
+2-5), ``_constraint_bounds`` (the bounds of eq. (12), sadp/constraint_set.py), ``_improve_policy`` (step 6, u),
+``update_disturbance`` (step 6, w, eq. (61)), ``_bookkeeping`` (step 7). sadp/selection.py chooses the iterate
+the run returns.
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from typing import NamedTuple
 
 import torch
 from tensordict import TensorDict
@@ -19,15 +25,16 @@ from torch import nn
 
 from sadp_mf.config import Config
 from sadp_mf.data.buffer import make_replay_buffer
-from sadp_mf.errors import DivergenceError, UserError
+from sadp_mf.errors import DivergenceError
 from sadp_mf.nets import Actor, ConstraintCost, Critic, Disturbance
 from sadp_mf.plants.base import Plant
 from sadp_mf.problem import make_box, make_utility
-from sadp_mf.sadp.adversary import ConstantDisturbance, adversaries, extremes
+from sadp_mf.sadp.adversary import adversaries
 from sadp_mf.sadp.constraint_fit import ConstraintFit, ConstraintFitWorker
-from sadp_mf.sadp.improvement import gradient_step, improve_policy, update_disturbance
+from sadp_mf.sadp.constraint_set import BoundRule, PoolSpec, admit, bounds, draw_pool, fit_picks, robust
+from sadp_mf.sadp.improvement import PIMLog, gradient_step, improve_policy, update_disturbance
 from sadp_mf.sadp.initial import fit_initial_actor, initial_gain
-from sadp_mf.sadp.pev import evaluate_policy, minibatches
+from sadp_mf.sadp.pev import PEVResult, evaluate_policy, minibatches
 from sadp_mf.sadp.returns import MonteCarloReturns
 from sadp_mf.sadp.rollout import (
     ModelSource,
@@ -37,8 +44,19 @@ from sadp_mf.sadp.rollout import (
     rollout_model,
     rollout_targets,
 )
+from sadp_mf.sadp.selection import Selection, predicted_cost, screen_max_h
 
 DTYPE = torch.float64
+
+
+class Evaluation(NamedTuple):
+    """What steps 2-5 give the PIM: PEV's result, the J_c fit's mean absolute error and max target (nan where
+    J_c is not fitted), and the PIM's states, (N, n)."""
+
+    pev: PEVResult
+    jc_mae: float
+    jc_max: float
+    states: torch.Tensor
 
 
 def constraint_cost_net(cfg: Config, scale: torch.Tensor, box, head: str | None = None) -> ConstraintCost:
@@ -126,11 +144,11 @@ class SADP:
         self.v_prev = math.inf
         self.infeasible_run = 0
         self.log: list[dict] = []
-        self.candidates: list[dict] = []  # the admissible iterates (training.select: model_cost)
-        self.screened: list[dict] = []  # the selection screen's record (select_policy)
-        self.screen_states: torch.Tensor | None = None  # training.select_screen_steps
+        self.selection = Selection(self.actor, self.disturbance, by_cost=cfg.training.select == "model_cost")
+        self.bound_rule = BoundRule.from_config(cfg.constraint)  # each constraint state's bound (constraint_set)
         self.active_margin: torch.Tensor | None = None  # J_c - bound per constraint state at the last PIM
-        self.jc_fitted = cfg.mode == "model_free" and cfg.pim.method == "trust_region"  # the J_c network is used
+        self.constrained = cfg.pim.method == "trust_region"  # the PIM of problem (47); else ADHDP's gradient step
+        self.jc_fitted = cfg.mode == "model_free" and self.constrained  # the J_c network is used
         self.jc_fit = ConstraintFit(
             cfg,
             self.source,
@@ -148,11 +166,10 @@ class SADP:
     def initialise(self) -> dict:
         """Fit the actor to the initial admissible policy (see sadp/initial.py) and fix the constraint states.
 
-        The constraint states are the states of a pool drawn inside the box where the initial policy's J_c is
-        <= ``constraint.admission`` (default: the tolerance), by rollouts from the mode's source under the
-        constraint adversaries (``_adversaries``). The PIM keeps J_c <= tolerance on them in every iteration; a
-        state above the tolerance is held at its current J_c (the ratchet; or pushed back by recovery steps without
-        it); none is ever dropped.
+        The constraint states (sadp/constraint_set.py) are the states of a pool drawn inside the box where the
+        initial policy's J_c is <= ``constraint.admission`` (default: the tolerance), by rollouts from the mode's
+        source under the constraint adversaries (``_adversaries``). The PIM keeps J_c <= bound on them in every
+        iteration (``constraint_set.bounds``); none is ever dropped.
         """
         cfg = self.cfg
         self._start_worker()  # it boots while the initial policy is fitted
@@ -160,7 +177,7 @@ class SADP:
         rms = fit_initial_actor(
             self.actor, K, self.inside_states, self.u_bound, cfg.training.initial_fit_steps, self.gen
         )
-        pool = self._draw_pool()
+        pool = draw_pool(self.inside_states, self.box, self.gen, PoolSpec.from_config(cfg.training, cfg.problem))
 
         with torch.no_grad():
             if self.returns is not None:  # episodes on the plant from every pool state, kept for the J_c fits
@@ -168,21 +185,19 @@ class SADP:
             else:
                 _, jc = self.jc_fit.targets(pool, self.actor(pool))
         admission = cfg.constraint.tolerance if cfg.constraint.admission is None else cfg.constraint.admission
-        # also reported (not used) by the unconstrained ADHDP
-        jc_pool = self._robust(jc, pool.shape[0])
-        self.cstates = pool[jc_pool <= admission]
-        self.c_init = jc_pool[jc_pool <= admission]  # the initial policy's J_c there (rollouts), for the ceiling
+        # also reported (not used) by the unconstrained ADHDP; c_init: the initial policy's J_c there (rollouts)
+        self.cstates, self.c_init = admit(pool, robust(jc, pool.shape[0]), admission)
         self.active_margin = None
         if self.jc_fitted and self.cstates.shape[0]:  # before the first PIM
             if self.returns is not None:  # on every pool episode of the initial policy
                 self.returns.fit_jc(self.jc_net, self.jc_opt, cfg.constraint.warmup_steps, pool_episodes)
             else:
                 self._fit_jc(self.rb.sample()["x"].to(DTYPE), cfg.constraint.warmup_steps)
-        self.screen_states = None
+        self.selection.screen_states = None
         if cfg.training.select_screen_steps is not None:  # the states the initial policy keeps by the source
             # a hair inside the box, so that no state flips on a different batch's float rounding
-            self.screen_states = self.cstates[self._screen_max_h(self.cstates) <= -1e-6]
-        self._consider(0, *self.predicted_cost(), feasible=True)
+            self.selection.screen_states = self.cstates[self._screen_max_h(self.cstates) <= -1e-6]
+        self.selection.consider(0, *self.predicted_cost(), feasible=True)
         self.init_info = {
             "initial_gain": K.tolist(),
             "initial_fit_rms": rms,
@@ -192,37 +207,9 @@ class SADP:
         return self.init_info
 
     # -- helpers -----------------------------------------------------------------------------------------------
-    def _draw_pool(self) -> torch.Tensor:
-        """training.constraint_pool states inside the box: a share pool_edge_fraction from the boundary layer
-        h > -pool_edge_width, the rest uniformly over the candidates: the buffer's inside states, or as many (at least
-        twice the pool) drawn uniformly over Omega's part of the box (training.pool_states). (N, n)."""
-        t, x = self.cfg.training, self.inside_states
-        if t.pool_states == "omega":  # uniform in the rectangle Omega and the box have in common
-            lo, hi = (torch.tensor(b, dtype=DTYPE) for b in (self.cfg.problem.omega_low, self.cfg.problem.omega_high))
-            idx = list(self.box.hard_index)
-            bound = torch.tensor(self.box.hard_bound, dtype=DTYPE)
-            lo[idx], hi[idx] = torch.maximum(lo[idx], -bound), torch.minimum(hi[idx], bound)
-            if bool((hi <= lo).any()):
-                raise UserError("training.pool_states: omega: Omega and the state box do not overlap")
-            n = max(x.shape[0], 2 * t.constraint_pool)
-            x = lo + (hi - lo) * torch.rand((n, lo.shape[0]), generator=self.gen, dtype=DTYPE)
-        edge = self.box.h(x) > -t.pool_edge_width
-        n_edge = min(int(round(t.pool_edge_fraction * t.constraint_pool)), int(edge.sum()))  # the rest uniform
-        parts = []
-        if n_edge:
-            layer = x[edge]
-            parts.append(layer[torch.randperm(layer.shape[0], generator=self.gen)[:n_edge]])
-            x = x[~edge]
-        parts.append(x[torch.randperm(x.shape[0], generator=self.gen)[: t.constraint_pool - n_edge]])
-        return torch.cat(parts)
-
     def _adversaries(self, actor: nn.Module) -> list[nn.Module]:
         """The disturbance policies of the J_c rollouts (``constraint.adversary``, see sadp/adversary.py)."""
         return adversaries(self.cfg.constraint.adversary, actor, self.disturbance, self.w_bound)
-
-    def _robust(self, jc: torch.Tensor, n: int) -> torch.Tensor:
-        """Per-state max over the adversaries of J_c given adversary-major, (S * n,) -> (n,)."""
-        return jc.reshape(-1, n).amax(0)
 
     def _jc_inputs(self, x0: torch.Tensor, steps: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The J_c network's training tuples, where the constraint is queried: half the start states, half
@@ -232,10 +219,7 @@ class SADP:
         cfg = self.cfg
         n = x0.shape[0] // 2
         if self.cstates.shape[0]:
-            pick = torch.randint(self.cstates.shape[0], (n,), generator=self.gen)
-            k = min(int(cfg.constraint.fit_active_share * n), self.cstates.shape[0])
-            if k and self.active_margin is not None:  # the states nearest their bound at the last PIM
-                pick[:k] = torch.topk(self.active_margin, k).indices
+            pick = fit_picks(self.cstates.shape[0], self.active_margin, n, cfg.constraint.fit_active_share, self.gen)
             pool = self.cstates[pick]
             xc = torch.cat([x0[:n], pool])
         else:
@@ -296,77 +280,22 @@ class SADP:
         u = actor(x)
         return torch.stack([self.jc_net(x, u, adversary(x)) for adversary in self._adversaries(actor)]).amax(0)
 
-    @torch.no_grad()
-    def _from_x0(self, steps: int, disturbance: nn.Module) -> torch.Tensor:
-        """x_0 .. x_steps from problem.x0 under (u_i, disturbance) through the mode's source: (steps + 1, n)."""
-        x0 = torch.tensor([self.cfg.problem.x0], dtype=DTYPE)
-        x1 = self.source.first(x0, self.actor(x0), disturbance(x0))
-        return torch.cat([x0, self.source.rollout(x1, steps, self.actor, disturbance)[0]])
-
-    @torch.no_grad()
     def predicted_cost(self) -> tuple[float, float]:
-        """The current actor's discounted nominal cost sum_t gamma^t U(x_t, u_t, 0) from problem.x0 over eval_steps
-        and the max of h along that trajectory, both as the learner's source predicts them (eq. (67), the learned
-        model, or the plant with monte_carlo targets)."""
-        cfg = self.cfg
-        calm = ConstantDisturbance(torch.zeros(1, self.w_bound.numel(), dtype=DTYPE))
-        xs = self._from_x0(cfg.eval_steps, calm)  # x_0 .. x_T, (T + 1, n)
-        U = self.utility(xs[:-1], self.actor(xs[:-1]), calm(xs[:-1]))  # U_0 .. U_{T-1}, as the evaluation sums
-        cost = float(U @ cfg.problem.gamma ** torch.arange(U.shape[0], dtype=DTYPE))
-        return cost, float(self.box.h(xs[1:]).max())  # x_1 .. x_T, the states the evaluation checks
+        """The current actor's discounted nominal cost from problem.x0 over eval_steps and the max of h along that
+        path, as the learner's source predicts them (``selection.predicted_cost``)."""
+        x0, steps, gamma = torch.tensor([self.cfg.problem.x0], dtype=DTYPE), self.cfg.eval_steps, self.cfg.problem.gamma
+        return predicted_cost(self.source, self.actor, self.utility, self.box, self.w_bound, x0, steps, gamma)
 
-    @torch.no_grad()
     def _screen_max_h(self, x: torch.Tensor) -> torch.Tensor:
-        """max_t h(x_t) (the box as one inequality, eq. (12)) over t = 1..T of the current actor's closed loop
-        from each state through the mode's source (eq. (67), the learned model or the plant), under each extreme
-        disturbance w = +-omega_m held for T = training.select_screen_steps steps; the max over both.
-        (B, n) -> (B,)."""
-        T, worst = self.cfg.training.select_screen_steps, None
-        for held in extremes(self.w_bound):
-            xs = self.source.rollout(self.source.first(x, self.actor(x), held(x)), T, self.actor, held)
-            m = self.box.h(xs).amax(1)
-            worst = m if worst is None else torch.maximum(worst, m)
-        return worst
-
-    def _consider(self, iteration: int, cost: float, max_h: float, *, feasible: bool) -> None:
-        """Keep the actor (and its disturbance player) as a candidate for the selection if it is admissible."""
-        if self.cfg.training.select != "model_cost" or not (feasible and max_h <= 0 and math.isfinite(cost)):
-            return
-        copy = lambda net: {k: v.clone() for k, v in net.state_dict().items()}  # noqa: E731
-        # the disturbance player of the same iteration (updated against this actor), for the worst-case runs
-        self.candidates.append(
-            {"iteration": iteration, "cost": cost, "actor": copy(self.actor), "disturbance": copy(self.disturbance)}
-        )
+        """The selection's screen of the current actor from the states x (B, n) over training.select_screen_steps
+        (``selection.screen_max_h``). (B,)."""
+        return screen_max_h(self.source, self.actor, self.box, self.w_bound, x, self.cfg.training.select_screen_steps)
 
     def select_policy(self) -> int | None:
-        """Load the selected iterate (actor and its disturbance player) into the learner (training.select:
-        model_cost): the admissible iterate with the lowest predicted cost from x0, and with
-        training.select_screen_steps the cheapest that also keeps every screening state (``_screen_max_h``; the
-        iterates are screened cheapest first, each screen recorded in ``self.screened``; the initial policy keeps
-        them by construction). Returns its iteration, or None if there is none (select: last, or no admissible
-        iterate: the last iterate stays)."""
-
-        def load(cand: dict) -> int:
-            self.actor.load_state_dict(cand["actor"])
-            self.disturbance.load_state_dict(cand["disturbance"])
-            return int(cand["iteration"])
-
-        self.screened = []
-        for cand in sorted(self.candidates, key=lambda c: (c["cost"], c["iteration"])):
-            load(cand)
-            if self.screen_states is not None:
-                lost = int((self._screen_max_h(self.screen_states) > 0).sum())
-                self.screened.append({"iteration": cand["iteration"], "predicted_cost": cand["cost"], "lost": lost})
-                if lost:
-                    continue
-            return int(cand["iteration"])
-        if not self.candidates:
-            return None
-        # none passed (the initial policy keeps its screening states, but it is a candidate only if its predicted
-        # path from x0 stays in the box): the one that loses the fewest, the cheaper on ties, said in the record
-        pick = min(self.screened, key=lambda r: (r["lost"], r["predicted_cost"]))
-        self.screened.append({"iteration": pick["iteration"], "fallback": "no candidate kept every screening state"})
-        return load(next(c for c in self.candidates if c["iteration"] == pick["iteration"]))
+        """Load the selected iterate (actor and its disturbance player) into the learner (sadp/selection.py).
+        Returns its iteration, or None if there is none (select: last, or no admissible iterate: the last
+        iterate stays)."""
+        return self.selection.select(self._screen_max_h)
 
     def _start_tuples(self):
         batch = self.rb.sample()
@@ -396,9 +325,9 @@ class SADP:
         if not math.isfinite(value):
             raise DivergenceError(f"PI iteration {i}: {name} is {value}")
 
-    def _evaluate_by_rollouts(self, i: int):
+    def _evaluate_by_rollouts(self, i: int) -> Evaluation:
         """Steps 2-5 with targets by rollouts through the model (eq. (67) or the learned one): the start tuples,
-        the J_c fit, PEV. Returns (PEV result, J_c fit error, max J_c target, the PIM's states)."""
+        the J_c fit, PEV."""
         cfg = self.cfg
         x0, u0, w0, x1 = self._start_tuples()  # step 2
         jc_mae, jc_max = float("nan"), float("nan")
@@ -450,21 +379,17 @@ class SADP:
         visited = roll.visited[self.box.h(roll.visited) <= 0]
         visited = visited[torch.randperm(visited.shape[0], generator=self.gen)[: x0.shape[0]]]
         states = torch.cat([x0[self.box.h(x0) <= 0], visited])
-        return pev, jc_mae, jc_max, states
+        return Evaluation(pev, jc_mae, jc_max, states)
 
-    def _evaluate_on_episodes(self, i: int):
+    def _evaluate_on_episodes(self, i: int) -> Evaluation:
         """Steps 2-5 of the Monte-Carlo-return mode (sadp/returns.py): new value episodes and constraint episodes on
-        the plant into their buffers, the J_c fit and PEV on everything the buffers hold. Returns as
-        ``_evaluate_by_rollouts``."""
+        the plant into their buffers, the J_c fit and PEV on everything the buffers hold."""
         cfg, mc = self.cfg, self.returns
         mc.value_episodes(self.actor, self.disturbance, i)  # step 2
         jc_mae, jc_max = float("nan"), float("nan")
         if self.jc_fitted and self.cstates.shape[0]:  # steps 3-4, eqs. (62)-(65)
-            n = cfg.returns.constraint_episodes
-            pick = torch.randint(self.cstates.shape[0], (n,), generator=self.gen)
-            k = min(int(cfg.constraint.fit_active_share * n), self.cstates.shape[0])
-            if k and self.active_margin is not None:  # the states nearest their bound at the last PIM
-                pick[:k] = torch.topk(self.active_margin, k).indices
+            n, share = cfg.returns.constraint_episodes, cfg.constraint.fit_active_share
+            pick = fit_picks(self.cstates.shape[0], self.active_margin, n, share, self.gen)
             mc.constraint_episodes(self.cstates[pick], self.actor, self.disturbance, i, noise=True)
             jc_mae, jc_max = mc.fit_jc(self.jc_net, self.jc_opt, cfg.constraint.steps)
             self._check("J_c fit error", jc_mae, i)
@@ -472,110 +397,112 @@ class SADP:
         self._check("PEV loss", pev.loss, i)
         if pev.residual > cfg.pev.max_residual:
             raise DivergenceError(f"PI iteration {i}: PEV residual {pev.residual:.3g} exceeds {cfg.pev.max_residual}")
-        return pev, jc_mae, jc_max, mc.pim_states(cfg.training.batch)
+        return Evaluation(pev, jc_mae, jc_max, mc.pim_states(cfg.training.batch))
 
     # -- one PI iteration --------------------------------------------------------------------------------------
     def step(self) -> dict:
-        """Steps 2-7 of Algorithm 1. Returns the iteration's log row."""
-        cfg = self.cfg
-        i = self.iteration + 1
-        t0 = time.perf_counter()
-        constrained = cfg.pim.method == "trust_region"
-        if self.returns is not None:
-            pev, jc_mae, jc_max, states = self._evaluate_on_episodes(i)  # steps 2-5 on the plant's episodes
-        else:
-            pev, jc_mae, jc_max, states = self._evaluate_by_rollouts(i)  # steps 2-5 through the model
-        # step 6: PIM on those states, uniformly weighted
-        cstates = self.cstates  # the robustly viable states fixed at initialisation
-        tol = cfg.constraint.tolerance
+        """Steps 2-7 of Algorithm 1: PI iteration i = self.iteration + 1. Returns the iteration's log row."""
+        i, t0 = self.iteration + 1, time.perf_counter()
+        # steps 2-5: start states, rollouts, the J_c fit (eq. (62)) and PEV (eq. (45)); on the plant or a model
+        ev = self._evaluate_on_episodes(i) if self.returns is not None else self._evaluate_by_rollouts(i)
+        bound, constraint_now = self._constraint_bounds()  # eq. (12): each constraint state's bound on J_c
+        pim = self._improve_policy(i, ev.states, bound, constraint_now)  # step 6: u_{i+1}, dual (55), (58)
+        v_dist = update_disturbance(
+            self.disturbance, self.dist_opt, self.critic, self.actor, ev.states, self.cfg.pim.disturbance_steps
+        )  # step 6: w_{i+1}, eq. (61)
+        return self._bookkeeping(i, t0, ev, pim, v_dist)  # step 7
+
+    def _constraint_bounds(self) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Each constraint state's bound for this PIM (``constraint_set.bounds``: the tolerance, or the ratchet on
+        the current J_c) and, where the bounds read the current J_c, J_c - bound at u_i: the PIM's constraint now
+        (else None: the PIM computes it), kept as ``active_margin`` for the next J_c fit. (S,), (S,) or None."""
+        rule, x = self.bound_rule, self.cstates
+        if not (rule.reads_current and x.shape[0]):
+            return bounds(rule, self.c_init), None
+        with torch.no_grad():
+            now = self.safe_cost_now(x, self.actor)  # as the PIM's constraint reads it: model or network
+            rollouts = None
+            if rule.reads_rollouts:  # the ceiling by N_c-step rollouts of u_i through the source
+                rollouts = robust(self.jc_fit.targets(x, self.actor(x))[1], x.shape[0])
+            bound = bounds(rule, self.c_init, now, rollouts)
+        self.active_margin = now - bound
+        return bound, self.active_margin
+
+    def _improve_policy(
+        self, i: int, states: torch.Tensor, bound: torch.Tensor, constraint_now: torch.Tensor | None
+    ) -> PIMLog:
+        """Step 6, u_{i+1}: on the PIM's states (N, n), uniformly weighted, the trust-region step of problem (47)
+        by its dual (55), (58) under eq. (12) as ONE inequality over the constraint states x_k,
+        c = max_k (J_c(x_k) - bound_k) <= 0 (bound (S,); constraint_now: its pieces at u_i, (S,), or None);
+        ADHDP (pim.method: gradient): gradient descent on the critic, unconstrained. Raises DivergenceError on a
+        non-finite result or pim.max_infeasible infeasible steps in a row that do not reduce the constraint."""
+        cfg, cstates = self.cfg, self.cstates
         with torch.no_grad():
             w_states = self.disturbance(states)
-            # each state's bound: the tolerance, or its current J_c where that is higher (the ratchet: a state
-            # the current J_c (model or network) puts above the tolerance may not get worse than + ratchet_slack).
-            # The slack can accumulate over iterations unless constraint.ratchet_ceiling caps it (capping it at
-            # the admission level stalled the model-free run at cost 5.1, measured); `sadp-mf verify` checks.
-            bound, pieces_now = tol, None
-            if cfg.constraint.ratchet and cstates.shape[0]:
-                jc_now = self.safe_cost_now(cstates, self.actor)
-                slack = torch.full_like(jc_now, cfg.constraint.ratchet_slack)
-                room = None
-                if cfg.constraint.ratchet_ceiling is not None:  # the rise stops at the ceiling
-                    ceiling = self.c_init.clamp(min=tol) + cfg.constraint.ratchet_ceiling
-                    if cfg.constraint.ceiling_by == "rollouts":  # the ceiling measured by rollouts of u_i
-                        _, jc_roll = self.jc_fit.targets(cstates, self.actor(cstates))
-                        room = ceiling - self._robust(jc_roll, cstates.shape[0])
-                        slack = torch.minimum(slack, room.clamp(min=0.0))
-                    else:
-                        slack = torch.minimum(slack, (ceiling - jc_now).clamp(min=0.0))
-                bound = torch.where(jc_now > tol, jc_now + slack, torch.full_like(jc_now, tol))
-                if room is not None:  # above its ceiling by the rollouts, whatever the network says: pushed back,
-                    # even below the tolerance (the network under-estimates there)
-                    push = room.clamp(min=-cfg.constraint.ratchet_slack)  # by at most the slack per PIM
-                    bound = torch.where(room < 0, torch.minimum(bound, jc_now + push), bound)
-                pieces_now = jc_now - bound  # the constraint at u_i, reused by the PIM
-                self.active_margin = pieces_now  # J_c - bound per constraint state, for the next J_c fit
 
         def objective(actor: nn.Module) -> torch.Tensor:
             return self.critic(states, actor(states), w_states).mean()  # E V_i(x, u(x), w_i(x)), eq. (24)
 
         def constraint(actor: nn.Module, index: torch.Tensor | None) -> torch.Tensor:
-            # eq. (12) as ONE inequality for all constraint states: c = max_x (J_c(x) - bound(x)) <= 0; the PIM
-            # linearises the max by its nearly active pieces (see solve_bundle).
+            # the pieces J_c(x_k) - bound_k, all or those of `index`; the PIM linearises the max by its nearly
+            # active pieces (see solve_bundle)
             if index is None:
                 return self.safe_cost_now(cstates, actor) - bound
-            return self.safe_cost_now(cstates[index], actor) - (bound[index] if cfg.constraint.ratchet else bound)
+            return self.safe_cost_now(cstates[index], actor) - bound[index]
 
-        if not constrained:  # ADHDP: plain gradient descent on the critic, no state constraint
+        if not self.constrained:  # ADHDP: plain gradient descent on the critic, no state constraint
             pim = gradient_step(self.actor, self.actor_opt, objective, cfg.pim.actor_steps)
         else:
+            p = cfg.pim
             pim = improve_policy(
                 self.actor,
                 states,
                 objective=objective,
                 constraint=constraint,
-                delta=cfg.pim.delta,
-                damping=cfg.pim.damping,
-                cg_iters=cfg.pim.cg_iters,
-                backtracks=cfg.pim.backtracks,
-                backtrack_ratio=cfg.pim.backtrack_ratio,
-                margin=cfg.pim.constraint_margin,
-                pieces=cfg.pim.pieces,
-                window=cfg.pim.piece_window,
-                constraint_now=pieces_now,
-                cut_rounds=cfg.pim.cut_rounds,
-                newton=cfg.pim.newton,
+                delta=p.delta,
+                damping=p.damping,
+                cg_iters=p.cg_iters,
+                backtracks=p.backtracks,
+                backtrack_ratio=p.backtrack_ratio,
+                margin=p.constraint_margin,
+                pieces=p.pieces,
+                window=p.piece_window,
+                constraint_now=constraint_now,
+                cut_rounds=p.cut_rounds,
+                newton=p.newton,
             )
-        for name in ("lambda1", "lambda2", "q", "s", "c") if constrained else ("objective_after",):
+        for name in ("lambda1", "lambda2", "q", "s", "c") if self.constrained else ("objective_after",):
             self._check(f"PIM {name}", getattr(pim, name), i)
         stalled = pim.c > 0 and (not pim.accepted or pim.constraint_after >= pim.c)  # infeasible and not mending
-        self.infeasible_run = self.infeasible_run + 1 if constrained and stalled else 0
+        self.infeasible_run = self.infeasible_run + 1 if self.constrained and stalled else 0
         if self.infeasible_run >= cfg.pim.max_infeasible:
             raise DivergenceError(
                 f"PI iteration {i}: {self.infeasible_run} infeasible PIM steps in a row that did not "
                 "reduce the constraint"
             )
-        v_dist = update_disturbance(
-            self.disturbance, self.dist_opt, self.critic, self.actor, states, cfg.pim.disturbance_steps
-        )  # eq. (61)
+        return pim
 
-        with torch.no_grad():  # step 7
+    def _bookkeeping(self, i: int, t0: float, ev: Evaluation, pim: PIMLog, v_dist: float) -> dict:
+        """Step 7: V_{i+1} on the monitor states (``converged`` tests |V_{i+1} - V_i| < DeltaV_eps), the
+        prediction from x0, the iterate offered to the selection, the log row (returned and appended)."""
+        with torch.no_grad():
             v_mon = float(self.critic(self.monitor, self.actor(self.monitor), self.disturbance(self.monitor)).mean())
         self._check("V", v_mon, i)
         dv = abs(v_mon - self.v_prev)
         self.v_prev = v_mon
         self.iteration = i
         x0_cost, x0_max_h = self.predicted_cost()
-        feasible = not constrained or pim.constraint_after <= 0  # the PIM constraint (with the ratchet's bounds)
-        self._consider(i, x0_cost, x0_max_h, feasible=feasible)
+        feasible = not self.constrained or pim.constraint_after <= 0  # the PIM constraint, with these bounds
+        self.selection.consider(i, x0_cost, x0_max_h, feasible=feasible)
         row = {
             "iteration": i,
-            "pev_iterations": pev.iterations,
-            "pev_residual": pev.residual,
-            "pev_loss": pev.loss,
-            "jc_fit_mae": jc_mae,
-            "jc_target_max": jc_max,
-            "constraint_states": int(cstates.shape[0]),
-            "pim_states": int(states.shape[0]),
+            "pev_iterations": ev.pev.iterations,
+            "pev_residual": ev.pev.residual,
+            "pev_loss": ev.pev.loss,
+            "jc_fit_mae": ev.jc_mae,
+            "jc_target_max": ev.jc_max,
+            "constraint_states": int(self.cstates.shape[0]),
+            "pim_states": int(ev.states.shape[0]),
             **{f"pim_{k}": v for k, v in pim.as_dict().items()},
             "v_disturbance": v_dist,
             "v_monitor": v_mon,
@@ -615,8 +542,8 @@ class SADP:
             "active_margin": self.active_margin,
             "monitor": self.monitor,
             "init_info": getattr(self, "init_info", {}),
-            "candidates": self.candidates,
-            "screen_states": self.screen_states,
+            "candidates": self.selection.candidates,
+            "screen_states": self.selection.screen_states,
             "returns": None if self.returns is None else self.returns.state_dict(),  # the episode buffers
         }
 
@@ -640,10 +567,10 @@ class SADP:
         self.cstates = state["cstates"]
         self.c_init = state["c_init"]
         self.active_margin = state["active_margin"]
-        self.screen_states = state["screen_states"]
+        self.selection.screen_states = state["screen_states"]
         self.monitor = state["monitor"]
         self.init_info = dict(state["init_info"])
-        self.candidates = state["candidates"]
+        self.selection.candidates = state["candidates"]
         if self.returns is not None:
             self.returns.load_state_dict(state["returns"])
 
