@@ -42,3 +42,5 @@ refine:
   hidden: [64, 64]
   tolerance: -0.01         # a margin for eq. (67)'s error (its disturbance gain 0.01, the plant's 0.014)
   temperature: 0.0005      # the max over the horizon nearly exact
+  gamma_c: 1.0             # the check asks what the trajectories keep, every step in the box: seeds 0 / 1 failing
+                           # 2 / 3 of 4000 and mean gap 1.59 / 1.83 % against 3 / 5 and 1.72 / 2.04 % at 0.3
