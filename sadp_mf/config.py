@@ -381,6 +381,9 @@ class RefineConfig(_Section):
     margin: PositiveFloat = 0.01
     """trajectories: the box of a start's trajectory is tolerance - margin, lowered by margin each round its
     closed loop ends above its bound (h units)."""
+    edge_starts: Annotated[int, Field(ge=0)] = 0
+    """trajectories: starts added to ``starts``, the constraint states nearest the edge of the learner's viable set
+    (SADP's J_c highest of four times as many drawn)."""
     rounds: PositiveInt = 5
     """trajectories: at most this many rounds of trajectories, fit and check."""
     hidden: list[PositiveInt] | None = None
