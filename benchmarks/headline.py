@@ -2,7 +2,7 @@
 interval]) and one row per trial (gap from x0, the gap over kernel states, failing runs, SADP's own policy, the
 plant's data budget), written between ``<!-- gap-table -->`` and ``<!-- /gap-table -->`` of a file.
 
-    python benchmarks/headline.py runs/sweep_headline [--out README.md]
+    python benchmarks/headline.py SWEEP [SWEEP ...] [--out README.md]
 
 It reads only the sweep's files (sweep.json, trials/*/trial.json, trials/*/verify.json, trials/*/run/metrics.json;
 ``sadp-mf sweep ... --verify-states N --verify-optimality M`` writes them); without --out it prints the block.
@@ -28,10 +28,13 @@ def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:+.2f} %"
 
 
-def trial_rows(sweep: Path) -> list[str]:
-    """One markdown row per finished trial with a verification, in the sweep's trial order."""
+def trial_rows(sweep: Path, skip: set[str] = frozenset()) -> list[str]:
+    """One markdown row per finished trial with a verification, in the sweep's trial order (not those of the
+    settings in ``skip``)."""
     rows = []
     for t in read_plan(sweep).trials:
+        if t.id.rsplit("-s", 1)[0] in skip:
+            continue
         d = sweep / "trials" / t.id
         rec = json.loads((d / "trial.json").read_text()) if (d / "trial.json").is_file() else None
         if rec is None or rec["status"] != "finished" or not (d / "verify.json").is_file():
@@ -61,11 +64,22 @@ def trial_rows(sweep: Path) -> list[str]:
     return rows
 
 
-def block(sweep: Path) -> str:
-    """The text between the markers: the summary table, then the per-trial table."""
-    result = json.loads((sweep / "sweep.json").read_text())
-    summary = [ln for ln in markdown(result).splitlines() if ln.startswith("|")]
-    n = result["verify"]["optimality"]
+def block(sweeps: list[Path]) -> str:
+    """The text between the markers: the summary table, then the per-trial table, of one or more sweeps (their
+    settings' rows one after the other; a setting of an earlier sweep hides the same setting of a later one; each
+    sweep's verification sizes must agree)."""
+    results = [json.loads((sweep / "sweep.json").read_text()) for sweep in sweeps]
+    sizes = {(r["verify"]["optimality"], r["verify"].get("states")) for r in results}
+    if len(sizes) > 1:
+        raise UserError(f"the sweeps were verified with different sizes {sorted(sizes)}: one table cannot hold them")
+    summary, seen, hidden = [], set(), []
+    for i, result in enumerate(results):
+        rows = [ln for ln in markdown(result).splitlines() if ln.startswith("|")]
+        fresh = [r for r in rows[2:] if r.split("|")[1].strip() not in seen]
+        hidden.append(set(seen))
+        seen |= {r.split("|")[1].strip() for r in rows[2:]}
+        summary += (rows[:2] if i == 0 else []) + fresh  # the header once
+    n = results[0]["verify"]["optimality"]
     head = [
         "mode",
         "seed",
@@ -78,17 +92,19 @@ def block(sweep: Path) -> str:
         "SADP's own, mean (states)",
         "plant transitions",
     ]
-    per_trial = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |", *trial_rows(sweep)]
+    per_trial = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]
+    per_trial += [row for sweep, skip in zip(sweeps, hidden, strict=True) for row in trial_rows(sweep, skip)]
     return "\n".join([*summary, "", "Per seed:", "", *per_trial])
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("sweep", type=Path, help="a finished sweep directory (sadp-mf sweep --out)")
+    ap.add_argument("sweep", type=Path, nargs="+", help="finished sweep directories (sadp-mf sweep --out)")
     ap.add_argument("--out", type=Path, help="replace the block between the markers of this file (e.g. README.md)")
     a = ap.parse_args()
-    if not (a.sweep / "sweep.json").is_file():
-        sys.exit(f"headline.py: error: {a.sweep}: no sweep.json (not a finished sweep directory)")
+    for sweep in a.sweep:
+        if not (sweep / "sweep.json").is_file():
+            sys.exit(f"headline.py: error: {sweep}: no sweep.json (not a finished sweep directory)")
     try:
         text = block(a.sweep)
     except UserError as e:
