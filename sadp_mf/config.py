@@ -365,10 +365,10 @@ class PIMConfig(_Section):
 
 
 class RefineConfig(_Section):
-    """Refinement of the returned policy after the policy iteration (beyond the paper; off by default): the
-    expected cost over many initial states, each relative to SADP's, minimised directly through the learner's model
-    (eq. (67) model-based, the learned ensemble model-free), with the constraint states' J_c, by N_c-step rollouts
-    through the same model, kept at their bounds by a penalty (see sadp/refine.py)."""
+    """Refinement of the returned policy after the policy iteration over many initial states (beyond the paper; off
+    by default), through the learner's model (eq. (67) model-based, the learned ensemble model-free), the
+    constraint by N_c-step J_c rollouts through the same model (sadp/refine.py): an actor fitted to optimal
+    trajectories (method trajectories) or the policy's own closed-loop cost minimised (closed_loop)."""
 
     method: Literal["closed_loop", "trajectories"] = "closed_loop"
     """closed_loop: the policy's own closed-loop cost minimised with J_c held by a penalty; trajectories: an actor
@@ -392,17 +392,18 @@ class RefineConfig(_Section):
     distil_steps: PositiveInt = 3000
     """Adam steps of the distillation onto the wider actor (with hidden); trajectories: of each round's fit."""
     penalty: PositiveFloat = 1e4
-    """Weight of sum_x relu(J_c(x) - bound(x))^2 over the constraint states."""
+    """closed_loop: weight of sum_x relu(J_c(x) - bound(x))^2 over the constraint states; trajectories: of
+    sum_t relu(h(x_t) - level)^2 in each trajectory's problem."""
     dtype: Literal["float32", "float64"] = "float32"
     """Precision of the refinement's rollouts (the actor, the model, the adversaries); the refined actor is
     returned in the learner's precision, and the report's costs and constraint states are the learner's own
     model's in its own. float32 ran the J_c rollouts 1.7 times faster; its error (1e-7) is far below the
     constraint's resolution."""
     reselect: PositiveInt = 10
-    """The penalised states are re-chosen every ``reselect`` L-BFGS iterations (a round of at least two; its
+    """closed_loop: the penalised states are re-chosen every ``reselect`` L-BFGS iterations (a round of at least two; its
     history is kept across rounds unless one makes no progress, see sadp/refine.py)."""
     history: PositiveInt = 20
-    """L-BFGS's history size."""
+    """closed_loop: L-BFGS's history size."""
     horizon: PositiveInt = 100
     """Steps of the model rollouts whose discounted cost is minimised (gamma^100 ~ 6e-3 at 0.95)."""
     starts: PositiveInt = 512
@@ -411,7 +412,7 @@ class RefineConfig(_Section):
     states_file: str | None = None
     """A .npy file of initial states (N, n) to refine over instead (a user's own operating states)."""
     active: PositiveFloat = 0.03
-    """Only the constraint states with J_c above bound - active are penalised, re-chosen as ``reselect``
+    """closed_loop: only the constraint states with J_c above bound - active are penalised, re-chosen as ``reselect``
     says (the others add no gradient while they stay below their bound); between the rounds that look at every
     state (each fifth), only the states found within 4 * active of their bound then are looked at. The report
     counts the states above their bound over all of them."""

@@ -1,5 +1,10 @@
 """Refinement of the returned policy over a distribution of initial states after the policy iteration (beyond
-the paper; both modes).
+the paper; both modes), by one of two methods (``refine.method``):
+
+- ``trajectories`` (``refine_by_trajectories``, the experiments'): an actor fitted to the open-loop optima from
+  many starts through the learner's model (sadp/trajectories.py), in a box tightened where the actor's closed
+  loop fails its J_c check; see that function.
+- ``closed_loop`` (``refine_policy``), described here:
 
 A controller is a law for every state, so the refinement minimises the expected cost over many initial states,
 each relative to the cost of SADP's own policy from it, through the learner's model, and keeps the learner's
