@@ -342,8 +342,7 @@ def refine_by_trajectories(learner, cfg: Config, gen: torch.Generator, progress:
        trajectories, t < T - log(0.1) / log(gamma) (the steps whose optimum the truncation at T hardly bends);
     3. the actor's own closed loop checked by J_c (eq. (64), N_c-step rollouts through the same model against the
        adversaries of constraint.adversary): at each start where it ends above max(tolerance, J_c of SADP's policy),
-       level_b is lowered by ``margin``, those starts' trajectories are solved again (warm-started) and 2-3
-       repeat, ``rounds`` times at most.
+       level_b is lowered by ``margin`` and 1-3 repeat, ``rounds`` times at most (warm-started).
 
     The policy is learned where the optimum is smooth (the interior) from the optimum itself, and the margin grows
     only where the closed loop needs it (the kernel's edge). Model-free: the learned model's rollouts only, never
@@ -377,21 +376,15 @@ def refine_by_trajectories(learner, cfg: Config, gen: torch.Generator, progress:
     actor = new_actor(sadp_actor, hidden, cfg.networks.actor_activation, gen, odd=cfg.networks.actor_odd)
     level = torch.full((B,), tolerance - r.margin, dtype=dtype)
     rounds, bar = [], tqdm(total=r.rounds, desc="refine", unit="round", disable=not progress)
-    X = U = cost = None
-    todo = torch.arange(B)  # the starts whose trajectories are (re)computed: all, then those lowered
     for k in range(r.rounds):
-        part = optimal_trajectories(
-            model, learner.utility, learner.box, x0[todo], u_init[todo], level[todo],
+        traj = optimal_trajectories(
+            model, learner.utility, learner.box, x0, u_init, level,
             gamma=p.gamma, u_bound=u_bound, w_dim=w_dim,
             iterations=r.steps if k == 0 else max(1, r.steps // 2), penalty=r.penalty,
         )  # fmt: skip
-        if X is None:
-            X, U, cost = part.x, part.u, part.cost
-        else:  # the other starts' levels, and so their optima, are unchanged
-            X[todo], U[todo], cost[todo] = part.x, part.u, part.cost
         n = x0.shape[1]
         rms = fit_actor(
-            actor, X[:, :keep].reshape(-1, n), U[:, :keep].reshape(B * keep, -1), r.distil_steps, gen,
+            actor, traj.x[:, :keep].reshape(-1, n), traj.u[:, :keep].reshape(B * keep, -1), r.distil_steps, gen,
             lr=3e-3 if k == 0 else 1e-3,
         )  # fmt: skip
         with torch.no_grad():
@@ -400,16 +393,14 @@ def refine_by_trajectories(learner, cfg: Config, gen: torch.Generator, progress:
             excess = learner._model_safe_cost(starts_own, own, level=tolerance, tau=tau, gamma_c=gamma_c) - bound
         failing = excess > 0
         rounds.append(
-            {"fit_rms": rms, "starts_above_bound": int(failing.sum()), "solved": int(todo.numel()),
-             "lowest_level": float(level.min()), "trajectory_cost": float(cost.mean()),
-             "seconds": time.perf_counter() - t0}
+            {"fit_rms": rms, "starts_above_bound": int(failing.sum()), "lowest_level": float(level.min()),
+             "trajectory_cost": float(traj.cost.mean()), "seconds": time.perf_counter() - t0}
         )  # fmt: skip
         bar.update()
         if not failing.any():
             break
-        todo = failing.nonzero().squeeze(1)
-        level[todo] -= r.margin
-        u_init = U
+        level = torch.where(failing.to(level.device), level - r.margin, level)
+        u_init = traj.u
     bar.close()
     refined = own
     with torch.no_grad():
