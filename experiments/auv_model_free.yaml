@@ -56,8 +56,8 @@ refine:
   method: trajectories
   steps: 200               # L-BFGS iterations of the first round's trajectories
   starts: 1024
-  edge_starts: 512         # and 512 nearest the edge of the viable set (seeds 1 / 2 failing 0 / 0 of 4000 against
-                           # 18 / 1 with half of 1024 starts there instead, docs/results.md)
+  edge_starts: 512         # and 512 nearest the edge of the learner's viable set: seeds 0 / 1 / 2 failing 1 / 0 / 0
+                           # of 4000 against 1 / 18 / 1 without them (docs/results.md)
   hidden: [64, 64]
   tolerance: 0.0           # the learned model's own rollouts need no margin for a network's error
   temperature: 0.0005      # the max over the horizon nearly exact
