@@ -74,7 +74,15 @@ def main(argv: list[str] | None = None) -> int:
         "sets": a.sets,
         "refine": {
             k: report.get(k)
-            for k in ("method", "evaluations", "rounds", "model_relative_cost_after", "max_excess", "stopped", "seconds")
+            for k in (
+                "method",
+                "evaluations",
+                "rounds",
+                "model_relative_cost_after",
+                "max_excess",
+                "stopped",
+                "seconds",
+            )
         },
         "failing": v["violations"],
         "states": a.states,

@@ -400,8 +400,8 @@ class RefineConfig(_Section):
     model's in its own. float32 ran the J_c rollouts 1.7 times faster; its error (1e-7) is far below the
     constraint's resolution."""
     reselect: PositiveInt = 10
-    """closed_loop: the penalised states are re-chosen every ``reselect`` L-BFGS iterations (a round of at least two; its
-    history is kept across rounds unless one makes no progress, see sadp/refine.py)."""
+    """closed_loop: the penalised states are re-chosen every ``reselect`` L-BFGS iterations (a round of at least
+    two; its history is kept across rounds unless one makes no progress, see sadp/refine.py)."""
     history: PositiveInt = 20
     """closed_loop: L-BFGS's history size."""
     horizon: PositiveInt = 100

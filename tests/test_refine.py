@@ -205,7 +205,9 @@ def test_the_refined_policy_has_no_dead_zone_near_the_origin(learner):
 
 
 @pytest.mark.parametrize("mode", ["model_based", "model_free"])
-def test_trajectory_refinement_beats_sadp_over_its_starts_and_reports_their_constraint(learner, model_free_learner, mode):
+def test_trajectory_refinement_beats_sadp_over_its_starts_and_reports_their_constraint(
+    learner, model_free_learner, mode
+):
     """refine.method: trajectories, both modes: the fitted actor's cost over the starts below SADP's; the report's
     count of starts above their bound recomputed by the learner's own rollouts; the learner untouched; model-free,
     the J_c network never asked (the learned model's rollouts are the constraint)."""

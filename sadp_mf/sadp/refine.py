@@ -61,7 +61,9 @@ def new_actor(like: Actor, hidden: list[int], activation: str, gen: torch.Genera
         return Actor(like.scale, like.bound, hidden, activation, odd=like.odd if odd is None else odd).to(dtype)
 
 
-def fit_actor(actor: Actor, states: torch.Tensor, targets: torch.Tensor, steps: int, gen: torch.Generator, lr: float = 3e-3) -> float:
+def fit_actor(
+    actor: Actor, states: torch.Tensor, targets: torch.Tensor, steps: int, gen: torch.Generator, lr: float = 3e-3
+) -> float:
     """Fit ``actor`` to the inputs ``targets`` (N, m) at ``states`` (N, n) by Adam on the squared difference,
     minibatches of 2048, the step size annealed from ``lr`` to 0 (cosine) over ``steps``; in place. Returns the rms
     error over all N (rad)."""
@@ -336,8 +338,9 @@ def edge_states(learner, n: int, gen: torch.Generator, **safe_cost) -> torch.Ten
 def refine_by_trajectories(learner, cfg: Config, gen: torch.Generator, progress: bool = False) -> tuple[Actor, dict]:
     """Refine ``learner.actor`` by imitation of optimal trajectories (``refine.method: trajectories``):
 
-    1. from each start x_0^b (``start_states``, and ``refine.edge_starts`` of ``edge_states``), the open-loop optimum through the learner's model (sadp/trajectories.py) in the box
-       tightened to level_b = tolerance - margin;
+    1. from each start x_0^b (``start_states``, and ``refine.edge_starts`` of ``edge_states``), the open-loop
+       optimum through the learner's model (sadp/trajectories.py) in the box tightened to level_b = tolerance -
+       margin;
     2. an actor (``refine.hidden``, or SADP's widths) fitted to the inputs u_t at the states x_t of those
        trajectories, t < T - log(0.1) / log(gamma) (the steps whose optimum the truncation at T hardly bends);
     3. the actor's own closed loop checked by J_c (eq. (64), N_c-step rollouts through the same model against the
