@@ -58,6 +58,8 @@ refine:
   starts: 1024
   edge_starts: 512         # and 512 nearest the edge of the learner's viable set: seeds 0 / 1 / 2 failing 1 / 0 / 0
                            # of 4000 against 1 / 18 / 1 without them (docs/results.md)
+  rounds: 4                # the run under 3 min alone (165-172 s against 185-198 s at 5; mean gap 1.06 / 1.03 / 1.39 %
+                           # against 1.04 / 0.94 / 1.40 %, the same failing runs, docs/results.md)
   hidden: [64, 64]
   tolerance: 0.0           # the learned model's own rollouts need no margin for a network's error
   temperature: 0.0005      # the max over the horizon nearly exact
