@@ -61,6 +61,26 @@ def new_actor(like: Actor, hidden: list[int], activation: str, gen: torch.Genera
         return Actor(like.scale, like.bound, hidden, activation, odd=like.odd if odd is None else odd).to(dtype)
 
 
+def _adam_fit(
+    actor: Actor, states: torch.Tensor, targets: torch.Tensor, steps: int, gen: torch.Generator, lr: float, anneal: bool
+) -> torch.Tensor:
+    """Adam on the squared difference of ``actor``'s inputs and ``targets`` (N, m) at ``states`` (N, n), one
+    minibatch of 2048 per step, the step size annealed from ``lr`` to 0 (cosine) with ``anneal``; in place.
+    Returns the last minibatch's loss (0 after no step)."""
+    opt = torch.optim.Adam(actor.parameters(), lr=lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps) if anneal else None
+    loss = torch.tensor(0.0)
+    for _ in range(steps):
+        idx = torch.randint(states.shape[0], (min(2048, states.shape[0]),), generator=gen)
+        loss = ((actor(states[idx]) - targets[idx]) ** 2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if schedule is not None:
+            schedule.step()
+    return loss.detach()
+
+
 def fit_actor(
     actor: Actor, states: torch.Tensor, targets: torch.Tensor, steps: int, gen: torch.Generator, lr: float = 3e-3
 ) -> float:
@@ -69,15 +89,7 @@ def fit_actor(
     error over all N (rad)."""
     dtype = next(actor.parameters()).dtype
     states, targets = states.to(dtype), targets.to(dtype)
-    opt = torch.optim.Adam(actor.parameters(), lr=lr)
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
-    for _ in range(steps):
-        idx = torch.randint(states.shape[0], (min(2048, states.shape[0]),), generator=gen)
-        loss = ((actor(states[idx]) - targets[idx]) ** 2).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        schedule.step()
+    _adam_fit(actor, states, targets, steps, gen, lr, anneal=True)
     with torch.no_grad():
         return float(((actor(states) - targets) ** 2).mean().sqrt())
 
@@ -98,17 +110,9 @@ def distil(
     dtype = next(actor.parameters()).dtype
     states = states.to(dtype)
     new = new_actor(actor, hidden, activation, gen, odd)
-    opt = torch.optim.Adam(new.parameters(), lr=3e-3)
     with torch.no_grad():
         target = actor(states)
-    loss = torch.tensor(0.0)
-    for _ in range(steps):
-        idx = torch.randint(states.shape[0], (min(2048, states.shape[0]),), generator=gen)
-        loss = ((new(states[idx]) - target[idx]) ** 2).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-    return new, float(loss.detach().sqrt())
+    return new, float(_adam_fit(new, states, target, steps, gen, 3e-3, anneal=False).sqrt())
 
 
 def discounted_costs(actor: Actor, model, utility, x0: torch.Tensor, w_dim: int, horizon: int, gamma: float):
