@@ -37,7 +37,7 @@ refine:
   # from 1024 viable states, each start's box tightened where the actor's closed loop (J_c by eq. (67)'s
   # rollouts) ends above its bound (sadp/refine.py); figures: docs/results.md.
   method: trajectories
-  steps: 200               # L-BFGS iterations of the first round's trajectories
+  steps: 50                # iLQR iterations at most of each round's trajectories (most starts converge in 20)
   starts: 1024
   hidden: [64, 64]
   tolerance: -0.01         # a margin for eq. (67)'s error (its disturbance gain 0.01, the plant's 0.014)

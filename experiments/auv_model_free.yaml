@@ -54,7 +54,7 @@ refine:
   # model (never eq. 67) from 1024 learner-viable states, each start's box tightened where the actor's closed
   # loop (J_c by the same model's rollouts) ends above its bound (sadp/refine.py); figures: docs/results.md.
   method: trajectories
-  steps: 200               # L-BFGS iterations of the first round's trajectories
+  steps: 50                # iLQR iterations at most of each round's trajectories (most starts converge in 20)
   starts: 1024
   edge_starts: 512         # and 512 nearest the edge of the learner's viable set: seeds 0 / 1 / 2 failing 1 / 0 / 0
                            # of 4000 against 1 / 18 / 1 without them (docs/results.md)

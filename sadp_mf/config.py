@@ -376,7 +376,7 @@ class RefineConfig(_Section):
     ends above its bound (sadp/refine.py)."""
     steps: Annotated[int, Field(ge=0)] = 0
     """closed_loop: loss evaluations (a forward and backward pass each, L-BFGS's line searches' included);
-    trajectories: L-BFGS iterations of the first round's trajectories (later rounds, warm-started: half).
+    trajectories: iLQR iterations at most of each round's trajectories (each start stops when converged).
     0: off (the returned policy is SADP's)."""
     margin: PositiveFloat = 0.01
     """trajectories: the box of a start's trajectory is tolerance - margin, lowered by margin each round its

@@ -349,7 +349,8 @@ def refine_by_trajectories(learner, cfg: Config, gen: torch.Generator, progress:
        trajectories, t < T - log(0.1) / log(gamma) (the steps whose optimum the truncation at T hardly bends);
     3. the actor's own closed loop checked by J_c (eq. (64), N_c-step rollouts through the same model against the
        adversaries of constraint.adversary): at each start where it ends above max(tolerance, J_c of SADP's policy),
-       level_b is lowered by ``margin`` and 1-3 repeat, ``rounds`` times at most (warm-started).
+       level_b is lowered by ``margin`` and its trajectory solved again (warm-started; the other starts' are
+       converged for their level and kept), then 2-3 repeat, ``rounds`` times at most.
 
     The policy is learned where the optimum is smooth (the interior) from the optimum itself, and the margin grows
     only where the closed loop needs it (the kernel's edge). Model-free: the learned model's rollouts only, never
@@ -383,15 +384,19 @@ def refine_by_trajectories(learner, cfg: Config, gen: torch.Generator, progress:
     actor = new_actor(sadp_actor, hidden, cfg.networks.actor_activation, gen, odd=cfg.networks.actor_odd)
     level = torch.full((B,), tolerance - r.margin, dtype=dtype)
     rounds, bar = [], tqdm(total=r.rounds, desc="refine", unit="round", disable=not progress)
+    solve = torch.ones(B, dtype=torch.bool)  # the starts whose trajectory is (re-)solved this round
+    xs, us = torch.empty(B, T, x0.shape[1], dtype=dtype), u_init.clone()
+    cost = torch.empty(B, dtype=dtype)
     for k in range(r.rounds):
+        i = solve.nonzero()[:, 0]
         traj = optimal_trajectories(
-            model, learner.utility, learner.box, x0, u_init, level,
-            gamma=p.gamma, u_bound=u_bound, w_dim=w_dim,
-            iterations=r.steps if k == 0 else max(1, r.steps // 2), penalty=r.penalty,
+            model, learner.utility, learner.box, x0[i], us[i], level[i],
+            gamma=p.gamma, u_bound=u_bound, w_dim=w_dim, iterations=r.steps, penalty=r.penalty,
         )  # fmt: skip
+        xs[i], us[i], cost[i] = traj.x, traj.u, traj.cost  # the others' are converged for their unchanged level
         n = x0.shape[1]
         rms = fit_actor(
-            actor, traj.x[:, :keep].reshape(-1, n), traj.u[:, :keep].reshape(B * keep, -1), r.distil_steps, gen,
+            actor, xs[:, :keep].reshape(-1, n), us[:, :keep].reshape(B * keep, -1), r.distil_steps, gen,
             lr=3e-3 if k == 0 else 1e-3,
         )  # fmt: skip
         with torch.no_grad():
@@ -401,13 +406,14 @@ def refine_by_trajectories(learner, cfg: Config, gen: torch.Generator, progress:
         failing = excess > 0
         rounds.append(
             {"fit_rms": rms, "starts_above_bound": int(failing.sum()), "lowest_level": float(level.min()),
-             "trajectory_cost": float(traj.cost.mean()), "seconds": time.perf_counter() - t0}
+             "trajectory_cost": float(cost.mean()), "solved": int(i.numel()), "solver_iterations": traj.iterations,
+             "seconds": time.perf_counter() - t0}
         )  # fmt: skip
         bar.update()
         if not failing.any():
             break
-        level = torch.where(failing.to(level.device), level - r.margin, level)
-        u_init = traj.u
+        solve = failing.to(level.device)
+        level = torch.where(solve, level - r.margin, level)
     bar.close()
     refined = own
     with torch.no_grad():
