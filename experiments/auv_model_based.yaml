@@ -34,13 +34,18 @@ pim:
   constraint_margin: 0.02  # J_c through eq. (67) is exact for the model: steps along the active pieces aim 0.02 inside
 refine:
   # Beyond the paper: after SADP, a 2-64-64-1 actor fitted to open-loop optimal trajectories through eq. (67)
-  # from 1024 viable states, each start's box tightened where the actor's closed loop (J_c by eq. (67)'s
-  # rollouts) ends above its bound (sadp/refine.py); figures: docs/results.md.
+  # from 1024 viable states and 1536 states of Omega, each start's box tightened where the actor's closed loop
+  # (J_c by eq. (67)'s rollouts) ends above its bound (sadp/refine.py); figures: docs/results.md.
   method: trajectories
   steps: 50                # iLQR iterations at most of each round's trajectories (most starts converge in 20)
   starts: 1024
+  omega_starts: 1536       # the box's edge in every direction of motion (0 failing where 1024 starts alone fail 2 / 3)
   hidden: [64, 64]
-  tolerance: -0.01         # a margin for eq. (67)'s error (its disturbance gain 0.01, the plant's 0.014)
+  tolerance: 0.0           # eq. (67)'s own rollouts, with the Omega starts no margin for its error (0 / 0 failing of
+                           # 4000 at 0 and at -0.01, mean gap 1.00 / 1.00 % against 1.61 / 1.61 %, seeds 0 / 1)
+  margin: 0.0025           # eq. (67)'s optimum is not the plant's: the ride closer to the bound (seed 0: max gap
+                           # 9.7 % against 10.3 % at the default 0.005, 0 failing both; docs/results.md)
   temperature: 0.0005      # the max over the horizon nearly exact
-  gamma_c: 1.0             # the check asks what the trajectories keep, every step in the box: seeds 0 / 1 failing
-                           # 2 / 3 of 4000 and mean gap 1.59 / 1.83 % against 3 / 5 and 1.72 / 2.04 % at 0.3
+  gamma_c: 1.0             # the check asks what the trajectories keep, every step in the box (L-BFGS trajectories,
+                           # seeds 0 / 1: failing 2 / 3 of 4000 and mean gap 1.59 / 1.83 % against 3 / 5 and 1.72 /
+                           # 2.04 % at 0.3)

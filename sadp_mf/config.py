@@ -378,12 +378,12 @@ class RefineConfig(_Section):
     """closed_loop: loss evaluations (a forward and backward pass each, L-BFGS's line searches' included);
     trajectories: iLQR iterations at most of each round's trajectories (each start stops when converged).
     0: off (the returned policy is SADP's)."""
-    margin: PositiveFloat = 0.01
+    margin: PositiveFloat = 0.005
     """trajectories: the box of a start's trajectory is tolerance - margin, lowered by margin each round its
     closed loop ends above its bound (h units)."""
-    edge_starts: Annotated[int, Field(ge=0)] = 0
-    """trajectories: starts added to ``starts``, the constraint states nearest the edge of the learner's viable set
-    (SADP's J_c highest of four times as many drawn)."""
+    omega_starts: Annotated[int, Field(ge=0)] = 0
+    """trajectories: starts added to ``starts``, drawn uniformly in Omega (problem.omega_low/high), held or not:
+    they cover the box's edge in every direction of motion (least violation where the box cannot be kept)."""
     rounds: PositiveInt = 5
     """trajectories: at most this many rounds of trajectories, fit and check."""
     hidden: list[PositiveInt] | None = None

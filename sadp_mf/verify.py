@@ -30,9 +30,10 @@ from sadp_mf.policy import load_disturbance, load_file_policy, load_policy
 
 MAX_FAILING = 50  # failing initial states listed in the output
 # keys of earlier versions (2026-12-18 and before) by section, ignored in their run directories' configs: the
-# refinement from x0 and its optimiser, the PIM's share of state mass on the trajectory from x0
+# refinement from x0 and its optimiser, the refinement's edge starts, the PIM's share of state mass on the
+# trajectory from x0
 RETIRED_KEYS = {
-    "refine": ("proximal", "proximal_states", "optimizer", "lr"),
+    "refine": ("proximal", "proximal_states", "optimizer", "lr", "edge_starts"),
     "pim": ("initial_share", "initial_horizon"),
 }
 GAUSS_SDS = 3.0  # kernel amplitude for gauss:VAR, in standard deviations

@@ -35,7 +35,8 @@ def riccati_cost(x0: np.ndarray, q, r, gamma: float, T: int) -> np.ndarray:
 
 def solve(box: StateBox, x0: torch.Tensor, level: float, u_bound: float = 10.0, T: int = 40):
     return optimal_trajectories(
-        Linear(), Utility(q=(1.0, 0.5), r=(1.0,), beta=0.0, box=box), box, x0, torch.zeros(x0.shape[0], T, 1, dtype=x0.dtype),
+        Linear(), Utility(q=(1.0, 0.5), r=(1.0,), beta=0.0, box=box), box, x0,
+        torch.zeros(x0.shape[0], T, 1, dtype=x0.dtype),
         torch.full((x0.shape[0],), level, dtype=x0.dtype),
         gamma=0.95, u_bound=torch.tensor([u_bound], dtype=x0.dtype), w_dim=1, iterations=150, penalty=1e4,
     )  # fmt: skip

@@ -329,20 +329,10 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
     return refined, report
 
 
-def edge_states(learner, n: int, gen: torch.Generator, **safe_cost) -> torch.Tensor:
-    """n constraint states nearest the edge of the learner's viable set, (n, n_x): the n of 4 n drawn whose J_c
-    under SADP's policy (``learner._model_safe_cost`` with ``safe_cost``'s level, tau, gamma_c) is highest. Their
-    trajectories brake as hard as the edge needs, which the uniform starts sample too thinly."""
-    pool = learner.cstates[torch.randperm(learner.cstates.shape[0], generator=gen)[: 4 * n]]
-    with torch.no_grad():
-        jc = learner._model_safe_cost(pool, learner.actor, **safe_cost)
-    return pool[torch.argsort(jc, descending=True)[:n]]
-
-
 def refine_by_trajectories(learner, cfg: Config, gen: torch.Generator, progress: bool = False) -> tuple[Actor, dict]:
     """Refine ``learner.actor`` by imitation of optimal trajectories (``refine.method: trajectories``):
 
-    1. from each start x_0^b (``start_states``, and ``refine.edge_starts`` of ``edge_states``), the open-loop
+    1. from each start x_0^b (``start_states``, and ``refine.omega_starts`` drawn in Omega), the open-loop
        optimum through the learner's model (sadp/trajectories.py) in the box tightened to level_b = tolerance -
        margin;
     2. an actor (``refine.hidden``, or SADP's widths) fitted to the inputs u_t at the states x_t of those
@@ -365,9 +355,10 @@ def refine_by_trajectories(learner, cfg: Config, gen: torch.Generator, progress:
     sadp_actor = copy.deepcopy(learner.actor).to(dtype)
     u_bound, w_dim = learner.u_bound.to(dtype), learner.w_bound.numel()
     starts_own = start_states(learner, r.starts, gen, r.states_file)
-    if r.edge_starts:
-        edge = edge_states(learner, r.edge_starts, gen, level=tolerance, tau=tau, gamma_c=gamma_c)
-        starts_own = torch.cat([starts_own, edge.to(starts_own.dtype)])
+    if r.omega_starts:
+        lo, hi = (torch.tensor(b, dtype=starts_own.dtype) for b in (p.omega_low, p.omega_high))
+        omega = lo + (hi - lo) * torch.rand(r.omega_starts, lo.numel(), generator=gen, dtype=lo.dtype)
+        starts_own = torch.cat([starts_own, omega])
     x0 = starts_own.to(dtype)
     B, T = x0.shape[0], r.horizon
     keep = max(1, T - math.ceil(math.log(0.1) / math.log(p.gamma))) if p.gamma < 1 else T  # gamma^(T-t) >= 0.1
