@@ -100,7 +100,7 @@ def main() -> None:
         if hidden:  # another hidden size of the J_c network
             net_cfg = cfg.model_copy(update={"networks": cfg.networks.model_copy(update={"constraint": hidden})})
         torch.manual_seed(0)
-        net = constraint_cost_net(net_cfg, learner.jc_net.scale, learner.box, head)
+        net = constraint_cost_net(net_cfg.constraint, net_cfg.networks, learner.jc_net.scale, learner.box, head)
         opt = torch.optim.Adam(net.parameters(), lr=lr or c.lr, fused=True)
         learner.gen.manual_seed(0)
         set_iterate(learner, iterates[0])

@@ -253,7 +253,7 @@ def make_dynamics(cfg: Config, data, gen: torch.Generator, *, fit: bool = True):
         net = cfg.networks
         model = DynamicsEnsemble(torch.ones(n + m + k), torch.ones(n), net.dynamics, net.dynamics_members)
         return model.to(getattr(torch, net.dynamics_dtype)), None
-    model, report = fit_dynamics(data, cfg, gen)
+    model, report = fit_dynamics(data, cfg.dynamics, cfg.networks, gen)
     return model, report
 
 

@@ -203,20 +203,13 @@ def test_batched_conjugate_gradient_matches_column_by_column():
         torch.testing.assert_close(X[:, k], conjugate_gradient(lambda v: H @ v, rhs[:, k], iters=50))
 
 
-def _pim_step(actor, states, objective, constraint, **kw):
+def _pim_step(actor, states, objective, constraint, constraint_now=None, **kw):
     """One PIM on a toy actor: delta = damping = 1e-3, 30 CG iterations, backtracking by 0.7."""
-    from sadp_mf.sadp.improvement import improve_policy
+    from sadp_mf.sadp.improvement import TrustRegion, improve_policy
 
+    settings = TrustRegion(delta=1e-3, damping=1e-3, cg_iters=30, backtrack_ratio=0.7, **kw)
     return improve_policy(
-        actor,
-        states,
-        objective=objective,
-        constraint=constraint,
-        delta=1e-3,
-        damping=1e-3,
-        cg_iters=30,
-        backtrack_ratio=0.7,
-        **kw,
+        actor, states, objective=objective, constraint=constraint, settings=settings, constraint_now=constraint_now
     )
 
 
@@ -339,12 +332,10 @@ def test_newton_length_lands_on_a_quadratic_objectives_minimum_inside_the_trust_
         v = 0.0 * a(states[:1])[:, 0] - 1.0
         return v if index is None else v[index]
 
-    from sadp_mf.sadp.improvement import improve_policy
+    from sadp_mf.sadp.improvement import TrustRegion, improve_policy
 
-    log = improve_policy(
-        actor, states, objective=objective, constraint=constraint, delta=1.0, damping=1e-6, cg_iters=10,
-        backtracks=15, backtrack_ratio=0.7, newton=newton,
-    )  # fmt: skip
+    settings = TrustRegion(delta=1.0, damping=1e-6, cg_iters=10, backtracks=15, backtrack_ratio=0.7, newton=newton)
+    log = improve_policy(actor, states, objective=objective, constraint=constraint, settings=settings)
     assert log.accepted
     if newton:
         assert log.objective_after < 1e-6 * log.objective_before

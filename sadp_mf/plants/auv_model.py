@@ -42,5 +42,12 @@ def linearisation() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 class AnalyticModel(torch.nn.Module):
     """Eq. (67) as a dynamics module with the same call signature as the learned model."""
 
+    name = "eq. (67)"
+
+    @staticmethod
+    def linearisation() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A, B, E of eq. (67) at the origin (the module's ``linearisation``)."""
+        return linearisation()
+
     def forward(self, x: torch.Tensor, u: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         return eq67(x, u, w)

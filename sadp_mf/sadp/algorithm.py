@@ -23,7 +23,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from sadp_mf.config import Config
+from sadp_mf.config import Config, ConstraintConfig, NetworksConfig
 from sadp_mf.data.buffer import make_replay_buffer
 from sadp_mf.errors import DivergenceError
 from sadp_mf.nets import Actor, ConstraintCost, Critic, Disturbance
@@ -32,18 +32,11 @@ from sadp_mf.problem import make_box, make_utility
 from sadp_mf.sadp.adversary import adversaries
 from sadp_mf.sadp.constraint_fit import ConstraintFit, ConstraintFitWorker
 from sadp_mf.sadp.constraint_set import BoundRule, PoolSpec, admit, bounds, draw_pool, fit_picks, robust
-from sadp_mf.sadp.improvement import PIMLog, gradient_step, improve_policy, update_disturbance
+from sadp_mf.sadp.improvement import PIMLog, TrustRegion, gradient_step, improve_policy, update_disturbance
 from sadp_mf.sadp.initial import fit_initial_actor, initial_gain
 from sadp_mf.sadp.pev import PEVResult, evaluate_policy, minibatches
 from sadp_mf.sadp.returns import MonteCarloReturns
-from sadp_mf.sadp.rollout import (
-    ModelSource,
-    PlantSource,
-    mc_horizon,
-    model_safe_cost,
-    rollout_model,
-    rollout_targets,
-)
+from sadp_mf.sadp.rollout import PlantSource, make_source, mc_horizon, model_safe_cost, rollout_model, rollout_targets
 from sadp_mf.sadp.selection import Selection, predicted_cost, screen_max_h
 
 DTYPE = torch.float64
@@ -59,10 +52,11 @@ class Evaluation(NamedTuple):
     states: torch.Tensor
 
 
-def constraint_cost_net(cfg: Config, scale: torch.Tensor, box, head: str | None = None) -> ConstraintCost:
+def constraint_cost_net(
+    c: ConstraintConfig, net: NetworksConfig, scale: torch.Tensor, box, head: str | None = None
+) -> ConstraintCost:
     """The J_c network of the config (networks.constraint*, constraint.n_c, gamma_c, temperature, tolerance), in
     networks.constraint_dtype; `head` overrides networks.constraint_head. scale: (n + m + k,) of (x, u, w)."""
-    c, net = cfg.constraint, cfg.networks
     return ConstraintCost(
         scale,
         net.constraint,
@@ -105,7 +99,7 @@ class SADP:
             self.actor = Actor(x_scale, self.u_bound, net.actor, net.actor_activation, odd=net.actor_odd).to(DTYPE)
             self.disturbance = Disturbance(x_scale, self.w_bound, net.disturbance, "tanh").to(DTYPE)
             self.critic = Critic(in_scale, net.critic, net.critic_activation, net.critic_features).to(DTYPE)
-            self.jc_net = constraint_cost_net(cfg, in_scale, self.box)
+            self.jc_net = constraint_cost_net(cfg.constraint, cfg.networks, in_scale, self.box)
             with torch.no_grad():  # start the disturbance player near w = 0
                 self.disturbance.net[-1].weight.mul_(0.01)
                 self.disturbance.net[-1].bias.zero_()
@@ -114,21 +108,13 @@ class SADP:
         self.dist_opt = torch.optim.Adam(self.disturbance.parameters(), lr=cfg.pim.disturbance_lr, fused=True)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.pim.actor_lr, fused=True)  # ADHDP only
 
-        self.monte_carlo_targets = cfg.mode == "model_free" and cfg.training.targets == "monte_carlo"
+        self.source = make_source(cfg.mode, cfg.training.targets, dynamics, plant)  # the mode, read here only
+        self.monte_carlo_targets = isinstance(self.source, PlantSource)
         self.returns: MonteCarloReturns | None = None  # the Monte-Carlo-return mode's episodes and fits
-        if self.monte_carlo_targets:
-            if plant is None:
-                raise ValueError("monte_carlo targets need the plant")
-            if dynamics is not None:
-                raise ValueError("monte_carlo targets use no dynamics model")
-            self.source = PlantSource(plant)  # closed loops from x0 and constraint states (selection, screen)
+        if self.monte_carlo_targets:  # closed loops from x0 and constraint states (selection, screen) on the plant
             self.returns = MonteCarloReturns(
                 cfg, plant, make_utility(cfg), self.box, u_bound=self.u_bound, w_bound=self.w_bound, gen=self.gen
             )
-        else:
-            if dynamics is None:
-                raise ValueError("a dynamics model is needed (eq. 67 or the learned one)")
-            self.source = ModelSource(rollout_model(dynamics))
         self.dynamics = dynamics
         self.n_p = cfg.pev.n_p if cfg.pev.n_p is not None else mc_horizon(cfg.problem.gamma, cfg.pev.mc_tolerance)
         self.mc_returns = cfg.pev.n_p is None
@@ -148,7 +134,8 @@ class SADP:
         self.bound_rule = BoundRule.from_config(cfg.constraint)  # each constraint state's bound (constraint_set)
         self.active_margin: torch.Tensor | None = None  # J_c - bound per constraint state at the last PIM
         self.constrained = cfg.pim.method == "trust_region"  # the PIM of problem (47); else ADHDP's gradient step
-        self.jc_fitted = cfg.mode == "model_free" and self.constrained  # the J_c network is used
+        self.trust_region = TrustRegion.from_config(cfg.pim)
+        self.jc_fitted = not self.source.given and self.constrained  # the J_c network is used
         self.jc_fit = ConstraintFit(
             cfg,
             self.source,
@@ -173,7 +160,7 @@ class SADP:
         """
         cfg = self.cfg
         self._start_worker()  # it boots while the initial policy is fitted
-        K = initial_gain(cfg, self.data, self.box)
+        K = initial_gain(cfg.training, cfg.problem, self.data, self.box, self.dynamics if self.source.given else None)
         rms = fit_initial_actor(
             self.actor, K, self.inside_states, self.u_bound, cfg.training.initial_fit_steps, self.gen
         )
@@ -273,9 +260,9 @@ class SADP:
         )
 
     def safe_cost_now(self, x: torch.Tensor, actor: nn.Module) -> torch.Tensor:
-        """J_c(x) of the policy `actor`: through the model (model-based) or the J_c network (model-free), max over
-        the adversaries. (B,)."""
-        if self.cfg.mode == "model_based":
+        """J_c(x) of the policy `actor`: through a given model (model-based) or the J_c network (model-free), max
+        over the adversaries. (B,)."""
+        if self.source.given:
             return self._model_safe_cost(x, actor)
         u = actor(x)
         return torch.stack([self.jc_net(x, u, adversary(x)) for adversary in self._adversaries(actor)]).amax(0)
@@ -314,7 +301,7 @@ class SADP:
         w0 = torch.cat([w_pol, batch["w"][n_pol:].to(DTYPE)])
         with torch.no_grad():
             x1_pol = self.source.first(x0[:n_pol], u_pol, w_pol)
-            if self.cfg.mode == "model_based":
+            if self.source.given:  # model-based: every target through eq. (67)
                 x1_buf = self.source.first(x0[n_pol:], u0[n_pol:], w0[n_pol:])
             else:
                 x1_buf = batch["x_next"][n_pol:].to(DTYPE)  # real data for the buffer's own actions
@@ -453,24 +440,10 @@ class SADP:
         if not self.constrained:  # ADHDP: plain gradient descent on the critic, no state constraint
             pim = gradient_step(self.actor, self.actor_opt, objective, cfg.pim.actor_steps)
         else:
-            p = cfg.pim
             pim = improve_policy(
-                self.actor,
-                states,
-                objective=objective,
-                constraint=constraint,
-                delta=p.delta,
-                damping=p.damping,
-                cg_iters=p.cg_iters,
-                backtracks=p.backtracks,
-                backtrack_ratio=p.backtrack_ratio,
-                margin=p.constraint_margin,
-                pieces=p.pieces,
-                window=p.piece_window,
+                self.actor, states, objective=objective, constraint=constraint, settings=self.trust_region,
                 constraint_now=constraint_now,
-                cut_rounds=p.cut_rounds,
-                newton=p.newton,
-            )
+            )  # fmt: skip
         for name in ("lambda1", "lambda2", "q", "s", "c") if self.constrained else ("objective_after",):
             self._check(f"PIM {name}", getattr(pim, name), i)
         stalled = pim.c > 0 and (not pim.accepted or pim.constraint_after >= pim.c)  # infeasible and not mending

@@ -77,23 +77,56 @@ def _output_jacobian(actor: nn.Module, states: torch.Tensor) -> torch.Tensor:
     return torch.cat([jac[k].flatten(0, 1).flatten(1) for k in theta], 1)
 
 
+@dataclass(frozen=True)
+class TrustRegion:
+    """The settings of the constrained trust-region PIM (``improve_policy``), the config's pim section.
+
+    Attributes:
+        delta: trust-region size of D(u, u_i) <= delta (eq. 27).
+        damping: added to H so that it is positive definite.
+        cg_iters: conjugate-gradient iterations of H^-1 g and H^-1 B.
+        backtracks, backtrack_ratio: the line search's step shortenings at most, and their ratio.
+        margin: the linearised subproblem asks c_k + b_k'Delta <= -margin_k of each piece, margin_k = min(margin,
+            a quarter of what the trust region can do to piece k), so that a step along an active constraint aims
+            slightly inside it and its second-order rise is absorbed; the line search checks the actual c <= 0.
+        pieces, window: the max over states is linearised by the pieces within `window` of it, at most `pieces`
+            of them (1: by its maximiser alone, the single-gradient CPO step; see ``solve_bundle``).
+        cut_rounds: rounds of cutting planes: the pieces that end above their bound at the proposed step are added
+            to the bundle (up to `pieces` per round) and the subproblem is solved again.
+        newton: from a feasible point, the step is shortened to the minimum of the objective's quadratic model
+            along it (``newton_fraction``) before the line search: the trust region bounds the step instead of
+            fixing its length, so that the iterates converge instead of circling the optimum at distance delta.
+    """
+
+    delta: float
+    damping: float
+    cg_iters: int
+    backtracks: int
+    backtrack_ratio: float
+    margin: float = 0.0
+    pieces: int = 1
+    window: float = 0.0
+    cut_rounds: int = 0
+    newton: bool = False
+
+    @classmethod
+    def from_config(cls, p) -> TrustRegion:
+        """From a PIMConfig (pim.*)."""
+        return cls(
+            delta=p.delta, damping=p.damping, cg_iters=p.cg_iters, backtracks=p.backtracks,
+            backtrack_ratio=p.backtrack_ratio, margin=p.constraint_margin, pieces=p.pieces, window=p.piece_window,
+            cut_rounds=p.cut_rounds, newton=p.newton,
+        )  # fmt: skip
+
+
 def improve_policy(
     actor: nn.Module,
     states: torch.Tensor,
     *,
     objective: Scalar,
     constraint: Pieces,
-    delta: float,
-    damping: float,
-    cg_iters: int,
-    backtracks: int,
-    backtrack_ratio: float,
-    margin: float = 0.0,
-    pieces: int = 1,
-    window: float = 0.0,
+    settings: TrustRegion,
     constraint_now: torch.Tensor | None = None,
-    cut_rounds: int = 0,
-    newton: bool = False,
 ) -> PIMLog:
     """One constrained trust-region step of the actor's parameters (problem (47), dual (55)/(58)).
 
@@ -101,20 +134,11 @@ def improve_policy(
         actor: the policy u_i; updated in place to u_{i+1} (eq. 52) if the line search accepts a step.
         states: x ~ theta_x, the states of the distance D (eq. 26), uniformly weighted, (B, n).
         objective, constraint: see the module docstring; the line search checks the actual c <= 0.
-        delta: trust-region size of D(u, u_i) <= delta (eq. 27).
-        damping: added to H so that it is positive definite.
-        margin: the linearised subproblem asks c_k + b_k'Delta <= -margin_k of each piece, margin_k = min(margin,
-            a quarter of what the trust region can do to piece k), so that a step along an active constraint aims
-            slightly inside it and its second-order rise is absorbed; the line search checks the actual c <= 0.
-        pieces, window: the max over states is linearised by the pieces within `window` of it, at most `pieces`
-            of them (1: by its maximiser alone, the single-gradient CPO step; see ``solve_bundle``).
+        settings: the step's (``TrustRegion``).
         constraint_now: ``constraint(actor, None)`` at u_i if the caller has already computed it.
-        cut_rounds: rounds of cutting planes: the pieces that end above their bound at the proposed step are added
-            to the bundle (up to `pieces` per round) and the subproblem is solved again.
-        newton: from a feasible point, the step is shortened to the minimum of the objective's quadratic model
-            along it (``newton_fraction``) before the line search: the trust region bounds the step instead of
-            fixing its length, so that the iterates converge instead of circling the optimum at distance delta.
     """
+    delta, damping, cg_iters, margin = settings.delta, settings.damping, settings.cg_iters, settings.margin
+    pieces, window, cut_rounds, newton = settings.pieces, settings.window, settings.cut_rounds, settings.newton
     params = [p for p in actor.parameters()]
     theta0 = flat_params(actor)
     with torch.no_grad():
@@ -200,8 +224,8 @@ def improve_policy(
             constraint0=c,
             delta=delta,
             recovery=sol.case == "recovery",
-            ratio=backtrack_ratio,
-            max_backtracks=backtracks,
+            ratio=settings.backtrack_ratio,
+            max_backtracks=settings.backtracks,
         )
         ls_ok, frac, k, obj1, con1, d1 = (
             res.accepted,

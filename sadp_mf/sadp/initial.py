@@ -16,7 +16,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from sadp_mf.config import Config
+from sadp_mf.config import ProblemConfig, TrainingConfig
 from sadp_mf.lqr import discounted_lqr
 from sadp_mf.plants.base import StateBox
 
@@ -32,18 +32,17 @@ def identify_linear(data: TensorDict, box: StateBox) -> tuple[np.ndarray, np.nda
     return G[:, :n], G[:, n : n + m], G[:, n + m :]
 
 
-def initial_gain(cfg: Config, data: TensorDict, box: StateBox) -> np.ndarray:
-    """K of the initial saturated LQR law, (m, n); training.initial_gain as given if set (no model used)."""
-    if cfg.training.initial_gain is not None:
-        return np.asarray(cfg.training.initial_gain, dtype=np.float64)
-    if cfg.mode == "model_based":
-        from sadp_mf.plants.auv_model import linearisation
-
-        A, B, _ = linearisation()
-    else:
-        A, B, _ = identify_linear(data, box)
-    Q = np.diag(cfg.problem.Q) * cfg.training.initial_q_scale
-    _, K = discounted_lqr(A, B, Q, np.diag(cfg.problem.R), cfg.problem.gamma)
+def initial_gain(
+    training: TrainingConfig, problem: ProblemConfig, data: TensorDict, box: StateBox, given=None
+) -> np.ndarray:
+    """K of the initial saturated LQR law, (m, n): training.initial_gain as given if set (no model used); else the
+    discounted LQR (problem.Q times training.initial_q_scale, problem.R, gamma) of the ``given`` model's
+    linearisation (model-based, ``given.linearisation()``) or of the linear model least squares fit to D_M."""
+    if training.initial_gain is not None:
+        return np.asarray(training.initial_gain, dtype=np.float64)
+    A, B, _ = given.linearisation() if given is not None else identify_linear(data, box)
+    Q = np.diag(problem.Q) * training.initial_q_scale
+    _, K = discounted_lqr(A, B, Q, np.diag(problem.R), problem.gamma)
     return K
 
 

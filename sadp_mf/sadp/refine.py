@@ -154,7 +154,7 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
     (by the learner's own model, in its dtype), seconds."""
     r, c, p = cfg.refine, cfg.constraint, cfg.problem
     t0 = time.perf_counter()
-    model_name = "eq. (67)" if cfg.mode == "model_based" else "the learned model"
+    model_name = learner.source.name
     tolerance = c.tolerance if r.tolerance is None else r.tolerance
     tau = c.temperature if r.temperature is None else r.temperature
     gamma_c = c.gamma_c if r.gamma_c is None else r.gamma_c
@@ -431,8 +431,7 @@ def refine_by_trajectories(learner, cfg: Config, gen: torch.Generator, progress:
         "tolerance": tolerance,
         "temperature": tau,
         "gamma_c": gamma_c,
-        "constraint": "J_c by N_c-step rollouts through "
-        + ("eq. (67)" if cfg.mode == "model_based" else "the learned model"),
+        "constraint": f"J_c by N_c-step rollouts through {learner.source.name}",
         "states_above_bound": rounds[-1]["starts_above_bound"],  # of the starts, by the learner's own model
         "max_excess": float(excess.max()),
         "seconds": time.perf_counter() - t0,

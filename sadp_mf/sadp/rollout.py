@@ -53,10 +53,20 @@ def rollout_model(dynamics: nn.Module, dtype: torch.dtype | None = None) -> nn.M
 
 
 class ModelSource:
-    """Next states from a torch dynamics module f(x, u, w) -> x_next."""
+    """Next states from a torch dynamics module f(x, u, w) -> x_next.
 
-    def __init__(self, model: nn.Module):
+    Attributes:
+        model: f.
+        given: the model is given, not learned from D_M (the model-based mode's eq. (67)): the PIM's J_c comes
+            from its rollouts and the buffer's own tuples take their successors from it. A learned model leaves
+            J_c to the J_c network and the successors to the data.
+        name: what the model is, for reports.
+    """
+
+    def __init__(self, model: nn.Module, *, given: bool = False, name: str = "the learned model"):
         self.model = model
+        self.given = given
+        self.name = name
 
     def first(self, x0, u0, w0):
         return self.model(x0, u0, w0)
@@ -100,7 +110,11 @@ class PlantSource:
     """Next states from the MuJoCo plant (Monte-Carlo targets): the policies run in closed loop on the plant.
 
     ``first`` starts an episode (the plant reset at x0, one step); ``rollout`` continues it from the state that
-    step reached: the plant is never reset mid-episode, where a real operator could not put it."""
+    step reached: the plant is never reset mid-episode, where a real operator could not put it. Never ``given``:
+    J_c comes from the J_c network, the buffer's successors from the data."""
+
+    given = False
+    name = "the plant"
 
     def __init__(self, plant: Plant):
         self.plant = plant
@@ -119,6 +133,23 @@ class PlantSource:
             x = torch.from_numpy(self.plant.step(u.numpy(), w.numpy())).to(x1.dtype)
             xs.append(x)
         return torch.stack(xs, 1)
+
+
+def make_source(mode: str, targets: str, dynamics: nn.Module | None, plant: Plant | None):
+    """The learner's source of next states, where the mode is resolved once: model_based, ``dynamics`` given
+    (eq. (67)); model_free, ``dynamics`` learned (targets: learned_dynamics) or the ``plant`` itself (targets:
+    monte_carlo, no model of any kind)."""
+    if mode == "model_free" and targets == "monte_carlo":
+        if plant is None:
+            raise ValueError("monte_carlo targets need the plant")
+        if dynamics is not None:
+            raise ValueError("monte_carlo targets use no dynamics model")
+        return PlantSource(plant)
+    if dynamics is None:
+        raise ValueError("a dynamics model is needed (eq. 67 or the learned one)")
+    if mode == "model_based":
+        return ModelSource(rollout_model(dynamics), given=True, name=getattr(dynamics, "name", "the given model"))
+    return ModelSource(rollout_model(dynamics))
 
 
 @torch.no_grad()
