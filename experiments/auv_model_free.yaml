@@ -33,7 +33,6 @@ eval_steps: 300
 training:
   constraint_worker: true  # the J_c fit in a worker process beside PEV (bit for bit the same run; it hides the fit
                            # where the second core adds throughput: 1.08 against 1.73 s per PI iteration, measured)
-  select: model_cost       # return the iterate with the lowest predicted cost from x0 (the iterates oscillate)
   initial_q_scale: 100     # a harder initial brake than the default 30: robustly safe on 96.6 % of the kernel
   constraint_pool: 16384   # buffer states tried as constraint states: dense enough to pin the policy near the
                            # edge of the viability kernel, where the learned J_c is least accurate

@@ -12,7 +12,8 @@ training:
                                # (Q x 100 on eq. (67): [4.6, 10.5]); the run measures which states it keeps
   pool_states: omega        # constraint states drawn in Omega: an episode can start there (not mid-way in D_M)
   constraint_pool: 4096     # each pool state costs 2 x 25 plant steps under the initial policy (205k transitions)
-  select: model_cost        # as in auv_model_free.yaml; the prediction from x0 is the plant's own closed loop here
+  select: model_cost        # the iterate of the lowest predicted cost from x0 (the plant's own closed loop here);
+                            # no refinement follows, so the iterates' oscillation reaches the deployed policy
 constraint:
   tolerance: -0.02          # margin for the learned J_c's error, as in auv_model_free.yaml
   expectile: 0.8            # an upper-expectile fit: each constraint state's episode is ~25 iterations old on average
