@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import torch
@@ -27,8 +28,6 @@ def fit_dynamics(
 ) -> tuple[DynamicsEnsemble, DynamicsReport]:
     """Fit x_{t+1} - x_t from (x_t, u_t, w_t) on D_M (MSE, Adam; the dynamics section's settings, the networks
     section's widths); report the error on a held-out split."""
-    import time
-
     t0 = time.perf_counter()
     M = data.shape[0]
     perm = torch.randperm(M, generator=gen)

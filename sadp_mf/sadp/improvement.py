@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 from torch import nn
+from torch.func import functional_call, jacrev, vmap
 
 from sadp_mf.nets import flat_params, set_flat_params
 from sadp_mf.sadp.trust_region import conjugate_gradient, line_search, solve_bundle
@@ -66,8 +67,6 @@ def _flat_grad(y: torch.Tensor, params, batched: bool = False, **kw) -> torch.Te
 
 def _output_jacobian(actor: nn.Module, states: torch.Tensor) -> torch.Tensor:
     """Jacobian of the actor's outputs at the states w.r.t. its parameters, (N * m, P), in parameter order."""
-    from torch.func import functional_call, jacrev, vmap
-
     theta = {k: v.detach() for k, v in actor.named_parameters()}
 
     def u_of(th, x):

@@ -41,6 +41,7 @@ import copy
 import math
 import time
 
+import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -137,8 +138,6 @@ def start_states(learner, n: int, gen: torch.Generator, states_file: str | None 
     so these hold the policy's gain near the origin as firmly as its braking at the edge)."""
     dtype = learner.cstates.dtype
     if states_file is not None:
-        import numpy as np
-
         return torch.as_tensor(np.load(states_file, allow_pickle=False), dtype=dtype)
     pool = learner.cstates
     x = pool[torch.randperm(pool.shape[0], generator=gen)[:n]].clone()

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.optimize import minimize, nnls
 
 Hvp = Callable[[torch.Tensor], torch.Tensor]
 
@@ -117,8 +118,6 @@ def _nnqp(S: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
     are the clipped problem's: with S itself, slightly indefinite, the problem can be unbounded below (the
     fallback overflowed to NaN), and NNLS's exact answer would fail S's conditions and run the fallback every
     time (test)."""
-    from scipy.optimize import minimize, nnls
-
     e, V = np.linalg.eigh(S)
     root = np.sqrt(np.maximum(e, 1e-12 * max(float(e[-1]), 1e-300)))
     A, P = root[:, None] * V.T, V.T / root[:, None]
