@@ -89,3 +89,15 @@ def test_binding_input_bound_matches_lbfgsb():
         ref = minimize(cost_and_grad, np.zeros(T), args=(x0[i].numpy(),), jac=True, method="L-BFGS-B",
                        bounds=[(-0.5, 0.5)] * T, options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 5000})  # fmt: skip
         assert float(traj.cost[i]) == pytest.approx(ref.fun, rel=1e-6)
+
+
+def test_more_than_one_input_is_refused():
+    # the clamped Newton step solves the box QP for one input only
+    box = StateBox(hard_index=(0,), hard_bound=(1.0,))
+    x0 = torch.zeros(2, 2, dtype=torch.float64)
+    with pytest.raises(ValueError, match="one input only"):
+        optimal_trajectories(
+            Linear(), Utility(q=(1.0, 0.5), r=(1.0, 1.0), beta=0.0, box=box), box, x0,
+            torch.zeros(2, 10, 2, dtype=torch.float64), torch.zeros(2, dtype=torch.float64),
+            gamma=0.95, u_bound=torch.tensor([1.0, 1.0], dtype=torch.float64), w_dim=1, iterations=5, penalty=1e4,
+        )  # fmt: skip

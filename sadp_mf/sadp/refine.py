@@ -339,7 +339,7 @@ def refine_by_trajectories(learner, cfg: Config, gen: torch.Generator, progress:
     3. the actor's own closed loop checked by J_c (eq. (64), N_c-step rollouts through the same model against the
        adversaries of constraint.adversary): at each start where it ends above max(tolerance, J_c of SADP's policy),
        level_b is lowered by ``margin`` and its trajectory solved again (warm-started; the other starts' are
-       converged for their level and kept), then 2-3 repeat, ``rounds`` times at most.
+       converged for their level, or at the iteration limit, and kept), then 2-3 repeat, ``rounds`` times at most.
 
     The policy is learned where the optimum is smooth (the interior) from the optimum itself, and the margin grows
     only where the closed loop needs it (the kernel's edge). Model-free: the learned model's rollouts only, never
@@ -360,7 +360,8 @@ def refine_by_trajectories(learner, cfg: Config, gen: torch.Generator, progress:
         starts_own = torch.cat([starts_own, omega])
     x0 = starts_own.to(dtype)
     B, T = x0.shape[0], r.horizon
-    keep = max(1, T - math.ceil(math.log(0.1) / math.log(p.gamma))) if p.gamma < 1 else T  # gamma^(T-t) >= 0.1
+    # the steps t with gamma^(T - t) < 0.1, whose optimum the truncation at T hardly bends
+    keep = max(1, T - math.ceil(math.log(0.1) / math.log(p.gamma))) if p.gamma < 1 else T
     with torch.no_grad():  # the warm start: SADP's closed loop through the model
         calm, x, us = torch.zeros(B, w_dim, dtype=dtype), x0, []
         for _ in range(T):

@@ -8,7 +8,8 @@ For each start x_0^b, the inputs u_0..u_{T-1} of
 with f the learner's model (eq. (67) model-based, the learned ensemble model-free; never the plant); the state
 constraint h(x_t) <= level_b is held by the quadratic penalty. The B problems are solved side by side by a
 control-limited iterative LQR (Gauss-Newton DDP, as in Tassa, Mansard & Todorov 2014): each iteration linearises f
-along the B trajectories (one batched autograd call), runs the Riccati recursion backwards for all of them at once,
+along the B trajectories (one batched forward pass, n backward ones), runs the Riccati recursion backwards for all
+of them at once,
 and tries a few step lengths forwards, each start keeping its own best step, its own Levenberg-Marquardt
 regularisation and its own stopping test. A start that has converged leaves the batch.
 """
@@ -24,7 +25,7 @@ from sadp_mf.plants.base import StateBox
 from sadp_mf.problem import Utility
 
 STEP_LENGTHS = (1.0, 0.5, 0.2, 0.05)  # tried at once in each forward pass; a start keeps its best
-MU_MIN, MU_MAX = 1e-8, 1e8  # the regularisation's range; a start whose step fails at MU_MAX has converged
+MU_MIN, MU_MAX = 1e-8, 1e8  # the regularisation's range; a start whose step fails once it has reached MU_MAX stops
 
 
 @dataclass
@@ -35,8 +36,9 @@ class Trajectories:
         x: x_0 .. x_{T-1}, (B, T, n).
         u: u_0 .. u_{T-1}, (B, T, m).
         cost: sum_t gamma^t U_t, (B,).
-        max_h: max_{1 <= t <= T} h(x_t), (B,): above the start's level where its problem is infeasible (the
-            penalty then gives the trajectory of least violation).
+        max_h: max_{1 <= t <= T} h(x_t), (B,): a little above the start's level where the level binds (by about
+            the multiplier / (2 penalty), e.g. 3e-4), more where the problem is infeasible (the penalty then gives
+            the trajectory of least violation).
         iterations: iLQR iterations until every start had converged (or the limit).
     """
 
@@ -83,7 +85,8 @@ class _Problem:
         uf = u.reshape(N * T, m).detach().requires_grad_()
         y = self.model(xf, uf, torch.zeros(N * T, self.w_dim, dtype=x.dtype))
         rows = [torch.autograd.grad(y[:, j].sum(), (xf, uf), retain_graph=j < n - 1) for j in range(n)]
-        A = torch.stack([g[0] for g in rows], 1).reshape(N, T, n, n)  # the model is per sample: row j of each
+        # row j of every sample's Jacobian at once: the model maps each sample on its own (no batch coupling)
+        A = torch.stack([g[0] for g in rows], 1).reshape(N, T, n, n)
         B = torch.stack([g[1] for g in rows], 1).reshape(N, T, n, m)
         # U's derivatives (discounted), exact: U is a function of one (x_t, u_t) at a time
         calm = torch.zeros(self.w_dim, dtype=x.dtype)
@@ -115,7 +118,7 @@ def _backward(A, B, lx, lxx, lu, luu, lux, u, u_bound, mu):
     """The Riccati recursion of control-limited DDP over all starts at once, in float64: the feedforward steps
     k (N, T, m) and gains K (N, T, m, n). The regularisation mu (N,) is added to V_xx (so that it acts in the state's
     units, whatever the input's scale). A step that would take an input beyond its bound is clamped there and that
-    input gets no feedback (exact for m = 1; for m > 1 a projection, which the line search checks). Also returns
+    input gets no feedback (the box QP's solution for m = 1, the case ``optimal_trajectories`` accepts). Also returns
     the decrease the LQ model predicts for the full step, (N,)."""
     f64 = torch.float64
     A, B, lx, lxx, lu, luu, lux, u = (z.to(f64) for z in (A, B, lx, lxx, lu, luu, lux, u))
@@ -188,13 +191,16 @@ def optimal_trajectories(
     penalty: float,
     rtol: float = 1e-6,
 ) -> Trajectories:
-    """Solve the module docstring's problems from the starts ``x0`` (B, n), warm-started at ``u_init`` (B, T, m)
+    """Solve the module docstring's problems from the starts ``x0`` (B, n), warm-started at ``u_init`` (B, T, 1)
     (clamped to the bound), each start with its own ``level`` (B,) (h units, <= 0 inside the box), by at most
     ``iterations`` iLQR iterations. A start has converged when its step lowers its objective by less than ``rtol``
     relative, or fails where the LQ model predicts less than that or at the largest regularisation. ``u_bound``
-    (m,), ``w_dim`` the disturbance's dimension (w = 0). Runs in x0's dtype (the backward recursion in float64);
+    (m,), ``w_dim`` the disturbance's dimension (w = 0). ``model`` must map each sample on its own (its Jacobians
+    are taken for the whole batch at once). Runs in x0's dtype (the backward recursion in float64);
     returns detached tensors."""
-    B, T = u_init.shape[:2]
+    B, T, m = u_init.shape
+    if m != 1:  # clamping the Newton step solves the box QP for one input only (more: a projected Newton QP)
+        raise ValueError(f"optimal_trajectories: one input only (m = 1), got m = {m}")
     problem = _Problem(model, utility, box, gamma, u_bound, w_dim, penalty, T, x0.dtype)
     with torch.no_grad():
         u = torch.maximum(torch.minimum(u_init, u_bound), -u_bound)
@@ -213,7 +219,8 @@ def optimal_trajectories(
             x[i] = torch.where(better[:, None, None], xn, x[i])
             u[i] = torch.where(better[:, None, None], un, u[i])
             small = (J[i] - Jn) <= rtol * J[i].abs()
-            flat = predicted.to(J.dtype) <= rtol * J[i].abs()  # the model sees nothing left to gain
+            gain = predicted.to(J.dtype)
+            flat = (gain >= 0) & (gain <= rtol * J[i].abs())  # the LQ model sees nothing left to gain
             J[i] = torch.where(better, Jn, J[i])
             mu[i] = torch.where(better, mu[i] / 3, mu[i] * 10).clamp(MU_MIN, MU_MAX)
             live[i] = ~((better & small) | (~better & (flat | (mu[i] >= MU_MAX))))
