@@ -30,9 +30,6 @@ data:
 
 eval_steps: 300
 
-networks:
-  actor_odd: true          # u(-x) = -u(x), as eq. (67)'s optimal law: SADP's own mean gap over 200 states +6.88 /
-                           # +6.12 / +5.75 % against +8.52 / +6.49 / +9.40 % (seeds 0 / 1 / 2, docs/results.md)
 pim:
   constraint_margin: 0.02  # J_c through eq. (67) is exact for the model: steps along the active pieces aim 0.02 inside
 refine:
