@@ -138,6 +138,7 @@ def improve_policy(
     """
     delta, damping, cg_iters, margin = settings.delta, settings.damping, settings.cg_iters, settings.margin
     pieces, window, cut_rounds, newton = settings.pieces, settings.window, settings.cut_rounds, settings.newton
+    backtracks, backtrack_ratio = settings.backtracks, settings.backtrack_ratio
     params = [p for p in actor.parameters()]
     theta0 = flat_params(actor)
     with torch.no_grad():
@@ -223,8 +224,8 @@ def improve_policy(
             constraint0=c,
             delta=delta,
             recovery=sol.case == "recovery",
-            ratio=settings.backtrack_ratio,
-            max_backtracks=settings.backtracks,
+            ratio=backtrack_ratio,
+            max_backtracks=backtracks,
         )
         ls_ok, frac, k, obj1, con1, d1 = (
             res.accepted,

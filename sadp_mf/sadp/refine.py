@@ -376,8 +376,9 @@ def refine_by_trajectories(learner, cfg: Config, gen: torch.Generator, progress:
     level = torch.full((B,), tolerance - r.margin, dtype=dtype)
     rounds, bar = [], tqdm(total=r.rounds, desc="refine", unit="round", disable=not progress)
     solve = torch.ones(B, dtype=torch.bool)  # the starts whose trajectory is (re-)solved this round
-    xs, us = torch.empty(B, T, x0.shape[1], dtype=dtype), u_init.clone()
-    cost = torch.empty(B, dtype=dtype)
+    n = x0.shape[1]
+    # the trajectories' states, inputs (the warm starts, then the optima) and costs, start by start
+    xs, us, cost = torch.empty(B, T, n, dtype=dtype), u_init, torch.empty(B, dtype=dtype)
     for k in range(r.rounds):
         i = solve.nonzero()[:, 0]
         traj = optimal_trajectories(
@@ -385,7 +386,6 @@ def refine_by_trajectories(learner, cfg: Config, gen: torch.Generator, progress:
             gamma=p.gamma, u_bound=u_bound, w_dim=w_dim, iterations=r.steps, penalty=r.penalty,
         )  # fmt: skip
         xs[i], us[i], cost[i] = traj.x, traj.u, traj.cost  # the others' are converged for their unchanged level
-        n = x0.shape[1]
         rms = fit_actor(
             actor, xs[:, :keep].reshape(-1, n), us[:, :keep].reshape(B * keep, -1), r.distil_steps, gen,
             lr=3e-3 if k == 0 else 1e-3,

@@ -63,7 +63,7 @@ class _Problem:
 
     def __init__(self, model, utility, box, gamma, u_bound, w_dim, penalty, T, dtype):
         self.model, self.utility, self.box = model, utility, box
-        self.u_bound, self.w_dim, self.penalty, self.T = u_bound, w_dim, penalty, T
+        self.u_bound, self.w_dim, self.penalty = u_bound, w_dim, penalty
         self.discount = gamma ** torch.arange(T, dtype=dtype)
 
     def cost(self, x: torch.Tensor, u: torch.Tensor, level: torch.Tensor):
