@@ -54,7 +54,14 @@ def main(argv: list[str] | None = None) -> int:
         shutil.copy(a.run / "checkpoint.pt", work / "checkpoint.pt")
         learner, _ = train(cfg, data, plant, out=work, resume=True)
         t0 = time.perf_counter()
-        actor, report = refine(learner, cfg, torch.Generator().manual_seed(cfg.seed + 2))
+        actor, report = refine(
+            learner,
+            cfg.refine,
+            constraint=cfg.constraint,
+            problem=cfg.problem,
+            networks=cfg.networks,
+            gen=torch.Generator().manual_seed(cfg.seed + 2),
+        )
         report["seconds"] = time.perf_counter() - t0
         learner.close()
         shutil.rmtree(work)

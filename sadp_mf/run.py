@@ -364,7 +364,15 @@ def refine(cfg: Config, plant, sadp, out: Path, *, progress: bool = False) -> di
         disturbance=make_process(DisturbanceSpec(kind="none"), None),
         rng=np.random.default_rng(cfg.seed),
     )
-    sadp.actor, report = refine_actor(sadp, cfg, torch.Generator().manual_seed(cfg.seed + 2), progress=progress)
+    sadp.actor, report = refine_actor(
+        sadp,
+        cfg.refine,
+        constraint=cfg.constraint,
+        problem=cfg.problem,
+        networks=cfg.networks,
+        gen=torch.Generator().manual_seed(cfg.seed + 2),
+        progress=progress,
+    )
     own_metrics = metrics(own, cfg)
     return {
         **report,

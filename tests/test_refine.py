@@ -35,7 +35,14 @@ def _refine(learner, *overrides):
     mode = learner.cfg.mode
     base = [f"mode={mode}", "refine.steps=60", "refine.starts=128", "refine.horizon=60"]
     cfg = load_config(SMOKE, [*base, *overrides])
-    return refine_policy(learner, cfg, torch.Generator().manual_seed(0))
+    return refine_policy(
+        learner,
+        cfg.refine,
+        constraint=cfg.constraint,
+        problem=cfg.problem,
+        networks=cfg.networks,
+        gen=torch.Generator().manual_seed(0),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -221,7 +228,14 @@ def test_trajectory_refinement_beats_sadp_over_its_starts_and_reports_their_cons
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(lrn.jc_net, "forward", boom)
-        actor, report = refine_by_trajectories(lrn, cfg, torch.Generator().manual_seed(0))
+        actor, report = refine_by_trajectories(
+            lrn,
+            cfg.refine,
+            constraint=cfg.constraint,
+            problem=cfg.problem,
+            networks=cfg.networks,
+            gen=torch.Generator().manual_seed(0),
+        )
     assert report["method"] == "trajectories" and 1 <= len(report["rounds"]) <= 2
     assert report["fitted_steps"] == 60 - 45  # gamma^(T - t) >= 0.1 at gamma 0.95: the last 45 steps are not fitted
     assert report["model_relative_cost_after"] < 1.0, report

@@ -40,17 +40,21 @@ from __future__ import annotations
 import copy
 import math
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from sadp_mf.config import Config
+from sadp_mf.config import ConstraintConfig, NetworksConfig, ProblemConfig, RefineConfig
 from sadp_mf.errors import DivergenceError
 from sadp_mf.nets import Actor
 from sadp_mf.sadp.adversary import adversaries
 from sadp_mf.sadp.rollout import model_safe_cost, rollout_model
 from sadp_mf.sadp.trajectories import optimal_trajectories
+
+if TYPE_CHECKING:
+    from sadp_mf.sadp.algorithm import SADP
 
 
 def new_actor(like: Actor, hidden: list[int], activation: str, gen: torch.Generator, odd: bool | None = None) -> Actor:
@@ -131,7 +135,7 @@ def discounted_costs(actor: Actor, model, utility, x0: torch.Tensor, w_dim: int,
     return gamma ** torch.arange(horizon, dtype=x0.dtype) @ U.reshape(horizon, -1)  # eq. (2), discounted
 
 
-def start_states(learner, n: int, gen: torch.Generator, states_file: str | None = None) -> torch.Tensor:
+def start_states(learner: SADP, n: int, gen: torch.Generator, states_file: str | None = None) -> torch.Tensor:
     """The refinement's initial states, (n', n): a user's own list (``states_file``, a .npy of (N, n)), or n of the
     constraint states (the states the initial policy keeps by the learner's own model or J_c: learner-viable),
     every second one shrunk towards the origin by a log-uniform factor in [0.01, 1] (the objective is relative,
@@ -146,12 +150,35 @@ def start_states(learner, n: int, gen: torch.Generator, states_file: str | None 
     return x
 
 
-def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = False) -> tuple[Actor, dict]:
-    """Refine ``learner.actor`` (the returned policy) as the module docstring says; returns the refined actor (a new
-    module in the learner's dtype; the learner's is untouched) and a report: the mean over the starts of the model
-    cost relative to SADP's, before and after, the constraint states penalised and those left above their bound
-    (by the learner's own model, in its dtype), seconds."""
-    r, c, p = cfg.refine, cfg.constraint, cfg.problem
+def refine_policy(
+    learner: SADP,
+    settings: RefineConfig,
+    *,
+    constraint: ConstraintConfig,
+    problem: ProblemConfig,
+    networks: NetworksConfig,
+    gen: torch.Generator,
+    progress: bool = False,
+) -> tuple[Actor, dict]:
+    """Refine ``learner.actor`` (the returned policy) as the module docstring says (``refine.method: closed_loop``).
+
+    Args:
+        learner: the trained learner: its actor (n -> m, rad), rollout model, disturbance player and bound,
+            constraint states (N_c, n) and buffer states inside the box.
+        settings: the refinement (``refine``): steps, starts, horizon, penalty, dtype, hidden, ...
+        constraint: ``constraint``: the adversary and N_c of the J_c rollouts, and tolerance, temperature and
+            gamma_c where ``settings`` leaves them None.
+        problem: ``problem``: gamma of the discounted cost and x0 (n,) of the report.
+        networks: ``networks``: actor_activation and actor_odd of the actor distilled with ``settings.hidden``.
+        gen: every random number of the refinement (the global RNG untouched).
+        progress: a progress bar of the loss evaluations.
+
+    Returns:
+        The refined actor (a new module in the learner's dtype; the learner's is untouched) and a report: the mean
+        over the starts of the model cost relative to SADP's, before and after, the constraint states penalised and
+        those left above their bound (by the learner's own model, in its dtype; h units), seconds.
+    """
+    r, c, p = settings, constraint, problem
     t0 = time.perf_counter()
     model_name = learner.source.name
     tolerance = c.tolerance if r.tolerance is None else r.tolerance
@@ -165,9 +192,9 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
     sadp_actor = copy.deepcopy(learner.actor).to(dtype)
     actor, distil_rms = sadp_actor, None
     if r.hidden is not None:
-        hidden, act = list(r.hidden), cfg.networks.actor_activation
+        hidden, act = list(r.hidden), networks.actor_activation
         actor, distil_rms = distil(
-            sadp_actor, hidden, act, learner.inside_states, r.distil_steps, gen, odd=cfg.networks.actor_odd
+            sadp_actor, hidden, act, learner.inside_states, r.distil_steps, gen, odd=networks.actor_odd
         )
     else:
         actor = copy.deepcopy(sadp_actor)
@@ -328,7 +355,16 @@ def refine_policy(learner, cfg: Config, gen: torch.Generator, progress: bool = F
     return refined, report
 
 
-def refine_by_trajectories(learner, cfg: Config, gen: torch.Generator, progress: bool = False) -> tuple[Actor, dict]:
+def refine_by_trajectories(
+    learner: SADP,
+    settings: RefineConfig,
+    *,
+    constraint: ConstraintConfig,
+    problem: ProblemConfig,
+    networks: NetworksConfig,
+    gen: torch.Generator,
+    progress: bool = False,
+) -> tuple[Actor, dict]:
     """Refine ``learner.actor`` by imitation of optimal trajectories (``refine.method: trajectories``):
 
     1. from each start x_0^b (``start_states``, and ``refine.omega_starts`` drawn in Omega), the open-loop
@@ -343,8 +379,24 @@ def refine_by_trajectories(learner, cfg: Config, gen: torch.Generator, progress:
 
     The policy is learned where the optimum is smooth (the interior) from the optimum itself, and the margin grows
     only where the closed loop needs it (the kernel's edge). Model-free: the learned model's rollouts only, never
-    eq. (67). Returns the actor in the learner's dtype and a report."""
-    r, c, p = cfg.refine, cfg.constraint, cfg.problem
+    eq. (67).
+
+    Args:
+        learner: the trained learner: its actor (n -> m, rad), rollout model and J_c rollouts
+            (``_model_safe_cost``), constraint states (N_c, n).
+        settings: the refinement (``refine``): steps (iLQR iterations), rounds, starts, omega_starts, horizon,
+            margin (h units), penalty, dtype, hidden, distil_steps.
+        constraint: ``constraint``: tolerance, temperature and gamma_c where ``settings`` leaves them None.
+        problem: ``problem``: gamma, omega_low / omega_high (n,) of the Omega starts and x0 (n,) of the report.
+        networks: ``networks``: the actor's widths (``actor``, unless ``settings.hidden``), activation and oddness.
+        gen: every random number of the refinement (the global RNG untouched).
+        progress: a progress bar of the rounds.
+
+    Returns:
+        The actor in the learner's dtype and a report (per round: fit rms in rad, starts above their bound, the
+        lowest level in h units, mean trajectory cost; the model costs relative to SADP's).
+    """
+    r, c, p = settings, constraint, problem
     t0 = time.perf_counter()
     tolerance = c.tolerance if r.tolerance is None else r.tolerance
     tau = c.temperature if r.temperature is None else r.temperature
@@ -371,8 +423,8 @@ def refine_by_trajectories(learner, cfg: Config, gen: torch.Generator, progress:
         # no start may end worse than the policy iteration left it
         bound = learner._model_safe_cost(starts_own, learner.actor, level=tolerance, tau=tau, gamma_c=gamma_c)
         bound = bound.clamp(min=tolerance)
-    hidden = list(r.hidden) if r.hidden is not None else list(cfg.networks.actor)
-    actor = new_actor(sadp_actor, hidden, cfg.networks.actor_activation, gen, odd=cfg.networks.actor_odd)
+    hidden = list(r.hidden) if r.hidden is not None else list(networks.actor)
+    actor = new_actor(sadp_actor, hidden, networks.actor_activation, gen, odd=networks.actor_odd)
     level = torch.full((B,), tolerance - r.margin, dtype=dtype)
     rounds, bar = [], tqdm(total=r.rounds, desc="refine", unit="round", disable=not progress)
     solve = torch.ones(B, dtype=torch.bool)  # the starts whose trajectory is (re-)solved this round
@@ -439,7 +491,19 @@ def refine_by_trajectories(learner, cfg: Config, gen: torch.Generator, progress:
     return refined, report
 
 
-def refine(learner, cfg: Config, gen: torch.Generator, progress: bool = False) -> tuple[Actor, dict]:
-    """The refinement ``refine.method`` names: ``refine_policy`` (closed_loop) or ``refine_by_trajectories``."""
-    method = refine_by_trajectories if cfg.refine.method == "trajectories" else refine_policy
-    return method(learner, cfg, gen, progress)
+def refine(
+    learner: SADP,
+    settings: RefineConfig,
+    *,
+    constraint: ConstraintConfig,
+    problem: ProblemConfig,
+    networks: NetworksConfig,
+    gen: torch.Generator,
+    progress: bool = False,
+) -> tuple[Actor, dict]:
+    """The refinement ``settings.method`` names: ``refine_policy`` (closed_loop) or ``refine_by_trajectories``
+    (trajectories), with the same arguments (see those)."""
+    method = refine_by_trajectories if settings.method == "trajectories" else refine_policy
+    return method(
+        learner, settings, constraint=constraint, problem=problem, networks=networks, gen=gen, progress=progress
+    )
