@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from sadp_mf.config import Config
+from sadp_mf.config import Config, ProblemConfig
 from sadp_mf.plants.base import StateBox
 
 
@@ -56,7 +56,7 @@ def make_utility(cfg: Config) -> Utility:
     return Utility(q=tuple(cfg.problem.Q), r=tuple(cfg.problem.R), beta=cfg.problem.beta, box=make_box(cfg))
 
 
-def sample_omega(cfg: Config, n: int, rng: np.random.Generator) -> np.ndarray:
-    """n states drawn uniformly in the box Omega. Returns (n, state_dim)."""
-    lo, hi = np.asarray(cfg.problem.omega_low), np.asarray(cfg.problem.omega_high)
+def sample_omega(problem: ProblemConfig, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n states drawn uniformly in the box Omega [problem.omega_low, problem.omega_high]. Returns (n, state_dim)."""
+    lo, hi = np.asarray(problem.omega_low), np.asarray(problem.omega_high)
     return rng.uniform(lo, hi, size=(n, len(lo)))

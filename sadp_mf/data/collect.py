@@ -6,28 +6,31 @@ from a state drawn uniformly in Omega and lasts ``data.episode_steps`` control s
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
 from tensordict import TensorDict
 from tqdm import tqdm
 
-from sadp_mf.config import Config
+from sadp_mf.config import Config, DataConfig
 from sadp_mf.data.disturbance import PolicyFn, make_process
 from sadp_mf.errors import UserError
 from sadp_mf.plants.base import Plant
 from sadp_mf.problem import make_utility, sample_omega
 
 
-def behaviour_policy(cfg: Config, policy: PolicyFn | None) -> Callable[[np.ndarray, np.random.Generator], np.ndarray]:
-    """u = behaviour(x, rng): uniform in the input box, or policy(x) plus clipped Gaussian noise."""
-    bound = np.asarray(cfg.problem.input_bound)
-    if cfg.data.behaviour == "uniform":
+def behaviour_policy(
+    data: DataConfig, input_bound: Sequence[float], policy: PolicyFn | None
+) -> Callable[[np.ndarray, np.random.Generator], np.ndarray]:
+    """u = behaviour(x, rng), x (B, n) -> u (B, m) in rad: uniform in the input box |u_p| <= input_bound[p] (m,),
+    or policy(x) plus Gaussian noise of ``data.noise_std`` clipped to the box, as ``data.behaviour`` says."""
+    bound = np.asarray(input_bound)
+    if data.behaviour == "uniform":
         return lambda x, rng: rng.uniform(-bound, bound, size=(x.shape[0], len(bound)))
     if policy is None:
         raise UserError("data.behaviour: 'policy_noise' needs a policy to add noise to (none is available here)")
-    std = cfg.data.noise_std
+    std = data.noise_std
     return lambda x, rng: np.clip(
         np.asarray(policy(x)).reshape(x.shape[0], -1) + rng.normal(0.0, std, size=(x.shape[0], len(bound))),
         -bound,
@@ -64,7 +67,7 @@ def collect(
         raise UserError(f"--transitions {M}: must be >= 1")
     L = cfg.data.episode_steps
     utility = make_utility(cfg)
-    act = behaviour_policy(cfg, policy)
+    act = behaviour_policy(cfg.data, cfg.problem.input_bound, policy)
     dist = make_process(cfg.data.disturbance, disturbance_policy)
     n_episodes = -(-M // L)
     chunks: dict[str, list[np.ndarray]] = {k: [] for k in ("x", "u", "w", "U", "x_next", "h_next")}
@@ -72,7 +75,7 @@ def collect(
     bar = tqdm(total=M, desc="collect", unit="tr", disable=not progress, leave=False)
     while done < n_episodes:
         n = min(cfg.data.parallel, n_episodes - done)
-        x = plant.reset(sample_omega(cfg, n, rng))
+        x = plant.reset(sample_omega(cfg.problem, n, rng))
         for _ in range(L):
             u = act(x, rng)
             w = dist(x, rng)
