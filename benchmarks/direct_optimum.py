@@ -143,7 +143,7 @@ def main() -> None:
         disturbance=make_process(DisturbanceSpec(kind="none"), None),
         rng=np.random.default_rng(0),
     )
-    m = metrics(traj, cfg)
+    m = metrics(traj, cfg.problem)
     opt_cost = reference_optimum(cfg)["discounted_cost"]
     gap = 100 * (m["closed_loop_discounted"] / opt_cost - 1)
     print(

@@ -197,7 +197,7 @@ def mpc_evaluation(cfg: Config) -> tuple[dict, np.ndarray]:
     mpc(np.asarray(cfg.problem.x0, dtype=np.float64))
     mpc.reset()
     traj = roll(cfg, mpc)
-    m = metrics(traj, cfg)
+    m = metrics(traj, cfg.problem)
     m["infeasible_steps"] = mpc.infeasible_steps
     return m, traj.latency_s
 
@@ -285,11 +285,11 @@ def robustness(entries: Sequence[Entry], runs: int = ROBUST_RUNS, seed: int = 0)
                 per_run = []
                 for j in range(runs):  # MPC is batch 1: one closed loop (and one warm start) per run
                     per_run.append(roll(e.cfg, mpc_controller(e.cfg), W[j : j + 1]))
-                bad = np.concatenate([violations(t, e.cfg) for t in per_run])
+                bad = np.concatenate([violations(t, e.cfg.problem) for t in per_run])
                 psi = max(float(np.abs(t.states[..., 0]).max()) for t in per_run)
             else:
                 traj = roll(e.cfg, load_policy(e.run_dir), W)
-                bad = violations(traj, e.cfg)
+                bad = violations(traj, e.cfg.problem)
                 psi = float(np.abs(traj.states[..., 0]).max())
             row[k] = {"runs_violating": int((bad > 0).sum()), "violating_steps": int(bad.sum()), "max_abs_psi": psi}
         table.append(row)

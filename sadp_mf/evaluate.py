@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sadp_mf.config import Config, DisturbanceSpec
+from sadp_mf.config import Config, DisturbanceSpec, ProblemConfig
 from sadp_mf.data.disturbance import Process, ReplayProcess, make_process
 from sadp_mf.plants.auv import make_plant
 from sadp_mf.plants.base import Plant
@@ -96,24 +96,26 @@ def roll(
         plant.close()
 
 
-def violations(traj: Trajectory, cfg: Config) -> np.ndarray:
-    """Violating steps per run (states x_1..x_T and the requested inputs u_0..u_{T-1}), (B,)."""
-    idx = [c.index for c in cfg.problem.state_constraints]
-    bnd = np.array([c.bound for c in cfg.problem.state_constraints])
+def violations(traj: Trajectory, problem: ProblemConfig) -> np.ndarray:
+    """Violating steps per run (states x_1..x_T outside problem.state_constraints, hard and soft, and the requested
+    inputs u_0..u_{T-1} beyond problem.input_bound), (B,)."""
+    idx = [c.index for c in problem.state_constraints]
+    bnd = np.array([c.bound for c in problem.state_constraints])
     state_bad = np.any(np.abs(traj.states[:, 1:, idx]) > bnd + _TOL, axis=-1)
     u = traj.inputs if traj.requested is None else traj.requested  # what the policy asked for, before the clip
-    input_bad = np.any(np.abs(u) > np.asarray(cfg.problem.input_bound) + _TOL, axis=-1)
+    input_bad = np.any(np.abs(u) > np.asarray(problem.input_bound) + _TOL, axis=-1)
     return (state_bad | input_bad).sum(1)
 
 
-def metrics(traj: Trajectory, cfg: Config) -> dict:
-    """The metrics.json figures of one run (B = 1) or the means over a batch."""
-    gamma = cfg.problem.gamma
+def metrics(traj: Trajectory, problem: ProblemConfig) -> dict:
+    """The metrics.json figures of one run (B = 1) or the means over a batch: costs (discounted by problem.gamma),
+    violating steps (``violations``), the largest |psi|, |r| (rad, rad/s) and |u| (rad), the final state (B = 1)."""
+    gamma = problem.gamma
     disc = gamma ** np.arange(traj.U.shape[1])
     return {
         "closed_loop_cost": float(traj.U.sum(1).mean()),
         "closed_loop_discounted": float((traj.U * disc).sum(1).mean()),
-        "violations": int(violations(traj, cfg).sum()),
+        "violations": int(violations(traj, problem).sum()),
         "max_abs_psi": float(np.abs(traj.states[..., 0]).max()),
         "max_abs_r": float(np.abs(traj.states[..., 1]).max()),
         "max_abs_u": float(np.abs(traj.inputs).max()),

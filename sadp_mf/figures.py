@@ -297,7 +297,7 @@ def fig6(rows: list[Row], out: Path, seed: int = 0) -> Path | None:
             ax.plot(t, traj.states[k, :, 0], color=f"C{k}", lw=1.2, label=f"sequence {k + 1}")
         bound = _bounds(row.cfg).get(0)
         _hbounds(ax, bound, f"bound +-{bound:g}" if bound is not None else None)
-        bad = violations(traj, row.cfg)
+        bad = violations(traj, row.cfg.problem)
         ax.set_title(
             f"{_label(row)}\nruns leaving the box: {int((bad > 0).sum())}/{FIG6_SEEDS}, "
             f"max |psi| = {np.abs(traj.states[..., 0]).max():.3f} rad",

@@ -167,7 +167,8 @@ def optimality_report(
         if own:
             plant.close()
     j_pi = (traj.U * cfg.problem.gamma ** np.arange(steps)).sum(1)
-    kept = (violations(traj, cfg) == 0) & np.isfinite(traj.states).all(axis=(1, 2))  # a NaN state never keeps it
+    # a NaN state never keeps it
+    kept = (violations(traj, cfg.problem) == 0) & np.isfinite(traj.states).all(axis=(1, 2))
     gap = j_pi / j_star - 1.0
     use = kept & solved
     g = gap[use]

@@ -373,7 +373,7 @@ def refine(cfg: Config, plant, sadp, out: Path, *, progress: bool = False) -> di
         gen=torch.Generator().manual_seed(cfg.seed + 2),
         progress=progress,
     )
-    own_metrics = metrics(own, cfg)
+    own_metrics = metrics(own, cfg.problem)
     return {
         **report,
         # the worst-case evaluation, disturbance.safetensors and the critic's cost-to-go are SADP's game solution,
@@ -413,7 +413,7 @@ def evaluate_run(cfg: Config, plant, out: Path, sadp=None) -> dict:
         worst_actual_cost_to_go=cost_to_go(runs["worst"], cfg.problem.gamma)[0],
         **extra,
     )
-    return {n: metrics(t, cfg) for n, t in runs.items()}
+    return {n: metrics(t, cfg.problem) for n, t in runs.items()}
 
 
 def optimality(cfg: Config, plant, out: Path, refined: bool) -> dict:

@@ -186,7 +186,7 @@ def verify_run(
         traj = closed_loop(plant, policy, x0, steps, cfg=cfg, disturbance=make_process(spec, worst), rng=rng)
     finally:
         plant.close()
-    bad = violations(traj, cfg) > 0
+    bad = violations(traj, cfg.problem) > 0
     k = int(bad.sum())
     disc = cfg.problem.gamma ** np.arange(steps)
     extra = {}

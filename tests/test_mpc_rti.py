@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def _closed_loop(solver: str, horizon: int = 30, steps: int = 80) -> tuple[dict, MPCController]:
     cfg = Config(mpc=MPCConfig(horizon=horizon, solver=solver), eval_steps=steps)
     mpc = MPCController(cfg)
-    return metrics(roll(cfg, mpc), cfg), mpc
+    return metrics(roll(cfg, mpc), cfg.problem), mpc
 
 
 def test_rti_closed_loop_cost_within_one_percent_of_ipopt_on_the_plant():

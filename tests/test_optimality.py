@@ -153,4 +153,4 @@ def test_a_policy_asking_beyond_the_input_bound_is_a_violation_though_the_actuat
     finally:
         plant.close()
     assert np.abs(traj.inputs).max() <= cfg.problem.input_bound[0]  # applied: clipped
-    assert violations(traj, cfg).tolist() == [3, 3]  # but asked for beyond the bound at every step
+    assert violations(traj, cfg.problem).tolist() == [3, 3]  # but asked for beyond the bound at every step
