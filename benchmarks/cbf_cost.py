@@ -45,7 +45,7 @@ def cbf_optimum(cfg, gamma_c: float, level: float, tightened: bool, horizon: int
     xs, us = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
     F = ca.Function("F", [xs, us], [_rk4_period(c, xs, us[0], 8)])
     L = ca.Function(
-        "L", [xs, us], [_stage_cost(xs, us, np.array(cfg.problem.Q), np.array(cfg.problem.R), _Bounds.of(cfg))]
+        "L", [xs, us], [_stage_cost(xs, us, np.array(cfg.problem.Q), np.array(cfg.problem.R), _Bounds.of(cfg.problem))]
     )
     T = horizon
     X, U = ca.SX.sym("X", 2, T + 1), ca.SX.sym("U", 1, T)

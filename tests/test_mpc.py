@@ -76,7 +76,7 @@ def test_mpc_infeasible_state_falls_back_without_raising():
 
 def test_terminal_lqr_is_discounted_riccati_fixed_point():
     cfg = Config()
-    P, K = terminal_lqr(cfg)
+    P, K = terminal_lqr(cfg.problem)
     A, B, _ = linearisation()
     Q, R, g = np.diag(cfg.problem.Q), np.diag(cfg.problem.R), cfg.problem.gamma
     assert np.allclose(P, P.T)

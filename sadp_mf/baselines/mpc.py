@@ -21,7 +21,7 @@ import casadi as ca
 import mujoco
 import numpy as np
 
-from sadp_mf.config import Config
+from sadp_mf.config import Config, ProblemConfig
 from sadp_mf.lqr import discounted_lqr
 from sadp_mf.plants import auv_model
 from sadp_mf.plants.auv import control_period, load_model
@@ -40,23 +40,25 @@ _SOFT_L2 = 1e4  # quadratic part of the slack penalty (keeps the fallback strict
 # shared pieces
 
 
-def terminal_lqr(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
-    """P (2, 2) and K (1, 2) of the discounted LQR of eq. (67) linearised at the origin, with Q, R of eq. (3)."""
+def terminal_lqr(problem: ProblemConfig) -> tuple[np.ndarray, np.ndarray]:
+    """P (2, 2) and K (1, 2) of the discounted LQR of eq. (67) linearised at the origin, with problem.Q, problem.R
+    of eq. (3) and problem.gamma."""
     A, B, _ = auv_model.linearisation()
-    return discounted_lqr(A, B, np.diag(cfg.problem.Q), np.diag(cfg.problem.R), cfg.problem.gamma)
+    return discounted_lqr(A, B, np.diag(problem.Q), np.diag(problem.R), problem.gamma)
 
 
 @dataclass(frozen=True)
 class _Bounds:
-    """Hard state bounds (index, bound) and soft penalties (index, bound, weight) of a config."""
+    """Hard state bounds (index, bound) and soft penalties (index, bound, weight) of a problem's state constraints."""
 
     hard: tuple[tuple[int, float], ...]
     soft: tuple[tuple[int, float, float], ...]
 
     @classmethod
-    def of(cls, cfg: Config, margin: float = 0.0) -> _Bounds:
-        hard = tuple((c.index, c.bound - margin) for c in cfg.problem.state_constraints if c.kind == "hard")
-        soft = tuple((c.index, c.bound, c.weight) for c in cfg.problem.state_constraints if c.kind == "soft")
+    def of(cls, problem: ProblemConfig, margin: float = 0.0) -> _Bounds:
+        """The bounds of problem.state_constraints, the hard ones tightened by ``margin`` (state units)."""
+        hard = tuple((c.index, c.bound - margin) for c in problem.state_constraints if c.kind == "hard")
+        soft = tuple((c.index, c.bound, c.weight) for c in problem.state_constraints if c.kind == "soft")
         if any(b <= 0 for _, b in hard):
             raise ValueError(f"margin {margin} leaves an empty state box")
         return cls(hard, soft)
@@ -154,8 +156,8 @@ class MPCController:
         self.u_bar = float(cfg.problem.input_bound[0])
         self._q = np.asarray(cfg.problem.Q, dtype=float)
         self._r = np.asarray(cfg.problem.R, dtype=float)
-        self._bounds = _Bounds.of(cfg)
-        P, self.K = terminal_lqr(cfg)
+        self._bounds = _Bounds.of(cfg.problem)
+        P, self.K = terminal_lqr(cfg.problem)
         self.P = P if cfg.mpc.terminal_cost == "lqr" else np.zeros((2, 2))
         self.warm_start = cfg.mpc.warm_start
         self.solver = cfg.mpc.solver
@@ -417,7 +419,7 @@ class ReferenceNLP:
         c = PlantConstants.from_model(load_model(cfg.plant.xml, cfg.plant.overrides))
         q = np.asarray(cfg.problem.Q, dtype=float)
         r = np.asarray(cfg.problem.R, dtype=float)
-        bounds = _Bounds.of(cfg, margin)
+        bounds = _Bounds.of(cfg.problem, margin)
         self.u_bar = float(cfg.problem.input_bound[0])
         gamma = cfg.problem.gamma
         T = self.horizon = horizon
@@ -458,7 +460,7 @@ class ReferenceNLP:
             {"x": ca.vertcat(ca.vec(X), ca.vec(U)), "f": J, "g": ca.vertcat(*g), "p": P},
             _ipopt_options(max_iter, tol),
         )
-        _, self.K = terminal_lqr(cfg)
+        _, self.K = terminal_lqr(cfg.problem)
 
     def solve(self, x0: np.ndarray) -> dict:
         """The optimum from x0 (2,): dict with ``discounted_cost``, ``states`` (T+1, 2), ``inputs`` (T,),
