@@ -50,14 +50,15 @@ def clopper_pearson_upper(k: int, n: int, confidence: float = 0.95) -> float:
     return float(beta.ppf(confidence, k + 1, n - k))
 
 
-def kernel_amplitude(spec: DisturbanceSpec, cfg: Config) -> tuple[float, str]:
-    """The disturbance bound A the initial states must be robustly viable for, and a note on how it was chosen."""
+def kernel_amplitude(spec: DisturbanceSpec, omega_max: float) -> tuple[float, str]:
+    """The disturbance bound A the initial states must be robustly viable for, and a note on how it was chosen;
+    ``omega_max`` (problem.omega_max) is the bound of the learned worst case (spec kind policy)."""
     if spec.kind == "none":
         return 0.0, "A = 0 (no disturbance)"
     if spec.kind == "uniform":
         return spec.amplitude, f"A = {spec.amplitude:g} (uniform bound)"
     if spec.kind == "policy":
-        return cfg.problem.omega_max, f"A = problem.omega_max = {cfg.problem.omega_max:g} (learned worst case)"
+        return omega_max, f"A = problem.omega_max = {omega_max:g} (learned worst case)"
     a = GAUSS_SDS * math.sqrt(spec.variance)
     return a, f"A = 3 standard deviations = {a:.4g} (gauss:{spec.variance:g}; larger samples are not covered)"
 
@@ -173,7 +174,7 @@ def verify_run(
     else:
         policy = load_policy(directory)
     worst = load_disturbance(directory) if spec.kind == "policy" else None
-    amplitude, note = kernel_amplitude(spec, cfg)
+    amplitude, note = kernel_amplitude(spec, cfg.problem.omega_max)
 
     cache_dir = (directory if kernel_cache is None else Path(kernel_cache)) if cache else None
     viable = viable_kernel(cfg, amplitude, grid, cache_dir=cache_dir, threads=threads)
