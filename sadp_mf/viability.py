@@ -52,7 +52,7 @@ from typing import Literal
 
 import numpy as np
 
-from sadp_mf.config import Config
+from sadp_mf.config import Config, ProblemConfig
 from sadp_mf.errors import UserError
 from sadp_mf.plants.auv import make_plant
 from sadp_mf.plants.auv_model import eq67
@@ -223,15 +223,15 @@ def _cover(g_lo: np.ndarray, g_hi: np.ndarray, b_r: float, grid: int) -> tuple[n
     return j0, j1
 
 
-def _box_bounds(cfg: Config) -> np.ndarray:
-    """(2,) the tightest bound on each state component over all state constraints (hard and soft)."""
-    if cfg.state_dim != 2 or cfg.action_dim != 1:
+def _box_bounds(problem: ProblemConfig) -> np.ndarray:
+    """(2,) the tightest bound on each state component over all of problem.state_constraints (hard and soft)."""
+    n, m = len(problem.Q), len(problem.R)
+    if n != 2 or m != 1:
         raise UserError(
-            f"the viability kernel is implemented for the AUV's 2 states and 1 input, the config has "
-            f"{cfg.state_dim} and {cfg.action_dim}"
+            f"the viability kernel is implemented for the AUV's 2 states and 1 input, the config has {n} and {m}"
         )
     b = np.full(2, np.inf)
-    for c in cfg.problem.state_constraints:
+    for c in problem.state_constraints:
         b[c.index] = min(b[c.index], c.bound)
     if not np.all(np.isfinite(b)):
         missing = [i for i in range(2) if not np.isfinite(b[i])]
@@ -337,7 +337,7 @@ def kernel_key(cfg: Config, amplitude: float, grid: int, n_inputs: int, dynamics
         "format": _FORMAT,
         "plant": plant_digest,
         "dynamics": dynamics,
-        "bounds": _box_bounds(cfg).tolist(),
+        "bounds": _box_bounds(cfg.problem).tolist(),
         "input_bound": float(cfg.problem.input_bound[0]),
         "amplitude": float(amplitude),
         "grid": int(grid),
@@ -405,7 +405,7 @@ def viable_kernel(
         raise UserError(f"disturbance amplitude {amplitude!r}: must be a finite number >= 0")
     if grid < 3 or n_inputs < 2:
         raise UserError(f"viability grid {grid}, inputs {n_inputs}: need grid >= 3 and inputs >= 2")
-    bounds = _box_bounds(cfg)
+    bounds = _box_bounds(cfg.problem)
     u_bar = float(cfg.problem.input_bound[0])
     r_nodes = np.linspace(-bounds[1], bounds[1], grid)
     step, digest, close = _step_fn(cfg, dynamics, threads)
@@ -458,7 +458,7 @@ def monotonicity_gap(cfg: Config, amplitude: float, n: int = 512, n_w: int = 9, 
     (0.0 when F is componentwise monotone in w)."""
     step, _, close = _step_fn(cfg, "plant", threads)
     try:
-        bounds = _box_bounds(cfg)
+        bounds = _box_bounds(cfg.problem)
         u_bar = float(cfg.problem.input_bound[0])
         rng = np.random.default_rng(1)
         x = rng.uniform(-bounds, bounds, size=(n, 2))
