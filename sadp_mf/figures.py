@@ -30,7 +30,7 @@ from matplotlib import cm  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.colors import Normalize  # noqa: E402
 
-from sadp_mf.config import Config, DisturbanceSpec, load_config  # noqa: E402
+from sadp_mf.config import Config, DisturbanceSpec, PlantConfig, ProblemConfig, load_config  # noqa: E402
 from sadp_mf.data.disturbance import disturbance_samples  # noqa: E402
 from sadp_mf.errors import UserError  # noqa: E402
 from sadp_mf.evaluate import roll, violations  # noqa: E402
@@ -79,14 +79,14 @@ def load_rows(out: Path) -> list[Row]:
     return rows
 
 
-def _dt(cfg: Config) -> float:
+def _dt(plant: PlantConfig) -> float:
     """Control period of the plant [s]."""
-    return control_period(load_model(cfg.plant.xml, cfg.plant.overrides))
+    return control_period(load_model(plant.xml, plant.overrides))
 
 
-def _bounds(cfg: Config) -> dict[int, float]:
-    """State index -> bound of the box constraints."""
-    return {c.index: c.bound for c in cfg.problem.state_constraints}
+def _bounds(problem: ProblemConfig) -> dict[int, float]:
+    """State index -> bound of the box constraints (problem.state_constraints)."""
+    return {c.index: c.bound for c in problem.state_constraints}
 
 
 def _hbounds(ax: Axes, bound: float | None, label: str | None = "bound") -> None:
@@ -153,9 +153,9 @@ def fig3(rows: list[Row], out: Path) -> Path | None:
     for i, row in enumerate(picks):
         pols, its, has = iterates(row.run_dir)
         traj = roll(row.cfg, _Stacked(pols), np.zeros((len(pols), row.cfg.eval_steps, 1)))
-        dt = _dt(row.cfg)
+        dt = _dt(row.cfg.plant)
         t = np.arange(traj.states.shape[1]) * dt
-        box = _bounds(row.cfg)
+        box = _bounds(row.cfg.problem)
         norm = Normalize(vmin=0, vmax=max(its[-1], 1))
         ret = returned_index(row.run_dir, its)
         refined = bool(_metrics_of(row.run_dir).get("refine"))
@@ -217,7 +217,7 @@ def fig4(rows: list[Row], out: Path) -> Path | None:
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.5), sharey=True)
     for k, row in enumerate(trained):
         tr = np.load(row.run_dir / "trajectories.npz")
-        dt = _dt(row.cfg)
+        dt = _dt(row.cfg.plant)
         w = tr["worst_disturbances"][:, 0]
         style = {"color": f"C{k}", "ls": LINESTYLES[k % 4], "lw": 2.0, "zorder": 3, "label": _label(row)}
         axes[0].plot(np.arange(len(w)) * dt, w, **style)
@@ -253,7 +253,7 @@ def fig5(rows: list[Row], out: Path) -> Path | None:
     for ax, row in zip(axes[0], picks, strict=True):
         tr = np.load(row.run_dir / "trajectories.npz")
         actual = tr["worst_actual_cost_to_go"]
-        dt = _dt(row.cfg)
+        dt = _dt(row.cfg.plant)
         t = np.arange(len(actual)) * dt
         label = f"actual: sum_(t<=k<T) gamma^(k-t) U_k (eq. 2, T = {len(actual)})"
         ax.plot(t, actual, color="tab:red", lw=2.2, label=label)
@@ -292,10 +292,10 @@ def fig6(rows: list[Row], out: Path, seed: int = 0) -> Path | None:
     fig, axes = plt.subplots(1, len(picks), figsize=(max(6 * len(picks), 9), 4.8), squeeze=False, sharey=True)
     for ax, row in zip(axes[0], picks, strict=True):
         traj = roll(row.cfg, load_policy(row.run_dir), W)
-        t = np.arange(traj.states.shape[1]) * _dt(row.cfg)
+        t = np.arange(traj.states.shape[1]) * _dt(row.cfg.plant)
         for k in range(FIG6_SEEDS):
             ax.plot(t, traj.states[k, :, 0], color=f"C{k}", lw=1.2, label=f"sequence {k + 1}")
-        bound = _bounds(row.cfg).get(0)
+        bound = _bounds(row.cfg.problem).get(0)
         _hbounds(ax, bound, f"bound +-{bound:g}" if bound is not None else None)
         bad = violations(traj, row.cfg.problem)
         ax.set_title(
