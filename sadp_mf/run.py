@@ -364,8 +364,16 @@ def refine(cfg: Config, plant, sadp, out: Path, *, progress: bool = False) -> di
         disturbance=make_process(DisturbanceSpec(kind="none"), None),
         rng=np.random.default_rng(cfg.seed),
     )
-    sadp.actor, report = refine_actor(sadp, cfg, torch.Generator().manual_seed(cfg.seed + 2), progress=progress)
-    own_metrics = metrics(own, cfg)
+    sadp.actor, report = refine_actor(
+        sadp,
+        cfg.refine,
+        constraint=cfg.constraint,
+        problem=cfg.problem,
+        networks=cfg.networks,
+        gen=torch.Generator().manual_seed(cfg.seed + 2),
+        progress=progress,
+    )
+    own_metrics = metrics(own, cfg.problem)
     return {
         **report,
         # the worst-case evaluation, disturbance.safetensors and the critic's cost-to-go are SADP's game solution,
@@ -405,7 +413,7 @@ def evaluate_run(cfg: Config, plant, out: Path, sadp=None) -> dict:
         worst_actual_cost_to_go=cost_to_go(runs["worst"], cfg.problem.gamma)[0],
         **extra,
     )
-    return {n: metrics(t, cfg) for n, t in runs.items()}
+    return {n: metrics(t, cfg.problem) for n, t in runs.items()}
 
 
 def optimality(cfg: Config, plant, out: Path, refined: bool) -> dict:
