@@ -30,8 +30,16 @@ data:
 
 eval_steps: 300
 
+networks:
+  actor: [32, 32]          # with the Lagrangian PIM: SADP's own mean gap +3.45 % against +6.34 % for 2-16-1 (seed 0)
+constraint:
+  gamma_c: 1.0             # every step in the box: the optimum's J_c is then within its bound at every constraint
+  temperature: 0.0005      # state (at gamma_c 0.3 and 0.002 it is above at 875 of 3222, docs/results.md)
 pim:
-  constraint_margin: 0.02  # J_c through eq. (67) is exact for the model: steps along the active pieces aim 0.02 inside
+  method: lagrangian       # one multiplier per constraint state: SADP's own mean gap over 200 states +3.45 / +4.64 /
+                           # +6.07 % against +8.52 / +6.49 / +9.40 % with the trust-region step, which stalls
+  actor_steps: 30          # Adam steps per PIM
+  actor_lr: 0.01
 refine:
   # Beyond the paper: after SADP, a 2-64-64-1 actor fitted to open-loop optimal trajectories through eq. (67)
   # from 1024 viable states and 1536 states of Omega, each start's box tightened where the actor's closed loop

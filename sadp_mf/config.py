@@ -318,13 +318,20 @@ class ConstraintConfig(_Section):
 class PIMConfig(_Section):
     """The trust-region constrained policy improvement, eqs. (24)-(29), (47)-(59), and the disturbance update."""
 
-    method: Literal["trust_region", "gradient"] = "trust_region"
-    """trust_region: SADP's constrained PIM; gradient: plain gradient descent on the critic with no state
-    constraint (the game-based ADHDP baseline of the paper's ref. [55])."""
+    method: Literal["trust_region", "lagrangian", "gradient"] = "trust_region"
+    """trust_region: SADP's constrained PIM, the paper's dual step (58)-(59); lagrangian: problem (47) with one
+    multiplier per constraint state, solved by Adam on its augmented Lagrangian (sadp/improvement.py); gradient:
+    plain gradient descent on the critic with no state constraint (the game-based ADHDP baseline of ref. [55])."""
     actor_lr: PositiveFloat = 1e-3
     """Adam learning rate of the actor with method gradient."""
     actor_steps: PositiveInt = 20
-    """Adam steps of the actor per PI iteration with method gradient."""
+    """Adam steps of the actor per PI iteration with methods gradient and lagrangian."""
+    penalty: PositiveFloat = 100.0
+    """lagrangian: rho of the augmented Lagrangian, per constraint state (1 / h units^2); each PIM ends with the
+    multipliers' update lambda_k <- max(0, lambda_k + rho (J_c(x_k) - bound_k))."""
+    proximal: Annotated[float, Field(ge=0)] = 1.0
+    """lagrangian: weight of D(u, u_i) = E||u - u_i||^2 (eq. 26) in the objective (1 / rad^2): the trust region as
+    a penalty, so that a step stays where the critic was fitted."""
 
     delta: PositiveFloat = 5e-3
     """Trust-region size delta of D(u, u_i) = E||u - u_i||^2 <= delta (rad^2)."""
@@ -598,9 +605,10 @@ class Config(_Section):
     @model_validator(mode="after")
     def _refine_through_a_model(self):
         no_model = self.mode == "model_free" and self.training.targets != "learned_dynamics"
-        if self.refine.steps and (self.pim.method != "trust_region" or no_model):
+        if self.refine.steps and (self.pim.method == "gradient" or no_model):
             raise ValueError(
-                "refine.steps > 0 needs pim.method: trust_region and a model to roll through: mode: model_based "
+                "refine.steps > 0 needs a constrained PIM (pim.method: trust_region or lagrangian) and a model to roll "
+                "through: mode: model_based "
                 "(eq. 67) or model_free with training.targets: learned_dynamics (monte_carlo has no differentiable "
                 "model)"
             )

@@ -32,7 +32,7 @@ class LinearPlant(torch.nn.Module):
 FAR = "[{name: psi, index: 0, bound: 10.0, kind: hard}, {name: r, index: 1, bound: 10.0, kind: hard}]"
 
 
-def _learner(newton: bool) -> SADP:
+def _learner(newton: bool, method: str = "trust_region") -> SADP:
     cfg = load_config(
         ROOT / "experiments" / "auv_model_based.yaml",
         [
@@ -43,6 +43,8 @@ def _learner(newton: bool) -> SADP:
             "training.constraint_pool=64",
             "training.threads=1",
             f"pim.newton={str(newton).lower()}",
+            f"pim.method={method}",
+            *(["networks.actor=[16]"] if method == "trust_region" else []),  # the trust region's oracle as it was
         ],
     )
     g = torch.Generator().manual_seed(0)
@@ -65,12 +67,15 @@ def _gain(actor) -> np.ndarray:
     return -jac.reshape(2).numpy()
 
 
-def test_policy_iteration_converges_to_the_discounted_lqr():
+@pytest.mark.parametrize(
+    "method, iterations", [("trust_region", 30), ("lagrangian", 40)]
+)  # the paper's PIM with the Newton length; the model-based file's (its actor, its Adam steps)
+def test_policy_iteration_converges_to_the_discounted_lqr(method, iterations):
     torch.set_num_threads(1)
-    learner = _learner(newton=True)
+    learner = _learner(newton=True, method=method)
     cfg = learner.cfg
     P, K = discounted_lqr(A, B, np.diag(cfg.problem.Q), np.diag(cfg.problem.R), cfg.problem.gamma)
-    for _ in range(30):
+    for _ in range(iterations):
         learner.step()
     np.testing.assert_allclose(_gain(learner.actor), K[0], rtol=0.02)
     g = torch.Generator().manual_seed(1)

@@ -113,7 +113,7 @@ def test_refinement_is_refused_where_no_model_keeps_the_constraint():
         ["training.targets=monte_carlo", "refine.steps=10"],
         ["mode=model_based", "pim.method=gradient", "refine.steps=10"],
     ):
-        with pytest.raises(UserError, match="refine.steps > 0 needs pim.method: trust_region and a model"):
+        with pytest.raises(UserError, match="refine.steps > 0 needs a constrained PIM"):
             load_config(SMOKE, sets)
 
 

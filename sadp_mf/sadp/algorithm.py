@@ -32,7 +32,14 @@ from sadp_mf.problem import make_box, make_utility
 from sadp_mf.sadp.adversary import adversaries
 from sadp_mf.sadp.constraint_fit import ConstraintFit, ConstraintFitWorker
 from sadp_mf.sadp.constraint_set import BoundRule, PoolSpec, admit, bounds, draw_pool, fit_picks, robust
-from sadp_mf.sadp.improvement import PIMLog, TrustRegion, gradient_step, improve_policy, update_disturbance
+from sadp_mf.sadp.improvement import (
+    PIMLog,
+    TrustRegion,
+    gradient_step,
+    improve_by_lagrangian,
+    improve_policy,
+    update_disturbance,
+)
 from sadp_mf.sadp.initial import fit_initial_actor, initial_gain
 from sadp_mf.sadp.pev import PEVResult, evaluate_policy, minibatches
 from sadp_mf.sadp.returns import MonteCarloReturns
@@ -133,8 +140,10 @@ class SADP:
         self.selection = Selection(self.actor, self.disturbance, by_cost=cfg.training.select == "model_cost")
         self.bound_rule = BoundRule.from_config(cfg.constraint)  # each constraint state's bound (constraint_set)
         self.active_margin: torch.Tensor | None = None  # J_c - bound per constraint state at the last PIM
-        self.constrained = cfg.pim.method == "trust_region"  # the PIM of problem (47); else ADHDP's gradient step
+        self.constrained = cfg.pim.method != "gradient"  # the PIM of problem (47); else ADHDP's gradient step
         self.trust_region = TrustRegion.from_config(cfg.pim)
+        self.lagrangian = cfg.pim.method == "lagrangian"
+        self.multipliers = torch.zeros(0, dtype=DTYPE)  # lambda_k of pim.method lagrangian, one per constraint state
         self.jc_fitted = not self.source.given and self.constrained  # the J_c network is used
         self.jc_fit = ConstraintFit(
             cfg,
@@ -174,6 +183,7 @@ class SADP:
         admission = cfg.constraint.tolerance if cfg.constraint.admission is None else cfg.constraint.admission
         # also reported (not used) by the unconstrained ADHDP; c_init: the initial policy's J_c there (rollouts)
         self.cstates, self.c_init = admit(pool, robust(jc, pool.shape[0]), admission)
+        self.multipliers = torch.zeros(self.cstates.shape[0], dtype=DTYPE)
         self.active_margin = None
         if self.jc_fitted and self.cstates.shape[0]:  # before the first PIM
             if self.returns is not None:  # on every pool episode of the initial policy
@@ -439,6 +449,12 @@ class SADP:
 
         if not self.constrained:  # ADHDP: plain gradient descent on the critic, no state constraint
             pim = gradient_step(self.actor, self.actor_opt, objective, cfg.pim.actor_steps)
+        elif self.lagrangian:  # one multiplier per constraint state
+            pim, self.multipliers = improve_by_lagrangian(
+                self.actor, self.actor_opt, states, objective=objective, constraint=constraint,
+                multipliers=self.multipliers, steps=cfg.pim.actor_steps, penalty=cfg.pim.penalty,
+                proximal=cfg.pim.proximal, settings=self.trust_region,
+            )  # fmt: skip
         else:
             pim = improve_policy(
                 self.actor, states, objective=objective, constraint=constraint, settings=self.trust_region,
@@ -512,6 +528,7 @@ class SADP:
             "log": self.log,
             "cstates": self.cstates,
             "c_init": self.c_init,
+            "multipliers": self.multipliers,
             "active_margin": self.active_margin,
             "monitor": self.monitor,
             "init_info": getattr(self, "init_info", {}),
@@ -539,6 +556,7 @@ class SADP:
         self.log = list(state["log"])
         self.cstates = state["cstates"]
         self.c_init = state["c_init"]
+        self.multipliers = state.get("multipliers", torch.zeros(self.cstates.shape[0], dtype=DTYPE))  # older files
         self.active_margin = state["active_margin"]
         self.selection.screen_states = state["screen_states"]
         self.monitor = state["monitor"]

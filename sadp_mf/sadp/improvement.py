@@ -255,6 +255,89 @@ def improve_policy(
     )
 
 
+def improve_by_lagrangian(
+    actor: nn.Module,
+    opt: torch.optim.Optimizer,
+    states: torch.Tensor,
+    *,
+    objective: Scalar,
+    constraint: Pieces,
+    multipliers: torch.Tensor,
+    steps: int,
+    penalty: float,
+    proximal: float,
+    settings: TrustRegion,
+    reach: float = 0.02,
+) -> tuple[PIMLog, torch.Tensor]:
+    """Problem (47) with one constraint per constraint state, g_k = J_c(x_k) - bound_k <= 0, by its augmented
+    Lagrangian (Powell-Hestenes-Rockafellar) with the trust region (27) as the penalty `proximal` * D(u, u_i),
+    instead of the dual step of one aggregated constraint:
+
+        L(theta) = E_x V_i(x, u(x), w_i(x)) + proximal * D(u, u_i)
+                   + 1 / (2 rho) sum_k [max(0, lambda_k + rho g_k)^2 - lambda_k^2],
+
+    `steps` Adam steps on theta, then lambda_k <- max(0, lambda_k + rho g_k). Each state's multiplier stays with it
+    across PIMs and prices its own constraint: no step is refused because some state's J_c rises at second order
+    (the aggregated constraint's line search stalls once many pieces bind: docs/results.md), and a state that
+    stays above its bound is pushed back by a growing lambda_k.
+
+    Args:
+        actor: u_i, updated in place to u_{i+1}; opt: its Adam optimiser (its state kept across PIMs).
+        states: the PIM's states, (N, n); objective, constraint: as ``improve_policy``'s.
+        multipliers: lambda at the constraint states, (S,) (>= 0); penalty: rho (1 / h units^2); proximal: the
+            weight of D (1 / rad^2); settings: the trust region's delta, backtracks and ratio (the move is
+            shortened until D <= delta, eq. 27); reach: the states more than `reach` below their bound with
+            lambda_k = 0 are left out of the Adam steps (h units).
+
+    Returns:
+        the log (pieces: the states with lambda > 0 after the update), and the updated multipliers (S,).
+    """
+    params = [p for p in actor.parameters()]
+    delta, backtracks, backtrack_ratio = settings.delta, settings.backtracks, settings.backtrack_ratio
+    theta_start = flat_params(actor)
+    with torch.no_grad():
+        u_old = actor(states)
+        objective0 = float(objective(actor))
+        g0 = constraint(actor, None) if multipliers.numel() else multipliers
+    c0 = float(g0.max()) if g0.numel() else -1.0
+    # the states whose term can be non-zero within this PIM: lambda_k > 0, or g_k within `reach` of the bound (a
+    # term is zero while lambda_k + rho g_k <= 0); the others' J_c is not evaluated in the Adam steps
+    index = torch.nonzero((multipliers > 0) | (g0 > -reach)).squeeze(-1)
+    lam = multipliers[index]
+    for _ in range(steps):
+        loss = objective(actor) + proximal * ((actor(states) - u_old) ** 2).sum(-1).mean()  # eqs. (24), (26)
+        if index.numel():
+            g = constraint(actor, index)
+            loss = loss + ((lam + penalty * g).clamp(min=0.0) ** 2 - lam**2).sum() / (2 * penalty)
+        grads = torch.autograd.grad(loss, params)  # the actor's only: the critic and the J_c network stay as they are
+        for p, gp in zip(params, grads, strict=True):
+            p.grad = gp
+        opt.step()
+    # the trust region (27) as the paper's: the Adam steps' move theta - theta_0 shortened until D <= delta
+    theta0, theta1 = theta_start, flat_params(actor)
+    fraction, shortened = 1.0, 0
+    with torch.no_grad():
+        while True:
+            set_flat_params(actor, theta0 + fraction * (theta1 - theta0))
+            d = float(((actor(states) - u_old) ** 2).sum(-1).mean())
+            if d <= delta:
+                break
+            if shortened == backtracks:  # none within the trust region: u_i kept
+                set_flat_params(actor, theta0)
+                fraction, d = 0.0, 0.0
+                break
+            fraction, shortened = fraction * backtrack_ratio, shortened + 1
+        g1 = constraint(actor, None) if multipliers.numel() else multipliers
+        objective1 = float(objective(actor))
+    new = (multipliers + penalty * g1).clamp(min=0.0)  # the multipliers' update
+    c1 = float(g1.max()) if g1.numel() else -1.0
+    log = PIMLog(
+        "lagrangian", float(new.sum()), 0.0, 0.0, 0.0, 0.0, c0, fraction, shortened, fraction > 0, objective0,
+        objective1, c1, d, int((new > 0).sum()),
+    )  # fmt: skip
+    return log, new
+
+
 def newton_fraction(objective: Scalar, actor: nn.Module, params: list, g: torch.Tensor, step: torch.Tensor) -> float:
     """min(1, t*) with t* = -g'd / d'(grad^2 J)d the minimiser of the objective's quadratic model J(theta0 + t d)
     ~ J + t g'd + t^2 / 2 d'(grad^2 J)d along the step d (its curvature by one double-backward pass); 1 where the

@@ -1,0 +1,97 @@
+"""The state-wise augmented-Lagrangian PIM (pim.method: lagrangian) against KKT answers."""
+
+import torch
+from torch import nn
+
+from sadp_mf.sadp.improvement import TrustRegion, improve_by_lagrangian
+
+
+class _Gain(nn.Module):
+    """u = theta * x_0: one parameter, so that the constrained optimum and its multiplier are known in closed form."""
+
+    def __init__(self, theta: float):
+        super().__init__()
+        self.theta = nn.Parameter(torch.tensor([theta], dtype=torch.float64))
+
+    def forward(self, x):
+        return self.theta * x[:, :1]
+
+
+def _settings(delta=1e-2):
+    return TrustRegion(delta=delta, damping=1e-3, cg_iters=10, backtracks=12, backtrack_ratio=0.7)
+
+
+def _solve(seed: int, states: int, bound: float, pims: int):
+    """min mean (theta x - 1)^2 over x uniform in [0.5, 1.5] s.t. u(1) - bound <= 0 (theta <= bound), by `pims`
+    PIMs from theta = 0. Returns (theta, lambda, the last log, x)."""
+    torch.manual_seed(seed)
+    x = 0.5 + torch.rand(states, 1, dtype=torch.float64)
+    actor = _Gain(0.0)
+    opt = torch.optim.Adam(actor.parameters(), lr=0.02)
+    xk = torch.ones(1, 1, dtype=torch.float64)
+
+    def objective(a):
+        return ((a(x) - 1.0) ** 2).mean()
+
+    def constraint(a, index):
+        g = a(xk)[:, 0] - bound
+        return g if index is None else g[index]
+
+    lam = torch.zeros(1, dtype=torch.float64)
+    for _ in range(pims):
+        log, lam = improve_by_lagrangian(
+            actor, opt, x, objective=objective, constraint=constraint, multipliers=lam, steps=20, penalty=10.0,
+            proximal=0.0, settings=_settings(),
+        )  # fmt: skip
+        assert log.distance <= 1e-2 * (1 + 1e-9)  # eq. (27) every PIM
+    return float(actor.theta), float(lam), log, x[:, 0]
+
+
+def test_converges_to_the_kkt_point_with_its_multiplier():
+    # the unconstrained optimum theta = mean x / mean x^2 ~ 0.92, so theta <= 0.5 binds; at theta = 0.5
+    # stationarity gives lambda* = -f'(0.5) = -2 mean(x (0.5 x - 1))
+    theta, lam, _, x = _solve(0, 512, 0.5, 150)
+    lam_star = float(-2 * (x * (0.5 * x - 1.0)).mean())
+    assert abs(theta - 0.5) < 2e-3
+    assert abs(lam - lam_star) < 0.05 * lam_star
+
+
+def test_inactive_constraint_keeps_a_zero_multiplier_and_the_unconstrained_optimum():
+    theta, lam, log, x = _solve(1, 256, 2.0, 100)  # theta <= 2: never binding
+    assert lam == 0.0 and log.pieces == 0
+    assert abs(theta - float(x.mean() / (x**2).mean())) < 1e-3
+
+
+def test_multiplier_update_and_trust_region_of_one_pim():
+    # the returned multipliers are max(0, lambda + rho g(theta_{i+1})) at every state, the move is shortened into
+    # D <= delta, and a state far below its bound with lambda = 0 is left out of the Adam steps without changing
+    # the update
+    from sadp_mf.nets import Actor
+
+    torch.manual_seed(2)
+    actor = Actor(torch.ones(2), torch.tensor([0.79]), [8], "tanh").double()
+    states = torch.rand(128, 2, dtype=torch.float64) * 2 - 1
+    xk = states[:4]
+    with torch.no_grad():
+        u_ref = actor(xk)[:, 0].clone()
+    offsets = torch.tensor([0.01, 0.0, -0.01, -1.0], dtype=torch.float64)  # the last piece is far below its bound
+
+    def objective(a):
+        return -a(states).mean()
+
+    def constraint(a, index):
+        g = a(xk)[:, 0] - u_ref + offsets
+        return g if index is None else g[index]
+
+    lam = torch.tensor([0.0, 0.3, 0.0, 0.0], dtype=torch.float64)
+    delta = 2e-5  # the 30 Adam steps move D ~ 1.7e-4: shortened
+    opt = torch.optim.Adam(actor.parameters(), lr=0.05)
+    log, new = improve_by_lagrangian(
+        actor, opt, states, objective=objective, constraint=constraint, multipliers=lam, steps=30, penalty=50.0,
+        proximal=0.0, settings=_settings(delta),
+    )  # fmt: skip
+    with torch.no_grad():
+        g1 = constraint(actor, None)
+    torch.testing.assert_close(new, (lam + 50.0 * g1).clamp(min=0.0))
+    assert 0 < log.distance <= delta * (1 + 1e-9) and log.step_size < 1.0  # shortened into the trust region
+    assert float(new[3]) == 0.0
