@@ -50,7 +50,7 @@ def closed_loop(
     rng: np.random.Generator,
 ) -> Trajectory:
     """Run the policy on the plant from x0 (B, n) for ``steps`` control steps."""
-    utility = make_utility(cfg)
+    utility = make_utility(cfg.problem)
     x = plant.reset(np.atleast_2d(np.asarray(x0, dtype=np.float64)))
     B = x.shape[0]
     bound = np.asarray(cfg.problem.input_bound)

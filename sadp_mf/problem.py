@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from sadp_mf.config import Config, ProblemConfig
+from sadp_mf.config import ProblemConfig
 from sadp_mf.plants.base import StateBox
 
 
@@ -39,10 +39,10 @@ class Utility:
         return U
 
 
-def make_box(cfg: Config) -> StateBox:
-    """The state box of the config's state constraints (hard ones enter h, soft ones the utility)."""
-    hard = [c for c in cfg.problem.state_constraints if c.kind == "hard"]
-    soft = [c for c in cfg.problem.state_constraints if c.kind == "soft"]
+def make_box(problem: ProblemConfig) -> StateBox:
+    """The state box of ``problem.state_constraints`` (hard ones enter h, soft ones the utility)."""
+    hard = [c for c in problem.state_constraints if c.kind == "hard"]
+    soft = [c for c in problem.state_constraints if c.kind == "soft"]
     return StateBox(
         hard_index=tuple(c.index for c in hard),
         hard_bound=tuple(c.bound for c in hard),
@@ -52,8 +52,9 @@ def make_box(cfg: Config) -> StateBox:
     )
 
 
-def make_utility(cfg: Config) -> Utility:
-    return Utility(q=tuple(cfg.problem.Q), r=tuple(cfg.problem.R), beta=cfg.problem.beta, box=make_box(cfg))
+def make_utility(problem: ProblemConfig) -> Utility:
+    """The utility eq. (3) of ``problem.Q``, ``R`` and ``beta``, with the penalties of its soft state constraints."""
+    return Utility(q=tuple(problem.Q), r=tuple(problem.R), beta=problem.beta, box=make_box(problem))
 
 
 def sample_omega(problem: ProblemConfig, n: int, rng: np.random.Generator) -> np.ndarray:

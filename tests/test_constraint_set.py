@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from sadp_mf.config import Config
+from sadp_mf.config import Config, ProblemConfig
 from sadp_mf.errors import UserError
 from sadp_mf.problem import make_box
 from sadp_mf.sadp.constraint_set import BoundRule, PoolSpec, admit, bounds, draw_pool, fit_picks, robust
@@ -79,7 +79,7 @@ def _spec(**kw) -> PoolSpec:
 
 
 def test_the_pool_takes_its_share_from_the_boundary_layer():
-    box = make_box(Config())
+    box = make_box(ProblemConfig())
     x = (torch.rand(5000, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * 2 - 1) * 0.348
     spec = _spec(constraint_pool=400, pool_edge_fraction=0.5, pool_edge_width=0.05)
     pool = draw_pool(x, box, torch.Generator().manual_seed(0), spec)
@@ -88,7 +88,7 @@ def test_the_pool_takes_its_share_from_the_boundary_layer():
 
 
 def test_the_pool_over_omega_is_uniform_in_omega_and_the_box():
-    box = make_box(Config())
+    box = make_box(ProblemConfig())
     spec = _spec(constraint_pool=1000, pool_states="omega")
     pool = draw_pool(torch.zeros(10, 2, dtype=torch.float64), box, torch.Generator().manual_seed(0), spec)
     assert pool.shape == (1000, 2) and bool((box.h(pool) <= 0).all())

@@ -8,7 +8,7 @@ import math
 import torch
 from torch import nn
 
-from sadp_mf.config import Config
+from sadp_mf.config import ProblemConfig
 from sadp_mf.problem import make_box, make_utility
 from sadp_mf.sadp.rollout import ModelSource
 from sadp_mf.sadp.selection import Selection, predicted_cost, screen_max_h
@@ -33,8 +33,8 @@ def gain_actor(k1: float, k2: float) -> nn.Module:
 
 
 def test_the_prediction_from_x0_is_the_discounted_nominal_cost_of_the_models_loop():
-    cfg = Config()
-    model, actor, utility, box = Linear(), gain_actor(1.0, 2.0), make_utility(cfg), make_box(cfg)
+    problem = ProblemConfig()
+    model, actor, utility, box = Linear(), gain_actor(1.0, 2.0), make_utility(problem), make_box(problem)
     x0 = torch.tensor([[0.3, -0.3]], dtype=DT)
     cost, max_h = predicted_cost(ModelSource(model), actor, utility, box, W_BOUND, x0, 40, 0.95)
     x, zero, want, want_h = x0, torch.zeros(1, 1, dtype=DT), 0.0, -math.inf
@@ -48,7 +48,7 @@ def test_the_prediction_from_x0_is_the_discounted_nominal_cost_of_the_models_loo
 
 
 def test_the_screen_is_the_worst_h_under_either_held_extreme():
-    box, model, actor = make_box(Config()), Linear(), gain_actor(0.0, 0.0)
+    box, model, actor = make_box(ProblemConfig()), Linear(), gain_actor(0.0, 0.0)
     x = torch.tensor([[0.0, 0.0], [0.3, 0.0]], dtype=DT)
     worst = torch.full((2,), -math.inf, dtype=DT)
     with torch.no_grad():

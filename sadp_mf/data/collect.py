@@ -66,7 +66,7 @@ def collect(
     if M < 1:
         raise UserError(f"--transitions {M}: must be >= 1")
     L = cfg.data.episode_steps
-    utility = make_utility(cfg)
+    utility = make_utility(cfg.problem)
     act = behaviour_policy(cfg.data, cfg.problem.input_bound, policy)
     dist = make_process(cfg.data.disturbance, disturbance_policy)
     n_episodes = -(-M // L)

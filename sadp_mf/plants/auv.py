@@ -148,7 +148,7 @@ class AUVPlant(Plant):
 def make_plant(cfg: Config, threads: int | None = None) -> AUVPlant:
     """The plant of an experiment config."""
     plant = AUVPlant(
-        make_box(cfg),
+        make_box(cfg.problem),
         xml=cfg.plant.xml,
         overrides=cfg.plant.overrides,
         threads=cfg.data.threads if threads is None else threads,

@@ -129,7 +129,7 @@ def make_env(
     physics = Physics.from_model(dm_mujoco.wrapper.MjModel(model))
     dt = auv.control_period(model)
     task = CourseTask(
-        make_utility(cfg),
+        make_utility(cfg.problem),
         cfg.problem.omega_low,
         cfg.problem.omega_high,
         rng=rng,

@@ -92,8 +92,8 @@ class SADP:
     def __init__(self, cfg: Config, data: TensorDict, *, dynamics: nn.Module | None = None, plant: Plant | None = None):
         self.cfg = cfg
         self.gen = torch.Generator().manual_seed(cfg.seed)
-        self.box = make_box(cfg)
-        self.utility = make_utility(cfg)
+        self.box = make_box(cfg.problem)
+        self.utility = make_utility(cfg.problem)
         net = cfg.networks
         x_scale = torch.tensor(
             [max(abs(lo), abs(hi)) for lo, hi in zip(cfg.problem.omega_low, cfg.problem.omega_high, strict=True)]
@@ -120,7 +120,13 @@ class SADP:
         self.returns: MonteCarloReturns | None = None  # the Monte-Carlo-return mode's episodes and fits
         if self.monte_carlo_targets:  # closed loops from x0 and constraint states (selection, screen) on the plant
             self.returns = MonteCarloReturns(
-                cfg, plant, make_utility(cfg), self.box, u_bound=self.u_bound, w_bound=self.w_bound, gen=self.gen
+                cfg,
+                plant,
+                make_utility(cfg.problem),
+                self.box,
+                u_bound=self.u_bound,
+                w_bound=self.w_bound,
+                gen=self.gen,
             )
         self.dynamics = dynamics
         self.n_p = cfg.pev.n_p if cfg.pev.n_p is not None else mc_horizon(cfg.problem.gamma, cfg.pev.mc_tolerance)
