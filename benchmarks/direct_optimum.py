@@ -139,7 +139,7 @@ def main() -> None:
         policy,
         np.array([cfg.problem.x0]),
         cfg.eval_steps,
-        cfg=cfg,
+        problem=cfg.problem,
         disturbance=make_process(DisturbanceSpec(kind="none"), None),
         rng=np.random.default_rng(0),
     )

@@ -45,15 +45,16 @@ def closed_loop(
     x0: np.ndarray,
     steps: int,
     *,
-    cfg: Config,
+    problem: ProblemConfig,
     disturbance: Process,
     rng: np.random.Generator,
 ) -> Trajectory:
-    """Run the policy on the plant from x0 (B, n) for ``steps`` control steps."""
-    utility = make_utility(cfg.problem)
+    """Run the policy on the plant from x0 (B, n) for ``steps`` control steps; the utility eq. (3) and the input
+    bound (the actuator's clip) from ``problem``."""
+    utility = make_utility(problem)
     x = plant.reset(np.atleast_2d(np.asarray(x0, dtype=np.float64)))
     B = x.shape[0]
-    bound = np.asarray(cfg.problem.input_bound)
+    bound = np.asarray(problem.input_bound)
     xs, us, ws, Us, lat, asked = [x], [], [], [], [], []
     for _ in range(steps):
         t0 = time.perf_counter()
@@ -91,7 +92,9 @@ def roll(
         x = np.repeat(x[:1], W.shape[0], axis=0)
     plant = make_plant(cfg, threads=1 if x.shape[0] == 1 else None)
     try:
-        return closed_loop(plant, policy, x, steps, cfg=cfg, disturbance=process, rng=np.random.default_rng(cfg.seed))
+        return closed_loop(
+            plant, policy, x, steps, problem=cfg.problem, disturbance=process, rng=np.random.default_rng(cfg.seed)
+        )
     finally:
         plant.close()
 

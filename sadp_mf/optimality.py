@@ -159,7 +159,7 @@ def optimality_report(
             policy,
             x0,
             steps,
-            cfg=cfg,
+            problem=cfg.problem,
             disturbance=make_process(DisturbanceSpec(kind="none"), None),
             rng=np.random.default_rng(seed),
         )

@@ -360,7 +360,7 @@ def refine(cfg: Config, plant, sadp, out: Path, *, progress: bool = False) -> di
         load_file_policy(out / SADP_POLICY_FILE),
         np.array([cfg.problem.x0]),
         cfg.eval_steps,
-        cfg=cfg,
+        problem=cfg.problem,
         disturbance=make_process(DisturbanceSpec(kind="none"), None),
         rng=np.random.default_rng(cfg.seed),
     )
@@ -400,7 +400,7 @@ def evaluate_run(cfg: Config, plant, out: Path, sadp=None) -> dict:
             policy,
             x0,
             cfg.eval_steps,
-            cfg=cfg,
+            problem=cfg.problem,
             disturbance=make_process(spec, fn),
             rng=np.random.default_rng(cfg.seed),
         )

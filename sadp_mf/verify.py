@@ -184,7 +184,9 @@ def verify_run(
     x0 = viable.sample(states, rng)
     plant = make_plant(cfg, threads=threads)
     try:
-        traj = closed_loop(plant, policy, x0, steps, cfg=cfg, disturbance=make_process(spec, worst), rng=rng)
+        traj = closed_loop(
+            plant, policy, x0, steps, problem=cfg.problem, disturbance=make_process(spec, worst), rng=rng
+        )
     finally:
         plant.close()
     bad = violations(traj, cfg.problem) > 0

@@ -115,7 +115,7 @@ def test_an_odd_policy_costs_the_same_from_a_state_and_its_mirror_image():
                 policy,
                 np.concatenate([x, -x]),
                 60,
-                cfg=cfg,
+                problem=cfg.problem,
                 disturbance=make_process(DisturbanceSpec(kind="none"), None),
                 rng=np.random.default_rng(0),
             )
@@ -146,7 +146,7 @@ def test_a_policy_asking_beyond_the_input_bound_is_a_violation_though_the_actuat
             lambda s: np.full((s.shape[0], 1), 2.0),
             np.zeros((2, 2)),
             3,
-            cfg=cfg,
+            problem=cfg.problem,
             disturbance=make_process(DisturbanceSpec(kind="none"), None),
             rng=np.random.default_rng(0),
         )
