@@ -26,7 +26,7 @@ def bench_collection(cfg: Config, transitions: int, repeats: int) -> dict:
     times = []
     for k in range(repeats):
         t0 = time.perf_counter()
-        collect(plant, cfg, np.random.default_rng(k), transitions=transitions)
+        collect(plant, cfg.data, np.random.default_rng(k), problem=cfg.problem, transitions=transitions)
         times.append(time.perf_counter() - t0)
     plant.close()
     med = statistics.median(times)
@@ -257,7 +257,7 @@ def bench_pi_iteration(iterations: int = PI_ITERATIONS, repeats: int = 2, sets: 
     cfgs = pi_iteration_configs(iterations, sets)
     first = cfgs["same_settings/model_free"]
     plant = make_plant(first)
-    data = collect(plant, first, np.random.default_rng(first.seed))
+    data = collect(plant, first.data, np.random.default_rng(first.seed), problem=first.problem)
     plant.close()
     torch.set_num_threads(first.training.threads)  # as in ``sadp-mf run``
     learned, _ = make_dynamics(first, data, torch.Generator().manual_seed(1))  # fitted once, for both model-free

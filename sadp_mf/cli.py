@@ -83,7 +83,9 @@ def collect(
 
     plant = make_plant(cfg)
     t0 = time.perf_counter()
-    data = run_collect(plant, cfg, np.random.default_rng(cfg.seed), progress=sys.stderr.isatty())
+    data = run_collect(
+        plant, cfg.data, np.random.default_rng(cfg.seed), problem=cfg.problem, progress=sys.stderr.isatty()
+    )
     seconds = time.perf_counter() - t0
     plant.close()
     attrs = {

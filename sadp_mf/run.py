@@ -220,7 +220,7 @@ def load_or_collect(cfg: Config, plant, out: Path | None, *, progress: bool = Fa
         return data, _buffer_budget(data, attrs, None, "collected")
     meter = plant if isinstance(plant, PlantMeter) else PlantMeter(plant)
     with meter.phase("buffer"):
-        data = collect(meter, cfg, np.random.default_rng(cfg.seed), progress=progress)
+        data = collect(meter, cfg.data, np.random.default_rng(cfg.seed), problem=cfg.problem, progress=progress)
     plant_seconds = meter.count("buffer")["seconds"]
     if out is not None:
         save_h5(

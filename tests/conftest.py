@@ -86,7 +86,7 @@ def smoke_learner(overrides):
     from sadp_mf.sadp.algorithm import SADP
 
     cfg = load_config(SMOKE, overrides)
-    data = collect(make_plant(cfg), cfg, np.random.default_rng(0))
+    data = collect(make_plant(cfg), cfg.data, np.random.default_rng(0), problem=cfg.problem)
     dyn, _ = make_dynamics(cfg, data, torch.Generator().manual_seed(0))
     sadp = SADP(cfg, data, dynamics=dyn)
     sadp.initialise()

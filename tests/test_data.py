@@ -15,7 +15,7 @@ from sadp_mf.plants.auv_model import eq67
 @pytest.fixture
 def small(smoke_cfg):
     plant = make_plant(smoke_cfg)
-    data = collect(plant, smoke_cfg, np.random.default_rng(0), transitions=1500)
+    data = collect(plant, smoke_cfg.data, np.random.default_rng(0), problem=smoke_cfg.problem, transitions=1500)
     return smoke_cfg, plant, data
 
 
@@ -48,8 +48,8 @@ def test_initial_states_cover_omega(small):
 
 def test_collect_is_deterministic_for_a_seed(smoke_cfg):
     plant = make_plant(smoke_cfg)
-    a = collect(plant, smoke_cfg, np.random.default_rng(3), transitions=300)
-    b = collect(plant, smoke_cfg, np.random.default_rng(3), transitions=300)
+    a = collect(plant, smoke_cfg.data, np.random.default_rng(3), problem=smoke_cfg.problem, transitions=300)
+    b = collect(plant, smoke_cfg.data, np.random.default_rng(3), problem=smoke_cfg.problem, transitions=300)
     assert torch.equal(a["x_next"], b["x_next"])
 
 
@@ -59,8 +59,10 @@ def test_policy_noise_behaviour_needs_and_uses_a_policy(smoke_cfg):
     )
     plant = make_plant(cfg)
     with pytest.raises(UserError):
-        collect(plant, cfg, np.random.default_rng(0), transitions=10)
-    data = collect(plant, cfg, np.random.default_rng(0), transitions=50, policy=lambda x: -0.5 * x[:, :1])
+        collect(plant, cfg.data, np.random.default_rng(0), problem=cfg.problem, transitions=10)
+    data = collect(
+        plant, cfg.data, np.random.default_rng(0), problem=cfg.problem, transitions=50, policy=lambda x: -0.5 * x[:, :1]
+    )
     np.testing.assert_allclose(data["u"].numpy(), -0.5 * data["x"].numpy()[:, :1])
 
 

@@ -122,7 +122,7 @@ def test_nan_weights_stop_the_run_naming_the_iteration(smoke_cfg):
     from sadp_mf.run import make_dynamics
     from sadp_mf.sadp.algorithm import SADP
 
-    data = collect(make_plant(smoke_cfg), smoke_cfg, np.random.default_rng(0))
+    data = collect(make_plant(smoke_cfg), smoke_cfg.data, np.random.default_rng(0), problem=smoke_cfg.problem)
     dyn, _ = make_dynamics(smoke_cfg, data, torch.Generator().manual_seed(0))
     sadp = SADP(smoke_cfg, data, dynamics=dyn)
     sadp.initialise()

@@ -13,7 +13,7 @@ import torch
 from tensordict import TensorDict
 from tqdm import tqdm
 
-from sadp_mf.config import Config, DataConfig
+from sadp_mf.config import DataConfig, ProblemConfig
 from sadp_mf.data.disturbance import PolicyFn, make_process
 from sadp_mf.errors import UserError
 from sadp_mf.plants.base import Plant
@@ -40,9 +40,10 @@ def behaviour_policy(
 
 def collect(
     plant: Plant,
-    cfg: Config,
+    data: DataConfig,
     rng: np.random.Generator,
     *,
+    problem: ProblemConfig,
     transitions: int | None = None,
     policy: PolicyFn | None = None,
     disturbance_policy: PolicyFn | None = None,
@@ -52,9 +53,10 @@ def collect(
 
     Args:
         plant: the (unknown to the learner) plant.
-        cfg: the experiment; ``cfg.data`` sets M, episode length, parallelism, behaviour and disturbance.
+        data: ``data``: M, episode length, parallelism, behaviour and disturbance.
         rng: the generator of initial states, actions and disturbances.
-        transitions: M, overriding ``cfg.data.transitions``.
+        problem: ``problem``: the utility eq. (3), the input bound and Omega of the initial states.
+        transitions: M, overriding ``data.transitions``.
         policy: x (B, n) -> u (B, m), for the behaviour 'policy_noise'.
         disturbance_policy: x -> w, for the disturbance kind 'policy'.
 
@@ -62,20 +64,20 @@ def collect(
         TensorDict of batch size (M,) with float64 entries x (M, n), u (M, m), w (M, k), U (M,),
         x_next (M, n), h_next (M,).
     """
-    M = cfg.data.transitions if transitions is None else transitions
+    M = data.transitions if transitions is None else transitions
     if M < 1:
         raise UserError(f"--transitions {M}: must be >= 1")
-    L = cfg.data.episode_steps
-    utility = make_utility(cfg.problem)
-    act = behaviour_policy(cfg.data, cfg.problem.input_bound, policy)
-    dist = make_process(cfg.data.disturbance, disturbance_policy)
+    L = data.episode_steps
+    utility = make_utility(problem)
+    act = behaviour_policy(data, problem.input_bound, policy)
+    dist = make_process(data.disturbance, disturbance_policy)
     n_episodes = -(-M // L)
     chunks: dict[str, list[np.ndarray]] = {k: [] for k in ("x", "u", "w", "U", "x_next", "h_next")}
     done = 0
     bar = tqdm(total=M, desc="collect", unit="tr", disable=not progress, leave=False)
     while done < n_episodes:
-        n = min(cfg.data.parallel, n_episodes - done)
-        x = plant.reset(sample_omega(cfg.problem, n, rng))
+        n = min(data.parallel, n_episodes - done)
+        x = plant.reset(sample_omega(problem, n, rng))
         for _ in range(L):
             u = act(x, rng)
             w = dist(x, rng)
@@ -90,5 +92,5 @@ def collect(
             x = x_next
         done += n
     bar.close()
-    data = {k: torch.from_numpy(np.concatenate(v, axis=0)[:M].astype(np.float64)) for k, v in chunks.items()}
-    return TensorDict(data, batch_size=[M])
+    tensors = {k: torch.from_numpy(np.concatenate(v, axis=0)[:M].astype(np.float64)) for k, v in chunks.items()}
+    return TensorDict(tensors, batch_size=[M])
