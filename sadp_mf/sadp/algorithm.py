@@ -152,7 +152,8 @@ class SADP:
         self.multipliers = torch.zeros(0, dtype=DTYPE)  # lambda_k of pim.method lagrangian, one per constraint state
         self.jc_fitted = not self.source.given and self.constrained  # the J_c network is used
         self.jc_fit = ConstraintFit(
-            cfg,
+            cfg.constraint,
+            cfg.problem.gamma,
             self.source,
             self.utility,
             self.box,

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from sadp_mf.config import Config
+from sadp_mf.config import ConstraintConfig
 from sadp_mf.plants.base import StateBox
 from sadp_mf.problem import Utility
 from sadp_mf.sadp.adversary import adversaries
@@ -43,7 +43,8 @@ def constraint_targets(
     w_bound: torch.Tensor,
     utility: Utility,
     box: StateBox,
-    cfg: Config,
+    constraint: ConstraintConfig,
+    gamma: float,
 ) -> tuple[Rollouts, torch.Tensor]:
     """N_c-step rollouts from (x0, u0, w) under (u_i, w) for each adversary w (``adversary.adversaries``): the J_c
     targets of eq. (64) in the form of constraint.py.
@@ -53,12 +54,15 @@ def constraint_targets(
         x0, u0: the tuples' states and actions, (B, n), (B, m).
         actor, disturbance: the policy pair u_i, w_i (w_i only for ``constraint.adversary: learned``).
         w_bound: omega_m, (k,).
+        utility, box: eq. (3) and the state box.
+        constraint: ``constraint``: the adversary, N_c, and gamma_c, temperature and tolerance of J_c.
+        gamma: the discount of eq. (2) (``problem.gamma``).
 
     Returns:
         (rollouts, J_c): the S adversaries' tuples stacked, S * B rows (adversary-major), and J_c, (S * B,).
     """
     rolls = []
-    for adversary in adversaries(cfg.constraint.adversary, actor, disturbance, w_bound):
+    for adversary in adversaries(constraint.adversary, actor, disturbance, w_bound):
         rolls.append(
             rollout_targets(
                 source,
@@ -70,23 +74,24 @@ def constraint_targets(
                 disturbance=adversary,
                 utility=utility,
                 box=box,
-                gamma=cfg.problem.gamma,
+                gamma=gamma,
                 n_p=1,
-                n_c=cfg.constraint.n_c,
+                n_c=constraint.n_c,
                 monte_carlo=True,
             )
         )
     roll = concat_rollouts(rolls)
-    c = cfg.constraint
-    return roll, safe_cost(roll.h0, roll.h_seq, c.gamma_c, c.temperature, c.tolerance)
+    return roll, safe_cost(roll.h0, roll.h_seq, constraint.gamma_c, constraint.temperature, constraint.tolerance)
 
 
 @dataclass
 class ConstraintFit:
     """What one fit reads and writes: the policy pair, the J_c network and its optimiser (in the learner: its
-    own modules; in the worker: copies, loaded from each job)."""
+    own modules; in the worker: copies, loaded from each job). ``constraint`` and ``gamma`` as in
+    ``constraint_targets``; ``constraint.expectile`` is the fit's."""
 
-    cfg: Config
+    constraint: ConstraintConfig
+    gamma: float
     source: object
     utility: Utility
     box: StateBox
@@ -107,7 +112,8 @@ class ConstraintFit:
             w_bound=self.w_bound,
             utility=self.utility,
             box=self.box,
-            cfg=self.cfg,
+            constraint=self.constraint,
+            gamma=self.gamma,
         )
 
     def __call__(self, x: torch.Tensor, u: torch.Tensor, batches: torch.Tensor) -> tuple[float, float]:
@@ -116,7 +122,7 @@ class ConstraintFit:
         target)."""
         croll, target = self.targets(x, u)  # eq. (64)
         mae = fit_constraint_cost(
-            self.net, self.opt, croll, target, batches=batches, expectile=self.cfg.constraint.expectile
+            self.net, self.opt, croll, target, batches=batches, expectile=self.constraint.expectile
         )  # eqs. (63), (65)
         return mae, float(target.max())
 
