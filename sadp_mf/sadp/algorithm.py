@@ -120,10 +120,13 @@ class SADP:
         self.returns: MonteCarloReturns | None = None  # the Monte-Carlo-return mode's episodes and fits
         if self.monte_carlo_targets:  # closed loops from x0 and constraint states (selection, screen) on the plant
             self.returns = MonteCarloReturns(
-                cfg,
+                cfg.returns,
                 plant,
                 make_utility(cfg.problem),
                 self.box,
+                constraint=cfg.constraint,
+                pev=cfg.pev,
+                problem=cfg.problem,
                 u_bound=self.u_bound,
                 w_bound=self.w_bound,
                 gen=self.gen,

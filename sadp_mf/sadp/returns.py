@@ -36,7 +36,7 @@ from tensordict import TensorDict
 from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from sadp_mf.config import Config
+from sadp_mf.config import ConstraintConfig, PEVConfig, ProblemConfig, ReturnsConfig
 from sadp_mf.plants.base import Plant, StateBox
 from sadp_mf.problem import Utility
 from sadp_mf.sadp.adversary import Blocks, adversaries
@@ -214,35 +214,43 @@ class MonteCarloReturns:
     """The mode's data: the plant, the two episode buffers, and the fits on them.
 
     Args:
-        cfg: the experiment (``returns``, ``constraint``, ``pev``, ``problem``).
+        settings: ``returns``: the buffers' capacities, episodes per iteration, their length, lambda.
         plant: the plant (a ``PlantMeter`` in a run, so that every transition is counted).
         utility, box: eq. (3) and the state box.
+        constraint: ``constraint``: the adversary, N_c, action noise, J_c's gamma_c, temperature and tolerance,
+            the fit's minibatch and expectile.
+        pev: ``pev``: the value episodes' action noise, the inner loop's eps, iterations, steps and minibatch.
+        problem: ``problem``: Omega of the value episodes' starts, gamma.
         u_bound, w_bound: (m,), (k,).
         gen: the learner's generator (every random number of the mode).
     """
 
     def __init__(
         self,
-        cfg: Config,
+        settings: ReturnsConfig,
         plant: Plant,
         utility: Utility,
         box: StateBox,
         *,
+        constraint: ConstraintConfig,
+        pev: PEVConfig,
+        problem: ProblemConfig,
         u_bound: torch.Tensor,
         w_bound: torch.Tensor,
         gen: torch.Generator,
     ):
-        self.cfg, self.plant, self.utility, self.box = cfg, plant, utility, box
+        self.settings, self.plant, self.utility, self.box = settings, plant, utility, box
+        self.constraint_cfg, self.pev_cfg, self.problem_cfg = constraint, pev, problem
         self.u_bound, self.w_bound, self.gen = u_bound, w_bound, gen
-        self.values = EpisodeBuffer(cfg.returns.capacity)
-        self.constraints = EpisodeBuffer(cfg.returns.constraint_capacity)
+        self.values = EpisodeBuffer(settings.capacity)
+        self.constraints = EpisodeBuffer(settings.constraint_capacity)
 
     def _uniform(self, n: int, bound: torch.Tensor) -> torch.Tensor:
         return (2 * torch.rand((n, bound.numel()), generator=self.gen, dtype=bound.dtype) - 1) * bound
 
     def starts(self, n: int) -> torch.Tensor:
         """n states uniform in Omega (D_M's episode starts). (n, state_dim)."""
-        p = self.cfg.problem
+        p = self.problem_cfg
         lo, hi = (torch.tensor(b, dtype=self.u_bound.dtype) for b in (p.omega_low, p.omega_high))
         return lo + (hi - lo) * torch.rand((n, lo.numel()), generator=self.gen, dtype=lo.dtype)
 
@@ -251,11 +259,11 @@ class MonteCarloReturns:
         """returns.episodes new value episodes under (u_i, w_i), appended to the buffer; returns them. The first
         input: half the policy's plus N(0, pev.action_noise) (clipped to the bound) with w_i, half uniform in the
         input and disturbance bounds."""
-        r, E = self.cfg.returns, self.cfg.returns.episodes
+        r, E = self.settings, self.settings.episodes
         x0 = self.starts(E)
         half = E // 2
         u_pol = actor(x0[:half])
-        u_pol = u_pol + self.cfg.pev.action_noise * torch.randn(u_pol.shape, generator=self.gen, dtype=u_pol.dtype)
+        u_pol = u_pol + self.pev_cfg.action_noise * torch.randn(u_pol.shape, generator=self.gen, dtype=u_pol.dtype)
         u0 = torch.cat(
             [torch.maximum(torch.minimum(u_pol, self.u_bound), -self.u_bound), self._uniform(E - half, self.u_bound)]
         )
@@ -275,7 +283,7 @@ class MonteCarloReturns:
         policy's (plus N(0, constraint.action_noise) with ``noise``), appended to the constraint buffer
         state-major (a state's episodes side by side, so that a partial overwrite keeps both). Returns the
         episodes (adversary-major, S * N) and J_c at their starts, (S * N,) adversary-major."""
-        c, N = self.cfg.constraint, x0.shape[0]
+        c, N = self.constraint_cfg, x0.shape[0]
         advs = adversaries(c.adversary, actor, disturbance, self.w_bound)
         xs = x0.repeat(len(advs), 1)  # adversary-major
         u0 = actor(xs)
@@ -294,15 +302,15 @@ class MonteCarloReturns:
 
     def evaluate(self, critic, opt, actor, disturbance) -> PEVResult:
         """PEV on every stored value episode (``evaluate_on_episodes``)."""
-        p = self.cfg.pev
+        p = self.pev_cfg
         return evaluate_on_episodes(
             critic,
             opt,
             self.values.all(),
             actor=actor,
             disturbance=disturbance,
-            gamma=self.cfg.problem.gamma,
-            lam=self.cfg.returns.lam,
+            gamma=self.problem_cfg.gamma,
+            lam=self.settings.lam,
             eps=p.eps,
             max_iters=p.max_iters,
             steps_per_iter=p.steps_per_iter,
@@ -313,10 +321,10 @@ class MonteCarloReturns:
     def fit_jc(self, net, opt, steps: int, episodes: TensorDict | None = None) -> tuple[float, float]:
         """Fit the J_c network to the CBF aggregates of the stored constraint episodes (or of ``episodes``),
         ``steps`` Adam steps (eqs. (63), (65)). Returns (mean abs error after the fit, max target)."""
-        c = self.cfg.constraint
+        c = self.constraint_cfg
         roll = constraint_windows(self.constraints.all() if episodes is None else episodes, self.box, c.n_c)
         target = safe_cost(roll.h0, roll.h_seq, c.gamma_c, c.temperature, c.tolerance)  # eq. (64)
-        size = self.cfg.pev.minibatch if c.minibatch is None else c.minibatch
+        size = self.pev_cfg.minibatch if c.minibatch is None else c.minibatch
         batches = minibatches(target.shape[0], steps, size, self.gen)
         mae = fit_constraint_cost(net, opt, roll, target, batches=batches, expectile=c.expectile)
         return mae, float(target.max())
