@@ -220,7 +220,7 @@ def load_or_collect(cfg: Config, plant, out: Path | None, *, progress: bool = Fa
         return data, _buffer_budget(data, attrs, None, "collected")
     meter = plant if isinstance(plant, PlantMeter) else PlantMeter(plant)
     with meter.phase("buffer"):
-        data = collect(meter, cfg, np.random.default_rng(cfg.seed), progress=progress)
+        data = collect(meter, cfg.data, np.random.default_rng(cfg.seed), problem=cfg.problem, progress=progress)
     plant_seconds = meter.count("buffer")["seconds"]
     if out is not None:
         save_h5(
@@ -360,7 +360,7 @@ def refine(cfg: Config, plant, sadp, out: Path, *, progress: bool = False) -> di
         load_file_policy(out / SADP_POLICY_FILE),
         np.array([cfg.problem.x0]),
         cfg.eval_steps,
-        cfg=cfg,
+        problem=cfg.problem,
         disturbance=make_process(DisturbanceSpec(kind="none"), None),
         rng=np.random.default_rng(cfg.seed),
     )
@@ -400,7 +400,7 @@ def evaluate_run(cfg: Config, plant, out: Path, sadp=None) -> dict:
             policy,
             x0,
             cfg.eval_steps,
-            cfg=cfg,
+            problem=cfg.problem,
             disturbance=make_process(spec, fn),
             rng=np.random.default_rng(cfg.seed),
         )

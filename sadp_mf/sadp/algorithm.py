@@ -92,8 +92,8 @@ class SADP:
     def __init__(self, cfg: Config, data: TensorDict, *, dynamics: nn.Module | None = None, plant: Plant | None = None):
         self.cfg = cfg
         self.gen = torch.Generator().manual_seed(cfg.seed)
-        self.box = make_box(cfg)
-        self.utility = make_utility(cfg)
+        self.box = make_box(cfg.problem)
+        self.utility = make_utility(cfg.problem)
         net = cfg.networks
         x_scale = torch.tensor(
             [max(abs(lo), abs(hi)) for lo, hi in zip(cfg.problem.omega_low, cfg.problem.omega_high, strict=True)]
@@ -120,7 +120,16 @@ class SADP:
         self.returns: MonteCarloReturns | None = None  # the Monte-Carlo-return mode's episodes and fits
         if self.monte_carlo_targets:  # closed loops from x0 and constraint states (selection, screen) on the plant
             self.returns = MonteCarloReturns(
-                cfg, plant, make_utility(cfg), self.box, u_bound=self.u_bound, w_bound=self.w_bound, gen=self.gen
+                cfg.returns,
+                plant,
+                make_utility(cfg.problem),
+                self.box,
+                constraint=cfg.constraint,
+                pev=cfg.pev,
+                problem=cfg.problem,
+                u_bound=self.u_bound,
+                w_bound=self.w_bound,
+                gen=self.gen,
             )
         self.dynamics = dynamics
         self.n_p = cfg.pev.n_p if cfg.pev.n_p is not None else mc_horizon(cfg.problem.gamma, cfg.pev.mc_tolerance)
@@ -146,7 +155,8 @@ class SADP:
         self.multipliers = torch.zeros(0, dtype=DTYPE)  # lambda_k of pim.method lagrangian, one per constraint state
         self.jc_fitted = not self.source.given and self.constrained  # the J_c network is used
         self.jc_fit = ConstraintFit(
-            cfg,
+            cfg.constraint,
+            cfg.problem.gamma,
             self.source,
             self.utility,
             self.box,
