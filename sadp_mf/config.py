@@ -316,14 +316,15 @@ class ConstraintConfig(_Section):
 
 
 class PIMConfig(_Section):
-    """The trust-region constrained policy improvement, eqs. (24)-(29), (47)-(59), and the disturbance update."""
+    """The constrained policy improvement, eqs. (24)-(29), (47)-(59) (or its state-wise Lagrangian), and the
+    disturbance update."""
 
     method: Literal["trust_region", "lagrangian", "gradient"] = "trust_region"
     """trust_region: SADP's constrained PIM, the paper's dual step (58)-(59); lagrangian: problem (47) with one
     multiplier per constraint state, solved by Adam on its augmented Lagrangian (sadp/improvement.py); gradient:
     plain gradient descent on the critic with no state constraint (the game-based ADHDP baseline of ref. [55])."""
     actor_lr: PositiveFloat = 1e-3
-    """Adam learning rate of the actor with method gradient."""
+    """Adam learning rate of the actor with methods gradient and lagrangian."""
     actor_steps: PositiveInt = 20
     """Adam steps of the actor per PI iteration with methods gradient and lagrangian."""
     penalty: PositiveFloat = 100.0

@@ -113,7 +113,7 @@ class SADP:
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.pev.lr, fused=True)
         self.jc_opt = torch.optim.Adam(self.jc_net.parameters(), lr=cfg.constraint.lr, fused=True)
         self.dist_opt = torch.optim.Adam(self.disturbance.parameters(), lr=cfg.pim.disturbance_lr, fused=True)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.pim.actor_lr, fused=True)  # ADHDP only
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.pim.actor_lr, fused=True)  # ADHDP, lagrangian
 
         self.source = make_source(cfg.mode, cfg.training.targets, dynamics, plant)  # the mode, read here only
         self.monte_carlo_targets = isinstance(self.source, PlantSource)
@@ -463,7 +463,7 @@ class SADP:
             pim, self.multipliers = improve_by_lagrangian(
                 self.actor, self.actor_opt, states, objective=objective, constraint=constraint,
                 multipliers=self.multipliers, steps=cfg.pim.actor_steps, penalty=cfg.pim.penalty,
-                proximal=cfg.pim.proximal, settings=self.trust_region,
+                proximal=cfg.pim.proximal, settings=self.trust_region, constraint_now=constraint_now,
             )  # fmt: skip
         else:
             pim = improve_policy(

@@ -268,6 +268,7 @@ def improve_by_lagrangian(
     proximal: float,
     settings: TrustRegion,
     reach: float = 0.02,
+    constraint_now: torch.Tensor | None = None,
 ) -> tuple[PIMLog, torch.Tensor]:
     """Problem (47) with one constraint per constraint state, g_k = J_c(x_k) - bound_k <= 0, by its augmented
     Lagrangian (Powell-Hestenes-Rockafellar) with the trust region (27) as the penalty `proximal` * D(u, u_i),
@@ -287,18 +288,21 @@ def improve_by_lagrangian(
         multipliers: lambda at the constraint states, (S,) (>= 0); penalty: rho (1 / h units^2); proximal: the
             weight of D (1 / rad^2); settings: the trust region's delta, backtracks and ratio (the move is
             shortened until D <= delta, eq. 27); reach: the states more than `reach` below their bound with
-            lambda_k = 0 are left out of the Adam steps (h units).
+            lambda_k = 0 are left out of the Adam steps (h units); constraint_now: ``constraint(actor, None)`` at
+            u_i if the caller has already computed it.
 
     Returns:
         the log (pieces: the states with lambda > 0 after the update), and the updated multipliers (S,).
     """
     params = [p for p in actor.parameters()]
     delta, backtracks, backtrack_ratio = settings.delta, settings.backtracks, settings.backtrack_ratio
-    theta_start = flat_params(actor)
+    theta0 = flat_params(actor)
     with torch.no_grad():
         u_old = actor(states)
         objective0 = float(objective(actor))
-        g0 = constraint(actor, None) if multipliers.numel() else multipliers
+        g0 = multipliers if not multipliers.numel() else constraint_now
+        if g0 is None:
+            g0 = constraint(actor, None)
     c0 = float(g0.max()) if g0.numel() else -1.0
     # the states whose term can be non-zero within this PIM: lambda_k > 0, or g_k within `reach` of the bound (a
     # term is zero while lambda_k + rho g_k <= 0); the others' J_c is not evaluated in the Adam steps
@@ -314,7 +318,7 @@ def improve_by_lagrangian(
             p.grad = gp
         opt.step()
     # the trust region (27) as the paper's: the Adam steps' move theta - theta_0 shortened until D <= delta
-    theta0, theta1 = theta_start, flat_params(actor)
+    theta1 = flat_params(actor)
     fraction, shortened = 1.0, 0
     with torch.no_grad():
         while True:
