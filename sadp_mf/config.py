@@ -173,10 +173,8 @@ class NetworksConfig(_Section):
     constraint_features: Literal["linear", "quadratic"] = "linear"
     """Inputs of the constraint-cost network's hidden layer."""
     constraint_head: Literal["value", "sequence"] = "value"
-    """Output of the constraint-cost network: J_c itself, or the rollout's h(x_{t+1}) .. h(x_{t+N_c}) from which
-    J_c is computed by the CBF aggregate (the max over the horizon is then exact; h's own kinks, |psi| and the
-    switch between psi and r, stay the net's to learn; see nets.py). Only the model-free mode fits the network
-    (model-based and with pim.method: gradient it has no effect). Needs constraint.expectile 0.5."""
+    """Output of the constraint-cost network: J_c itself, or the rollout's h(x_{t+1}) .. h(x_{t+N_c}) aggregated
+    into J_c (nets.py; needs constraint.expectile 0.5). Model-free only; no effect with pim.method: gradient."""
     actor: list[PositiveInt] = [16]
     """Hidden widths of the actor u(x), eq. (46)."""
     actor_activation: Literal["tanh", "relu", "elu", "softplus"] = "relu"
@@ -193,8 +191,7 @@ class NetworksConfig(_Section):
     dynamics_members: PositiveInt = 3
     """Members of the learned dynamics ensemble."""
     constraint_dtype: Literal["float32", "float64"] = "float32"
-    """Precision of the constraint-cost network (model-free; its inputs and outputs stay float64): its fit is
-    compute-bound, 1.4-2x faster per step in float32, and its error (~0.01) is far above float32's resolution."""
+    """Precision of the constraint-cost network (model-free; its inputs and outputs stay float64)."""
     dynamics_dtype: Literal["float32", "float64"] = "float32"
     """Precision of the learned dynamics ensemble (model-free; it predicts the float64 state's change)."""
 
@@ -247,50 +244,36 @@ class ConstraintConfig(_Section):
     temperature: PositiveFloat = 0.002
     """tau of the log-sum-exp bound of the max over the horizon in J_c."""
     adversary: Literal["extremes", "opposing", "learned"] = "extremes"
-    """Disturbance of the J_c rollouts, J_c the max over them: extremes (w = +omega_m and w = -omega_m held over
-    the horizon, two rollouts; a heuristic worst case with the policy in the loop), opposing (w = -omega_m
-    sign(u), fights the rudder) or the learned disturbance policy (eq. 60)."""
+    """Disturbance of the J_c rollouts, J_c the max over them: extremes (w = +omega_m and w = -omega_m held, two
+    rollouts), opposing (w = -omega_m sign(u), against the rudder) or learned (the disturbance policy, eq. 60)."""
     action_noise: Annotated[float, Field(ge=0)] = 0.05
     """Std (rad) of the noise on the policy's action in the J_c network's training tuples (model-free)."""
     tolerance: Annotated[float, Field(gt=-1, lt=1)] = 0.0
-    """The PIM keeps J_c <= tolerance (h units, 1 = the whole box half-width) at the constraint states (see
-    admission), J_c being the CBF condition of the box tightened to h <= tolerance (see sadp/constraint.py).
-    Negative: a safety margin (-0.02 is 0.007 rad inside the box), e.g. for the learned J_c's error; positive: a
-    slight violation is tolerated."""
+    """The PIM keeps J_c <= tolerance at the constraint states, J_c written for the box tightened to h <= tolerance
+    (h units, 1 = the box's half-width). Negative: a margin inside the box (-0.02: 0.007 rad); positive: a violation."""
     admission: float | None = None
     """A pool state becomes a constraint state if the initial policy's J_c there is <= admission (None: the
-    tolerance; it must be >= the tolerance, and above it only with the ratchet). Above the tolerance, the ratchet
-    holds it at its current J_c: with a negative tolerance, states near the edge of the viable set (where the
-    policy must brake hard) are still constrained."""
+    tolerance); it must be >= the tolerance, and above it only with the ratchet (which holds such a state)."""
     ratchet: bool = True
-    """A constraint state whose current J_c is above the tolerance is held to its current J_c (it may not get
-    worse) instead of the tolerance: the learned J_c's error then pins a state instead of forcing recovery steps
-    that chase the network's noise. Off: every state is held to the tolerance (recovery when one exceeds it)."""
+    """A constraint state whose current J_c is above the tolerance is held to that J_c (it may not get worse) instead
+    of the tolerance. Off: every state is held to the tolerance (a recovery step when one exceeds it)."""
     ratchet_slack: Annotated[float, Field(ge=0)] = 0.0
     """How much a state held by the ratchet may rise in one PIM (h units): room for the second-order rise of a
     step along many pinned states at once. It can accumulate over iterations (at most pi_iterations times)."""
     ratchet_ceiling: Annotated[float, Field(ge=0)] | None = None
-    """If set, the slack stops where a state's J_c would pass its J_c under the initial policy (by rollouts, at
-    admission; at least the tolerance) plus this: the slack no longer accumulates without limit. A state already
-    above its ceiling is held where it is (never pushed down) with ceiling_by: network, pushed back with
-    ceiling_by: rollouts. None: no ceiling."""
+    """Stops the ratchet's slack at a state's J_c under the initial policy (by rollouts at admission, at least the
+    tolerance) plus this (h units), checked as ceiling_by says; needs the ratchet. None: no ceiling."""
     ceiling_by: Literal["network", "rollouts"] = "network"
-    """How the ceiling is checked: the J_c network's value at the current policy (a state above it is held), or
-    N_c-step rollouts of the current policy through the mode's source (the learned model model-free) from every
-    constraint state each PI iteration, a state above it getting a bound up to ratchet_slack below its current
-    J_c (pushed back): the network's refit error can then not walk the bound up."""
+    """How ratchet_ceiling is checked: network (the J_c network's value; a state above its ceiling is held), or
+    rollouts (N_c-step rollouts through the mode's source each PI iteration; such a state is pushed back)."""
     lr: PositiveFloat = 2e-3
     """Adam learning rate alpha_s of the constraint-cost network."""
     fit_active_share: Annotated[float, Field(ge=0, le=1)] = 0.0
     """Share of the constraint states in the J_c network's training tuples taken as those nearest their bound
-    (largest J_c - bound) at the last PIM, the rest drawn uniformly (model-free): the pieces that decide the
-    PIM constraint, where the network's error is exploited. 0: uniform. Only the model-free mode fits the
-    network; model-based, this and expectile have no effect."""
+    (largest J_c - bound) at the last PIM, the rest uniform; 0: all uniform. Model-free only; needs the ratchet."""
     expectile: Annotated[float, Field(ge=0.5, lt=1)] = 0.5
-    """Expectile tau of the constraint-cost network's fit (model-free): its squared error weighs tau where the
-    network is below its rollout target (under-estimates J_c: the unsafe side) and 1 - tau above. 0.5: least
-    squares. Above it the network errs high where it cannot fit the targets, and the PIM cannot exploit those
-    errors to cut the braking at the edge of the viable set."""
+    """Expectile tau of the J_c network's fit (model-free only): its squared error weighs tau where the network is
+    below its target (unsafe), 1 - tau above. 0.5: least squares (networks.constraint_head: sequence needs it)."""
 
     @model_validator(mode="after")
     def _admission_above_tolerance(self):
@@ -320,9 +303,8 @@ class PIMConfig(_Section):
     disturbance update."""
 
     method: Literal["trust_region", "lagrangian", "gradient"] = "trust_region"
-    """trust_region: SADP's constrained PIM, the paper's dual step (58)-(59); lagrangian: problem (47) with one
-    multiplier per constraint state, solved by Adam on its augmented Lagrangian (sadp/improvement.py); gradient:
-    plain gradient descent on the critic with no state constraint (the game-based ADHDP baseline of ref. [55])."""
+    """trust_region: SADP's constrained PIM, the paper's dual step (58)-(59); lagrangian: problem (47) by Adam on its
+    augmented Lagrangian, a multiplier per constraint state; gradient: no constraint (ADHDP baseline, ref. [55])."""
     actor_lr: PositiveFloat = 1e-3
     """Adam learning rate of the actor with methods gradient and lagrangian."""
     actor_steps: PositiveInt = 20
@@ -349,25 +331,19 @@ class PIMConfig(_Section):
     disturbance_steps: PositiveInt = 20
     """Ascent steps of the disturbance network per PI iteration."""
     constraint_margin: Annotated[float, Field(ge=0)] = 0.005
-    """Each linearised piece of the PIM constraint must satisfy c_k + b_k'Delta <= -margin_k (h units), margin_k
-    = min(constraint_margin, a quarter of what the trust region can do to piece k): steps along an active
-    constraint aim inside it, so that its curvature does not make every line-search step infeasible. If only the
-    margins make the subproblem infeasible, it is solved without them."""
+    """Each linearised PIM piece must satisfy c_k + b_k'Delta <= -min(constraint_margin, a quarter of what the trust
+    region can do to piece k) (h units); if the margins alone make the subproblem infeasible, it is solved without."""
     pieces: PositiveInt = 32
     """The max over the constraint states is linearised by its nearly active pieces, at most this many (1: by the
     current maximiser alone, the plain CPO step)."""
     piece_window: Annotated[float, Field(ge=0)] = 0.02
     """States whose J_c is within this (h units) of the max are the nearly active pieces."""
     cut_rounds: Annotated[int, Field(ge=0)] = 0
-    """Cutting-plane rounds of the bundle: the states that end above their bound at the proposed step (pieces
-    outside the bundle that rise at first order) join it, up to `pieces` per round, and the subproblem is solved
-    again. 0: the bundle of the nearly active pieces only."""
+    """Cutting-plane rounds: the states that end above their bound at the proposed step join the bundle (up to
+    `pieces` per round) and the subproblem is solved again. 0: the bundle of the nearly active pieces only."""
     newton: bool = False
-    """From a feasible point, shorten the step to the minimum of the objective's quadratic model along it (its
-    curvature from the critic by a double-backward pass) before the line search: the trust region bounds the
-    step instead of fixing its length at delta, so that the iterates can converge instead of circling the optimum
-    (needed on the LQR oracle; on the constrained AUV it trades safety at the kernel's edge for cost:
-    docs/results.md). Off: the paper's step to the trust region's boundary."""
+    """From a feasible point, shorten the step to the minimum of the objective's quadratic model along it (curvature
+    by a double-backward pass through the critic) before the line search. Off: the step to the trust region's edge."""
     max_infeasible: PositiveInt = 10
     """Consecutive infeasible (recovery) PIM steps that stop the run as diverged."""
 
@@ -379,13 +355,11 @@ class RefineConfig(_Section):
     trajectories (method trajectories) or the policy's own closed-loop cost minimised (closed_loop)."""
 
     method: Literal["closed_loop", "trajectories"] = "closed_loop"
-    """closed_loop: the policy's own closed-loop cost minimised with J_c held by a penalty; trajectories: an actor
-    fitted to open-loop optimal trajectories in a tightened box, tightened further where its closed loop's J_c
-    ends above its bound (sadp/refine.py)."""
+    """closed_loop: the policy's closed-loop cost minimised, J_c held by a penalty; trajectories: an actor fitted to
+    open-loop optimal trajectories in a tightened box, tightened further where its closed loop ends above its bound."""
     steps: Annotated[int, Field(ge=0)] = 0
-    """closed_loop: loss evaluations (a forward and backward pass each, L-BFGS's line searches' included);
-    trajectories: iLQR iterations at most of each round's trajectories (each start stops when converged).
-    0: off (the returned policy is SADP's)."""
+    """closed_loop: loss evaluations (a forward and backward pass each, line searches included); trajectories: iLQR
+    iterations at most per round (each start stops when converged). 0: off (the returned policy is SADP's)."""
     margin: PositiveFloat = 0.005
     """trajectories: the box of a start's trajectory is tolerance - margin, lowered by margin each round its
     closed loop ends above its bound (h units)."""
@@ -403,10 +377,8 @@ class RefineConfig(_Section):
     """closed_loop: weight of sum_x relu(J_c(x) - bound(x))^2 over the constraint states; trajectories: of
     sum_t relu(h(x_t) - level)^2 in each trajectory's problem."""
     dtype: Literal["float32", "float64"] = "float32"
-    """Precision of the refinement's rollouts (the actor, the model, the adversaries); the refined actor is
-    returned in the learner's precision, and the report's costs and constraint states are the learner's own
-    model's in its own. float32 ran the J_c rollouts 1.7 times faster; its error (1e-7) is far below the
-    constraint's resolution."""
+    """Precision of the refinement's rollouts (the actor, the model, the adversaries); the refined actor is returned,
+    and the report is computed by the learner's own model, in the learner's precision."""
     reselect: PositiveInt = 10
     """closed_loop: the penalised states are re-chosen every ``reselect`` L-BFGS iterations (a round of at least
     two; its history is kept across rounds unless one makes no progress, see sadp/refine.py)."""
@@ -420,10 +392,8 @@ class RefineConfig(_Section):
     states_file: str | None = None
     """A .npy file of initial states (N, n) to refine over instead (a user's own operating states)."""
     active: PositiveFloat = 0.03
-    """closed_loop: only the constraint states with J_c above bound - active are penalised, re-chosen as ``reselect``
-    says (the others add no gradient while they stay below their bound); between the rounds that look at every
-    state (each fifth), only the states found within 4 * active of their bound then are looked at. The report
-    counts the states above their bound over all of them."""
+    """closed_loop: only the constraint states with J_c above bound - active (h units) are penalised, re-chosen every
+    ``reselect``; every fifth round scans all states, the others those then within 4 * active of their bound."""
     gamma_c: Annotated[float, Field(gt=0, le=1)] | None = None
     """The CBF decay of the refinement's J_c (constraint.py); None: constraint.gamma_c. 1 asks only that every
     step of the horizon stays in the tightened box; below 1 the approach to it is slowed to that rate per step."""
@@ -431,10 +401,8 @@ class RefineConfig(_Section):
     """The log-sum-exp temperature of the refinement's J_c (constraint.py; it exceeds the max over the horizon by
     at most temperature * log N_c, a margin in h units); None: constraint.temperature."""
     tolerance: Annotated[float, Field(le=0)] | None = None
-    """The refinement's tightened box: its J_c is written for h <= tolerance (constraint.py) and bounded by it
-    where the returned policy's own J_c is below it; None: constraint.tolerance. Model-free, constraint.tolerance
-    is a margin for the J_c network's error; the refinement's J_c is the learned model's rollouts themselves,
-    which may need less (0 in the experiments, docs/results.md)."""
+    """The refinement's tightened box (h units, <= 0): its J_c is written for h <= tolerance and bounded by it where
+    the returned policy's own J_c is below it (constraint.py). None: constraint.tolerance."""
 
 
 class ReturnsConfig(_Section):
@@ -443,22 +411,19 @@ class ReturnsConfig(_Section):
     buffers and reused across PI iterations (sadp/returns.py). No effect in the other modes."""
 
     episodes: PositiveInt = 256
-    """Value episodes per PI iteration, each started at a fresh state drawn uniformly in Omega (where D_M's
-    episodes start); the first input is exploratory (half the policy's plus noise pev.action_noise, half uniform
-    in the input and disturbance bounds, as D_M's), then the policy pair (u_i, w_i) in closed loop."""
+    """Value episodes per PI iteration, each from a fresh state uniform in Omega: an exploratory first input
+    (half the policy's plus pev.action_noise, half uniform in the input and disturbance bounds), then (u_i, w_i)."""
     episode_steps: Annotated[int, Field(ge=2)] = 30
     """Control steps T of a value episode; its tail beyond T is bootstrapped with the critic."""
     lam: Annotated[float, Field(ge=0, le=1)] = 0.9
-    """lambda of the lambda-returns of the critic's targets (1: the discounted sum over the episode plus the
-    critic's bootstrap gamma^(T - t) V(x_T); 0: one-step TD). The bootstraps use the current policy pair and the
-    critic of the previous inner iteration, recomputed in every inner iteration (eq. (44))."""
+    """lambda of the critic's lambda-return targets (1: the discounted sum plus gamma^(T - t) V(x_T); 0: one-step TD),
+    recomputed every inner iteration with the current policy pair and the previous inner iteration's critic (eq. 44)."""
     capacity: PositiveInt = 1024
     """Value episodes the replay buffer holds (episodes * the PI iterations kept); when full, the oldest are
     overwritten first."""
     constraint_episodes: PositiveInt = 128
-    """Constraint states per PI iteration from which an episode runs under each constraint adversary (the
-    disturbance held at +omega_m and at -omega_m), N_c steps, the first input the policy's plus noise
-    constraint.action_noise: the J_c network's targets (eq. (64) in the form of constraint.py)."""
+    """Constraint states per PI iteration from which an N_c-step episode runs with w held at +omega_m and at
+    -omega_m, the first input the policy's plus constraint.action_noise: the J_c network's targets (eq. (64))."""
     constraint_capacity: PositiveInt = 2048
     """Constraint episodes the second replay buffer holds (2 * constraint_episodes * the PI iterations kept, and
     at the start the newest of the pool's episodes under the initial policy); oldest overwritten first."""
@@ -472,30 +437,16 @@ class TrainingConfig(_Section):
     pi_iterations: PositiveInt = 40
     """i_N, the cap on policy iterations."""
     select: Literal["last", "model_cost"] = "last"
-    """The policy the run returns: the last iterate (Algorithm 1), or the iterate (the initial policy included)
-    with the lowest discounted nominal cost from problem.x0 over eval_steps predicted by the learner's own source
-    (eq. (67) model-based, the learned model or the plant rollouts of the model-free targets), among those whose
-    predicted trajectory stays in the box and whose PIM ended feasible. The iterates oscillate by several per
-    cent late in a run; this is early stopping on the learner's own prediction of the objective."""
+    """The returned policy: last (Algorithm 1) or model_cost, the iterate (initial policy included) of lowest discounted
+    cost from x0 over eval_steps by the learner's own source, among those feasible and predicted to stay in the box."""
     select_screen_steps: PositiveInt | None = None
-    """With select: model_cost, an iterate is selected only if, by the learner's own source (eq. (67), the
-    learned model, or the plant with monte_carlo targets), its closed loop under w = +omega_m and under
-    w = -omega_m held for this many steps stays in the box from every constraint state from which the initial
-    policy's does: a robust-safety screen of the returned policy. The candidates are screened at the end of the
-    run, cheapest first, until one passes (the initial policy passes by construction); if none does, the one
-    that loses the fewest states is returned and metrics.json's selection_screen says so. None: no screen."""
+    """select: model_cost only: the cheapest candidate whose closed loop (the learner's source, w = +omega_m and
+    -omega_m held this many steps) keeps every constraint state the initial policy keeps is returned. None: off."""
     threads: PositiveInt = 1
-    """Torch threads of the learner (and of the whole run's torch work). Its tensors are small (batches of a few
-    thousand rows through 16-64-unit layers), where a second thread costs more in synchronisation than it saves
-    (docs/design.md). The MuJoCo rollout pool has its own, ``data.threads``."""
+    """Torch threads of the learner and of the whole run's torch work; the MuJoCo rollout pool has ``data.threads``."""
     constraint_worker: bool = False
-    """Model-free: fit the J_c network (its rollout targets through the learned model and its Adam steps) in a
-    worker process while PEV runs, on a second core: the fit reads the policy, not the critic. The run is bit
-    for bit the same as without the worker (every random number is drawn by the learner). No effect with
-    targets: monte_carlo (the fit's rollouts are on the plant, which the worker has not), model-based or with
-    pim.method: gradient (no J_c network is fitted). What it gains depends on what a second core adds
-    (``sadp-mf bench --only pi_iteration``; docs/design.md). Left out of the config digest (RESULT_NEUTRAL): a
-    run can be resumed, or reused by compare, with it switched."""
+    """Fit the J_c network in a worker process while PEV runs (model-free with learned_dynamics targets, pim.method not
+    gradient; else no effect). Bit for bit the same run: left out of the digest (resume or compare with it switched)."""
     min_pi_iterations: Annotated[int, Field(ge=0)] = 5
     """Iterations run before the convergence test may stop the loop."""
     delta_v_eps: PositiveFloat = 1e-6
@@ -505,20 +456,15 @@ class TrainingConfig(_Section):
     initial_q_scale: PositiveFloat = 30.0
     """The initial admissible policy is a saturated LQR of an identified linear model with Q scaled by this."""
     initial_gain: list[list[float]] | None = None
-    """The gain K (m rows of n) of a given initial law u = u_bar tanh(-K x / u_bar) instead of the LQR of a linear
-    model (an operator's brake; needed with targets: monte_carlo, which has no model to design one from). None:
-    the LQR gain of initial_q_scale."""
+    """The gain K (m rows of n) of a given initial law u = u_bar tanh(-K x / u_bar), an operator's brake (required with
+    targets: monte_carlo). None: the LQR gain of a linear model with Q scaled by initial_q_scale."""
     constraint_pool: PositiveInt = 4096
     """States drawn inside the box to find the constraint states (those the initial policy keeps safe)."""
     pool_states: Literal["buffer", "omega"] = "buffer"
-    """Where the pool is drawn: the buffer's states inside the box, or uniformly over Omega inside the box. The
-    pool's states are query points of the mode's source (model-free: the learned model is rolled out from them,
-    as from the PIM's states), so they need not be visited; the buffer is thin where the damping pulls r back
-    (at r > 0.30 about 6x below uniform on the paper experiment), the very states that must brake at once."""
+    """Where the constraint pool is drawn inside the box: buffer (D_M's states) or omega (uniformly over Omega; required
+    with targets: monte_carlo). The pool's states are query points of the mode's source: they need not be visited."""
     pool_edge_fraction: Annotated[float, Field(ge=0, le=1)] = 0.0
-    """Share of the pool drawn from the states near the box's boundary (h(x) > -pool_edge_width), the rest
-    uniformly: where the viable set is thin (|r| near its bound) a uniform pool has few states, and the J_c
-    network, fitted half on constraint states, is least accurate."""
+    """Share of the pool drawn near the box's boundary (h(x) > -pool_edge_width), the rest uniformly; 0: none."""
     pool_edge_width: Annotated[float, Field(gt=0, le=1)] = 0.05
     """Width (h units) of the boundary layer of pool_edge_fraction."""
     initial_fit_steps: PositiveInt = 800
