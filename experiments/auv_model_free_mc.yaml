@@ -2,8 +2,6 @@
 # aggregates of on-policy episodes on the MuJoCo plant, kept in bounded replay buffers (sadp/returns.py). No learned
 # model, no analytic model, no refinement (it differentiates through a model).
 name: auv_model_free_mc
-seed: 0
-mode: model_free
 
 training:
   targets: monte_carlo
@@ -11,7 +9,8 @@ training:
                                # one from): round numbers of the order of the LQR gains of the other modes
                                # (Q x 100 on eq. (67): [4.6, 10.5]); the run measures which states it keeps
   pool_states: omega        # constraint states drawn in Omega: an episode can start there (not mid-way in D_M)
-  constraint_pool: 4096     # each pool state costs 2 x 25 plant steps under the initial policy (205k transitions)
+  # constraint_pool stays at the default 4096: each pool state costs 2 x 25 plant steps under the initial policy
+  # (205k transitions)
   select: model_cost        # the iterate of the lowest predicted cost from x0 (the plant's own closed loop here);
                             # no refinement follows, so the iterates' oscillation reaches the deployed policy
 constraint:

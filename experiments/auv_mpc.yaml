@@ -1,30 +1,4 @@
 # Nonlinear MPC baseline on the AUV course dynamics (paper Section V, Fig. 7): CasADi + IPOPT, prediction model
-# eq. (67), the problem of auv_model_based.yaml.
+# eq. (67), the problem of auv_model_based.yaml; the mpc section's defaults (horizon, LQR terminal cost, warm start).
 name: auv_mpc
-seed: 0
 mode: model_based
-
-problem:
-  Q: [0.5, 1.0]            # eq. (3), diag(Q)
-  R: [1.0]                 # eq. (3)
-  beta: 0.014              # eq. (3)
-  # The paper does not state the discount. With gamma = 0.95 the unconstrained optimum from x0 overshoots to
-  # psi = -0.45 (measured: -0.450 on the MuJoCo plant, -0.458 on eq. 67), so the state constraint |psi| <= 0.348
-  # is active -- the case the paper is about. With gamma >= 0.98 the optimum stays inside the box by itself.
-  gamma: 0.95
-  input_bound: [0.79]      # |u| <= 0.79 rad = 45 deg
-  omega_max: 0.05          # |w| <= omega_m, bound of the disturbance policy
-  state_constraints:       # |x_i| <= 0.348 rad (rad/s) = 20 deg
-    - {name: psi, index: 0, bound: 0.348, kind: hard}
-    - {name: r, index: 1, bound: 0.348, kind: hard}
-  x0: [0.3, -0.3]
-  omega_low: [-0.348, -0.348]
-  omega_high: [0.348, 0.348]
-
-mpc:
-  horizon: 60              # prediction horizon N (control steps)
-  terminal_cost: lqr       # gamma^N x_N' P x_N, P the discounted LQR of eq. (67) linearised
-  max_iter: 200            # IPOPT iterations per control step
-  warm_start: true         # previous solution shifted by one step (primal and dual)
-
-eval_steps: 300

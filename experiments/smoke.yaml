@@ -1,7 +1,5 @@
 # The paper experiment shrunk to run in seconds: for tests and CI. Same problem, tiny buffer and budgets.
 name: smoke
-seed: 0
-mode: model_free
 data:
   transitions: 2000
   episode_steps: 10
@@ -9,7 +7,7 @@ data:
   threads: 1
 eval_steps: 60
 eval_gap_states: 0        # the gap over states (NLP references, the kernel) is tested on its own
-dynamics: {steps: 200, batch: 256}
+dynamics: {steps: 200}
 pev: {max_iters: 3, steps_per_iter: 20, minibatch: 256}
 constraint: {steps: 40, warmup_steps: 100}
 pim: {disturbance_steps: 5}
