@@ -95,3 +95,29 @@ def test_multiplier_update_and_trust_region_of_one_pim():
     torch.testing.assert_close(new, (lam + 50.0 * g1).clamp(min=0.0))
     assert 0 < log.distance <= delta * (1 + 1e-9) and log.step_size < 1.0  # shortened into the trust region
     assert float(new[3]) == 0.0
+
+
+def test_descent_shortens_a_move_that_ends_uphill_until_the_lagrangian_falls():
+    # min (theta - 1)^2 from theta = 0.9 by one Adam step of lr 0.5: it overshoots to theta = 1.4, uphill of the
+    # start; without descent the move is kept (D within a loose trust region), with it shortened to a theta
+    # where the objective is below its start (no constraint piece: the augmented Lagrangian is the objective)
+    x = torch.ones(4, 1, dtype=torch.float64)
+
+    def objective(a):
+        return ((a(x) - 1.0) ** 2).mean()
+
+    def constraint(a, index):
+        return torch.zeros(0, dtype=torch.float64)
+
+    thetas = {}
+    for descent in (False, True):
+        actor = _Gain(0.9)
+        opt = torch.optim.Adam(actor.parameters(), lr=0.5)
+        log, _ = improve_by_lagrangian(
+            actor, opt, x, objective=objective, constraint=constraint, multipliers=torch.zeros(0, dtype=torch.float64),
+            steps=1, penalty=10.0, proximal=0.0, settings=_settings(delta=10.0), descent=descent,
+        )  # fmt: skip
+        thetas[descent] = float(actor.theta)
+        assert log.objective_after <= log.objective_before or not descent
+    assert (thetas[False] - 1.0) ** 2 > 0.01  # uphill: the move as Adam left it
+    assert (thetas[True] - 1.0) ** 2 < 0.01 and thetas[True] != 0.9  # shortened, not refused

@@ -68,7 +68,7 @@ def _gain(actor) -> np.ndarray:
 
 
 @pytest.mark.parametrize(
-    "method, iterations", [("trust_region", 30), ("lagrangian", 40)]
+    "method, iterations", [("trust_region", 30), ("lagrangian", 30)]
 )  # the paper's PIM with the Newton length; the model-based file's (its actor, its Adam steps)
 def test_policy_iteration_converges_to_the_discounted_lqr(method, iterations):
     torch.set_num_threads(1)

@@ -269,6 +269,7 @@ def improve_by_lagrangian(
     settings: TrustRegion,
     reach: float = 0.02,
     constraint_now: torch.Tensor | None = None,
+    descent: bool = True,
 ) -> tuple[PIMLog, torch.Tensor]:
     """Problem (47) with one constraint per constraint state, g_k = J_c(x_k) - bound_k <= 0, by its augmented
     Lagrangian (Powell-Hestenes-Rockafellar) with the trust region (27) as the penalty `proximal` * D(u, u_i),
@@ -289,7 +290,8 @@ def improve_by_lagrangian(
             weight of D (1 / rad^2); settings: the trust region's delta, backtracks and ratio (the move is
             shortened until D <= delta, eq. 27); reach: the states more than `reach` below their bound with
             lambda_k = 0 are left out of the Adam steps (h units); constraint_now: ``constraint(actor, None)`` at
-            u_i if the caller has already computed it.
+            u_i if the caller has already computed it; descent: the move is shortened also until L without
+            the proximal term is below its value at u_i (else u_i is kept; off only to test it).
 
     Returns:
         the log (pieces: the states with lambda > 0 after the update), and the updated multipliers (S,).
@@ -308,23 +310,31 @@ def improve_by_lagrangian(
     # term is zero while lambda_k + rho g_k <= 0); the others' J_c is not evaluated in the Adam steps
     index = torch.nonzero((multipliers > 0) | (g0 > -reach)).squeeze(-1)
     lam = multipliers[index]
-    for _ in range(steps):
-        loss = objective(actor) + proximal * ((actor(states) - u_old) ** 2).sum(-1).mean()  # eqs. (24), (26)
+
+    def merit(actor: nn.Module) -> torch.Tensor:  # the augmented Lagrangian without the proximal term
+        value = objective(actor)  # eq. (24)
         if index.numel():
             g = constraint(actor, index)
-            loss = loss + ((lam + penalty * g).clamp(min=0.0) ** 2 - lam**2).sum() / (2 * penalty)
+            value = value + ((lam + penalty * g).clamp(min=0.0) ** 2 - lam**2).sum() / (2 * penalty)
+        return value
+
+    with torch.no_grad():
+        merit0 = float(merit(actor))
+    for _ in range(steps):
+        loss = merit(actor) + proximal * ((actor(states) - u_old) ** 2).sum(-1).mean()  # eq. (26)'s D as a penalty
         grads = torch.autograd.grad(loss, params)  # the actor's only: the critic and the J_c network stay as they are
         for p, gp in zip(params, grads, strict=True):
             p.grad = gp
         opt.step()
-    # the trust region (27) as the paper's: the Adam steps' move theta - theta_0 shortened until D <= delta
+    # the trust region (27) as the paper's: the Adam steps' move theta - theta_0 shortened until D <= delta and
+    # until the augmented Lagrangian is below its value at u_i (Adam's path may end uphill: docs/results.md)
     theta1 = flat_params(actor)
     fraction, shortened = 1.0, 0
     with torch.no_grad():
         while True:
             set_flat_params(actor, theta0 + fraction * (theta1 - theta0))
             d = float(((actor(states) - u_old) ** 2).sum(-1).mean())
-            if d <= delta:
+            if d <= delta and not (descent and float(merit(actor)) > merit0):
                 break
             if shortened == backtracks:  # none within the trust region: u_i kept
                 set_flat_params(actor, theta0)
