@@ -42,6 +42,9 @@ def trial_rows(sweep: Path, skip: set[str] = frozenset()) -> list[str]:
         v = json.loads((d / "verify.json").read_text())
         o, m = v["optimality"], json.loads((d / "run" / "metrics.json").read_text())
         own = m.get("optimality_sadp") or {}
+        if (d / "verify_sadp.json").is_file():  # SADP's own over the trial's own states and disturbed runs
+            vs = json.loads((d / "verify_sadp.json").read_text())
+            own = {**vs["optimality"], "failing": f"{vs['violations']} of {vs['states']}"}
         budget = (m.get("plant_budget") or {}).get("transitions")
         rows.append(
             "| "
@@ -56,6 +59,7 @@ def trial_rows(sweep: Path, skip: set[str] = frozenset()) -> list[str]:
                     f"{100 * o['gap_max']:+.1f} %",
                     f"{v['violations']} of {v['states']}",
                     "-" if not own else f"{100 * own['gap_mean']:+.1f} % ({own['states']})",
+                    own.get("failing", "-"),
                     "-" if budget is None else f"{budget:,}",
                 ]
             )
@@ -90,6 +94,7 @@ def block(sweeps: list[Path]) -> str:
         "max",
         "failing (uniform +-0.05)",
         "SADP's own, mean (states)",
+        "SADP's own, failing",
         "plant transitions",
     ]
     per_trial = ["| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |"]

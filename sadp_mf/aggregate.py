@@ -55,11 +55,16 @@ METRICS = (
     Metric("gap_states_mean", "gap over states, mean", percent=True),  # verify --optimality N
     Metric("gap_states_p90", "gap over states, p90", percent=True),
     Metric("failing_states", "failing states", digits=1),  # verify --states N: runs leaving the box
+    Metric("sadp_gap_states_mean", "SADP's own gap over states, mean", percent=True),  # policy_sadp, the same states
+    Metric("sadp_failing_states", "SADP's own failing states", digits=1),  # policy_sadp, verify --states min(N, 1000)
     Metric("seconds_per_pi_iteration", "s per PI iteration"),  # median over the run's PI iterations
     Metric("run_seconds", "run s", digits=1),  # collection (none when shared) to evaluation, this process
 )
 METRIC_KEYS = tuple(m.key for m in METRICS)
-DETERMINISTIC = ("cost_x0", "gap_x0", "gap_states_mean", "gap_states_p90", "failing_states")
+DETERMINISTIC = (
+    "cost_x0", "gap_x0", "gap_states_mean", "gap_states_p90", "failing_states", "sadp_gap_states_mean",
+    "sadp_failing_states",
+)  # fmt: skip
 """The metrics a seed fixes (the timings are not): a resumed sweep's must equal an uninterrupted one's."""
 
 

@@ -3,7 +3,8 @@
 The run is ``sadp_mf.run.run_experiment`` itself (the same directory, files and checks as ``sadp-mf run``), on the
 shared D_M (``data.buffer``) when the trial has one; a run directory left by a killed trial is resumed from its
 checkpoint, a finished one is kept. ``verify_run`` then checks safety over ``verify_states`` disturbed closed
-loops and the gap over ``verify_optimality`` kernel states; its report is DIR/trials/<id>/verify.json. Everything
+loops and the gap over ``verify_optimality`` kernel states; its report is DIR/trials/<id>/verify.json (and SADP's
+own policy's, where a refinement follows it, DIR/trials/<id>/verify_sadp.json, over at most 1000). Everything
 the trial prints, C libraries included, goes to DIR/trials/<id>/trial.log. Nothing here knows about Ray.
 
 A trial's own failure is its result, never an exception: :func:`run_trial` returns a record with status
@@ -36,6 +37,9 @@ from sadp_mf.verify import verify_run
 
 RUN_DIR = "run"
 VERIFY_FILE = "verify.json"
+SADP_VERIFY_FILE = "verify_sadp.json"  # the same for SADP's own policy, where a refinement follows it
+SADP_POLICY = "policy_sadp.safetensors"
+SADP_VERIFY_STATES = 1000  # its disturbed runs: at most these (its safety is not the deployed one's)
 LOG_FILE = "trial.log"
 BUFFER_FILE = "buffer.h5"
 
@@ -89,8 +93,10 @@ def trial_config(resolved: dict, buffer: Path | None) -> Config:
     return config_from_dict(resolved, source="the sweep plan")
 
 
-def summarise(cfg: Config, metrics: dict, report: dict) -> dict:
-    """The trial's numbers (``aggregate.METRICS``) from its metrics.json and its verify report."""
+def summarise(cfg: Config, metrics: dict, report: dict, own: dict | None = None) -> dict:
+    """The trial's numbers (``aggregate.METRICS``) from its metrics.json, its verify report and that of SADP's own
+    policy (``own``: policy_sadp.safetensors; None where the run has no refinement, SADP's own being the
+    deployed one)."""
     j_x0, solved = reference_costs(cfg, np.array([cfg.problem.x0], dtype=np.float64), cfg.eval_steps)
     cost = metrics["closed_loop_discounted"]
     gap = report.get("optimality") or {}
@@ -100,6 +106,8 @@ def summarise(cfg: Config, metrics: dict, report: dict) -> dict:
         "gap_states_mean": gap.get("gap_mean"),  # None: no --verify-optimality, or no state kept the box
         "gap_states_p90": gap.get("gap_p90"),
         "failing_states": report["violations"],
+        "sadp_gap_states_mean": (own or report).get("optimality", {}).get("gap_mean"),
+        "sadp_failing_states": (own or report)["violations"],
         "seconds_per_pi_iteration": metrics["seconds_per_pi_iteration"],
         "run_seconds": metrics.get("run_seconds"),
     }
@@ -107,8 +115,9 @@ def summarise(cfg: Config, metrics: dict, report: dict) -> dict:
     return summary
 
 
-def _verify(run_dir: Path, path: Path, states: int, optimality: int, threads: int) -> dict:
-    """The verify report of this size, from ``path`` if a killed trial had written it already."""
+def _verify(run_dir: Path, path: Path, states: int, optimality: int, threads: int, policy: str | None = None) -> dict:
+    """The verify report of this size (of ``policy``, a policy file of the run, default the deployed one), from
+    ``path`` if a killed trial had written it already."""
     if path.is_file():
         try:
             report = json.loads(path.read_text(encoding="utf-8"))
@@ -117,7 +126,9 @@ def _verify(run_dir: Path, path: Path, states: int, optimality: int, threads: in
                 return report
         except (OSError, UnicodeDecodeError, ValueError, AttributeError):
             pass  # unreadable: verified again
-    report = verify_run(run_dir, states, optimality=optimality, threads=threads, kernel_cache=cache_dir())
+    report = verify_run(
+        run_dir, states, optimality=optimality, threads=threads, kernel_cache=cache_dir(), policy_file=policy
+    )
     text = json.dumps(report, indent=1)
     atomic_write(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
     return report
@@ -166,7 +177,12 @@ def run_trial(
                 notify = lambda msg: print(f"sadp-mf: {msg}", flush=True)  # noqa: E731
                 metrics = run_experiment(cfg, run_dir, resume=resumed, notify=notify)
             report = _verify(run_dir, directory / VERIFY_FILE, verify_states, verify_optimality, threads)
-            summary = summarise(cfg, metrics, report)
+            own = None
+            if (run_dir / SADP_POLICY).is_file():  # SADP's own policy before the refinement, on the same states
+                own_states = min(verify_states, SADP_VERIFY_STATES)
+                own_path = directory / SADP_VERIFY_FILE
+                own = _verify(run_dir, own_path, own_states, verify_optimality, threads, SADP_POLICY)
+            summary = summarise(cfg, metrics, report, own)
             print(f"finished: {json.dumps(summary)}", flush=True)
         except DivergenceError as e:
             status, reason = "diverged", str(e)
