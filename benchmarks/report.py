@@ -1,12 +1,14 @@
-"""Regenerate the headline results: run (or resume) the experiments' sweep, then rewrite the headline blocks of
-README.md and docs/results.md from its files.
+"""Regenerate docs/results.md's tables and figure and the README's headline block from one sweep of the experiments.
 
     python benchmarks/report.py [--out runs/report] [--seeds 0-2] [--cpus 2]
 
-The sweep is ``sadp-mf sweep experiments/auv_model_free.yaml experiments/auv_model_based.yaml --seeds S --out DIR
---verify-states 4000 --verify-optimality 200`` (one trial at a time on --cpus, so that its run times are the
-code's); an existing DIR is resumed (its finished trials kept). The blocks between ``<!-- gap-table -->`` and
-``<!-- /gap-table -->`` are ``headline.py DIR``'s; docs/headline.png is the sweep's figure.
+It runs (or resumes) the sweep, then rewrites from its files the headline blocks of README.md and docs/results.md
+and docs/headline.png. The sweep is ``sadp-mf sweep experiments/auv_model_free.yaml experiments/auv_model_based.yaml
+--seeds S --out DIR --verify-states 4000 --verify-optimality 200`` (one trial at a time on --cpus, so that its run
+times are the code's); an existing DIR is resumed (its finished trials kept). The blocks between
+``<!-- gap-table -->`` and ``<!-- /gap-table -->`` are ``headline.py DIR``'s; docs/headline.png is the sweep's
+figure (DIR/sweep.png). The rest of docs/results.md (how the gap is measured, the note under the headline) is
+written by hand, and docs/experiments.md, the lab notebook of one-off measurements, is not regenerated.
 """
 
 from __future__ import annotations

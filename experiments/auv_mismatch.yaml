@@ -11,7 +11,7 @@ plant:
 training:
   constraint_pool: 16384
   select: model_cost       # the iterate with the lowest predicted cost from x0 (this study's setting; the paper
-                           # experiments return the last, docs/results.md)
+                           # experiments return the last, docs/experiments.md)
 constraint:
   tolerance: -0.02         # margin for the learned J_c's error, as in auv_model_free.yaml
   ratchet_slack: 0.002

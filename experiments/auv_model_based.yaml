@@ -7,20 +7,20 @@ networks:
   actor: [32, 32]          # with the Lagrangian PIM: SADP's own mean gap +3.45 % against +6.34 % for 2-16-1 (seed 0)
 constraint:
   gamma_c: 1.0             # every step in the box: the optimum's J_c is then within its bound at every constraint
-  temperature: 0.0005      # state (at gamma_c 0.3 and 0.002 it is above at 875 of 3222, docs/results.md)
+  temperature: 0.0005      # state (at gamma_c 0.3 and 0.002 it is above at 875 of 3222, docs/experiments.md)
 pim:
   method: lagrangian       # one multiplier per constraint state: SADP's own mean gap over 200 states +3.45 / +4.64 /
                            # +6.07 % against +8.52 / +6.49 / +9.40 % with the trust-region step, which stalls
   actor_steps: 30          # Adam steps per PIM
   actor_lr: 0.01
   proximal: 0.3            # SADP's own mean gap +3.84 / +4.25 / +4.33 % against +4.95 / +5.01 / +4.65 % at 1.0 (and
-                           # +4.98 % at 0.1, seed 2; 40 PI iterations, docs/results.md)
+                           # +4.98 % at 0.1, seed 2; 40 PI iterations, docs/experiments.md)
 training:
   pi_iterations: 60        # the PIM still improves after 40: +3.43 / +3.73 / +4.29 % against the 40's above
 refine:
   # Beyond the paper: after SADP, a 2-64-64-1 actor fitted to open-loop optimal trajectories through eq. (67)
   # from 1024 viable states and 1536 states of Omega, each start's box tightened where the actor's closed loop
-  # (J_c by eq. (67)'s rollouts) ends above its bound (sadp/refine.py); figures: docs/results.md.
+  # (J_c by eq. (67)'s rollouts) ends above its bound (sadp/refine.py); figures: docs/experiments.md.
   method: trajectories
   steps: 50                # iLQR iterations at most of each round's trajectories (most starts converge in 20)
   starts: 1024
@@ -29,7 +29,7 @@ refine:
   tolerance: 0.0           # eq. (67)'s own rollouts, with the Omega starts no margin for its error (0 / 0 failing of
                            # 4000 at 0 and at -0.01, mean gap 1.00 / 1.00 % against 1.61 / 1.61 %, seeds 0 / 1)
   margin: 0.0025           # eq. (67)'s optimum is not the plant's: the ride closer to the bound (seed 0: max gap
-                           # 9.7 % against 10.3 % at the default 0.005, 0 failing both; docs/results.md)
+                           # 9.7 % against 10.3 % at the default 0.005, 0 failing both; docs/experiments.md)
   temperature: 0.0005      # the max over the horizon nearly exact
   gamma_c: 1.0             # the check asks what the trajectories keep, every step in the box (L-BFGS trajectories,
                            # seeds 0 / 1: failing 2 / 3 of 4000 and mean gap 1.59 / 1.83 % against 3 / 5 and 1.72 /

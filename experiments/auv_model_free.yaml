@@ -24,12 +24,13 @@ refine:
   # Beyond the paper: after SADP, a 2-64-64-1 actor fitted to open-loop optimal trajectories through the learned
   # model (never eq. 67) from 1024 learner-viable states and 1536 states of Omega, each start's box tightened where
   # the actor's closed loop (J_c by the same model's rollouts) ends above its bound (sadp/refine.py); figures:
-  # docs/results.md.
+  # docs/experiments.md.
   method: trajectories
   steps: 50                # iLQR iterations at most of each round's trajectories (most starts converge in 20)
   starts: 1024
   omega_starts: 1536       # the box's edge in every direction of motion: max gap 9.2 / 8.1 / 8.7 % and 0 / 0 / 0 of
-                           # 4000 failing (seeds 0 / 1 / 2) against 10.9 / 8.3 / 31.7 % and 1 / 0 / 0 (docs/results.md)
+                           # 4000 failing (seeds 0 / 1 / 2) against 10.9 / 8.3 / 31.7 % and 1 / 0 / 0
+                           # (docs/experiments.md)
   hidden: [64, 64]
   tolerance: 0.0           # the learned model's own rollouts need no margin for a network's error
   temperature: 0.0005      # the max over the horizon nearly exact

@@ -22,7 +22,7 @@ constraint:
 returns:
   episodes: 128             # new value episodes per PI iteration (3840 plant steps), each fit on the last 6 iterations'
   capacity: 768             # (seed 0, with pev.max_iters 5: +11.6 % mean gap over 32 states against +19.6 % with 256
-                            # per iteration kept 4 and max_iters 10; docs/results.md)
+                            # per iteration kept 4 and max_iters 10; docs/experiments.md)
 pev:
   max_iters: 5              # inner PEV iterations per PI iteration (the targets move with the bootstraps; see above)
 pim:

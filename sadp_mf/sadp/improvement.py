@@ -280,8 +280,8 @@ def improve_by_lagrangian(
 
     `steps` Adam steps on theta, then lambda_k <- max(0, lambda_k + rho g_k). Each state's multiplier stays with it
     across PIMs and prices its own constraint: no step is refused because some state's J_c rises at second order
-    (the aggregated constraint's line search stalls once many pieces bind: docs/results.md), and a state that
-    stays above its bound is pushed back by a growing lambda_k.
+    (the aggregated constraint's line search stalls once many pieces bind: docs/experiments.md), and a state
+    that stays above its bound is pushed back by a growing lambda_k.
 
     Args:
         actor: u_i, updated in place to u_{i+1}; opt: its Adam optimiser (its state kept across PIMs).
@@ -327,7 +327,7 @@ def improve_by_lagrangian(
             p.grad = gp
         opt.step()
     # the trust region (27) as the paper's: the Adam steps' move theta - theta_0 shortened until D <= delta and
-    # until the augmented Lagrangian is below its value at u_i (Adam's path may end uphill: docs/results.md)
+    # until the augmented Lagrangian is below its value at u_i (Adam's path may end uphill: docs/experiments.md)
     theta1 = flat_params(actor)
     fraction, shortened = 1.0, 0
     with torch.no_grad():
