@@ -11,8 +11,8 @@ constraint:
 pim:
   method: lagrangian       # one multiplier per constraint state: SADP's own mean gap over 200 states +3.45 / +4.64 /
                            # +6.07 % against +8.52 / +6.49 / +9.40 % with the trust-region step, which stalls
-  actor_steps: 30          # Adam steps per PIM
-  actor_lr: 0.01
+  actor_steps: 30          # Adam steps per PIM (60: +4.70 % against +4.30 %, seed 0, docs/experiments.md)
+  actor_lr: 0.01           # chosen with the 2-32-32-1 actor (lr 0.03 went with 2-16-1; docs/experiments.md)
   proximal: 0.3            # SADP's own mean gap +3.84 / +4.25 / +4.33 % against +4.95 / +5.01 / +4.65 % at 1.0 (and
                            # +4.98 % at 0.1, seed 2; 40 PI iterations, docs/experiments.md)
 training:

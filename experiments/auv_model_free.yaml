@@ -18,7 +18,6 @@ constraint:
   admission: 0.02
   ratchet_slack: 0.002
 pim:
-  max_infeasible: 20
   cut_rounds: 2             # pieces that rise above their bound outside the bundle join it (the pool is large)
 refine:
   # Beyond the paper: after SADP, a 2-64-64-1 actor fitted to open-loop optimal trajectories through the learned

@@ -26,5 +26,6 @@ returns:
 pev:
   max_iters: 5              # inner PEV iterations per PI iteration (the targets move with the bootstraps; see above)
 pim:
-  max_infeasible: 20
+  max_infeasible: 20       # from the first model-free runs, not re-measured (auv_model_free.yaml's runs have no
+                           # infeasible PIM, and it keeps the default)
   cut_rounds: 2             # as in auv_model_free.yaml
