@@ -121,7 +121,7 @@ def _mpc_ns(cfg: Config, solver: str, steps: int) -> tuple[np.ndarray, np.ndarra
     """ns per control step of the MPC (``solver``) in a closed loop of eq. (67) from x0, starting cold: the call
     (what a Python control loop pays) and the time inside the solver (CasADi's own timer, without the call's
     conversions between numpy and CasADi)."""
-    from sadp_mf.baselines.mpc import MPCController
+    from sadp_mf.baselines.mpc import MPCController  # CasADi, MuJoCo, torch: only in this benchmark
     from sadp_mf.plants.auv_model import eq67
 
     mpc = MPCController(cfg.model_copy(update={"mpc": cfg.mpc.model_copy(update={"solver": solver})}))
@@ -146,7 +146,7 @@ def bench_latency(
     eq. (67) from x0 (the call from Python, and ``*_in_solver``: the time inside CasADi's solver). Medians and
     p99 in microseconds, and each one's ratio to the C loop (-O2). A case whose tool is missing (no C compiler, no
     onnxruntime) is listed under ``skipped`` with the reason."""
-    import torch
+    import torch  # torch (seconds) only in the benchmarks that need it: a bad config is told first
 
     from sadp_mf.nets import Actor
 
@@ -247,7 +247,7 @@ def bench_pi_iteration(iterations: int = PI_ITERATIONS, repeats: int = 2, sets: 
     planes, tuned for its exact J_c). ``sets`` (``key=value``) are applied to every case's file after the case's
     own overrides (the CLI's ``bench --set``).
     """
-    import torch
+    import torch  # torch, MuJoCo and the learner only in this benchmark, as above
 
     from sadp_mf.data.collect import collect
     from sadp_mf.plants.auv import make_plant

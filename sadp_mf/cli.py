@@ -57,7 +57,7 @@ def collect(
     sets: SetOpt = None,
 ) -> None:
     """Collect the buffer D_M on the MuJoCo plant and save it as HDF5."""
-    from sadp_mf.config import config_digest, config_to_dict, write_resolved
+    from sadp_mf.config import config_digest, config_to_dict, write_resolved  # pydantic and YAML, not for --help
     from sadp_mf.outputs import check_writable_dir
 
     if transitions is not None and transitions < 1:
@@ -147,7 +147,7 @@ def check(
     sets: SetOpt = None,
 ) -> None:
     """Validate a config and its --set values as `run` would, without running anything; print its digest."""
-    from sadp_mf.config import check_trainable, config_digest
+    from sadp_mf.config import check_trainable, config_digest  # pydantic and YAML, not for --help
 
     cfg = _load(config, seed, sets)
     if cfg.data.buffer is None:
@@ -161,7 +161,7 @@ def info(
     as_json: Annotated[bool, typer.Option("--json", help="print JSON instead of text")] = False,
 ) -> None:
     """Print a summary of a buffer file: count, per-column ranges, attributes."""
-    from sadp_mf.data.buffer import load_h5, summary
+    from sadp_mf.data.buffer import load_h5, summary  # h5py and torch, not for --help
 
     data, attrs = load_h5(file)
     s = summary(data, attrs)
@@ -187,7 +187,7 @@ def bench(
     """Benchmarks (printed as JSON): collection throughput, control latency at batch 1 (the deployed policy as C
     in a C loop and through ctypes, numpy, ONNX Runtime; MPC with IPOPT and with RTI), seconds per PI iteration
     model-based vs model-free (--set overrides its experiments' keys)."""
-    from sadp_mf.bench import run_benchmarks
+    from sadp_mf.bench import run_benchmarks  # config and export here; torch and MuJoCo per benchmark
 
     if repeats < 1 or transitions < 1:
         raise UserError(f"--repeats {repeats} / --transitions {transitions}: both must be >= 1")
@@ -217,7 +217,7 @@ def verify(
 ) -> None:
     """Monte-Carlo safety check of a run: N closed loops on the MuJoCo plant from the viability kernel; with
     --optimality, the gap to each state's own optimum too (and DIR/optimality.png); JSON."""
-    from sadp_mf.verify import verify_run
+    from sadp_mf.verify import verify_run  # it loads torch and MuJoCo only after checking the arguments
 
     report = verify_run(
         directory, states, disturbance, steps, seed, kernel=kernel, optimality=optimality, policy_file=policy
@@ -237,7 +237,7 @@ def compare(
 ) -> None:
     """SADP, ADHDP and MPC side by side: train (or reuse) each config, evaluate, measure the control latency;
     write compare.json/.md, robustness.md, table2.md and fig3-7.png into DIR."""
-    from sadp_mf.compare import run_compare
+    from sadp_mf.compare import run_compare  # its plan() tells a mistake before torch, MuJoCo and CasADi load
 
     result = run_compare(configs, out, reuse=reuse or [], force=force, progress=sys.stderr.isatty())
     typer.echo((out / "compare.md").read_text().rstrip())
@@ -273,7 +273,7 @@ def sweep(
 ) -> None:
     """Many runs on Ray: every CONFIG at every --grid point and seed is a run directory (`run`, then `verify`);
     per setting the mean over seeds and a 95 % bootstrap interval in DIR/sweep.json, sweep.md, sweep.png."""
-    from sadp_mf.sweep_plan import build_plan, parse_grid, parse_seeds, read_plan
+    from sadp_mf.sweep_plan import build_plan, parse_grid, parse_seeds, read_plan  # not for --help
 
     if report_dir is not None:
         given = [n for n, v in (("CONFIG", configs), ("--out", out), ("--seeds", seeds), ("--grid", grid)) if v]
@@ -303,7 +303,7 @@ def sweep(
             verify_states=verify_states,
             verify_optimality=verify_optimality,
         )
-    from sadp_mf.sweep import check_address, run_sweep
+    from sadp_mf.sweep import check_address, run_sweep  # scipy.stats, matplotlib: once the plan is checked
 
     check_address(address, cpus)
     again = shlex.join(["sadp-mf", "sweep", "--out", str(out), "--resume"])
@@ -339,7 +339,7 @@ def export(
 ) -> None:
     """Export the run's deployed policy as dependency-free C or as ONNX (checked with onnxruntime where it is
     installed); both carry the run's config digest and the policy's input/output conventions."""
-    from sadp_mf.export import export_policy
+    from sadp_mf.export import export_policy  # pydantic and YAML; torch only for ONNX
 
     summary = export_policy(directory, fmt, out, force=force)
     typer.echo(json.dumps(summary))

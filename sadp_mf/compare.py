@@ -182,7 +182,7 @@ def sadp_latency(entry: Entry, steps: int = LATENCY_STEPS) -> np.ndarray:
 
 def mpc_controller(cfg: Config) -> MPCController:
     """A fresh MPCController as a closed-loop policy (B = 1: (1, 2) -> (1, 1))."""
-    from sadp_mf.baselines.mpc import MPCController
+    from sadp_mf.baselines.mpc import MPCController  # CasADi and MuJoCo: only for an MPC row
 
     return MPCController(cfg)
 
@@ -191,7 +191,7 @@ def mpc_evaluation(cfg: Config) -> tuple[dict, np.ndarray]:
     """MPC in closed loop from x0, ``eval_steps`` steps, no disturbance: (metrics, latency in seconds per step).
 
     One untimed solve from x0 before, then ``reset()`` (the timed loop starts cold, as a deployment would)."""
-    from sadp_mf.evaluate import metrics, roll
+    from sadp_mf.evaluate import metrics, roll  # torch and MuJoCo: only once plan() has checked the arguments
 
     mpc = mpc_controller(cfg)
     mpc(np.asarray(cfg.problem.x0, dtype=np.float64))
@@ -247,7 +247,7 @@ def _reference_key(cfg: Config) -> str:
 
 def reference_optima(entries: Sequence[Entry]) -> dict[str, dict]:
     """The reference optimum (discounted cost, IPOPT status) per row, computed once per distinct problem."""
-    from sadp_mf.baselines.mpc import reference_optimum
+    from sadp_mf.baselines.mpc import reference_optimum  # CasADi: only once plan() has checked the arguments
 
     cache: dict[str, dict] = {}
     out = {}
@@ -269,7 +269,7 @@ def robustness(entries: Sequence[Entry], runs: int = ROBUST_RUNS, seed: int = 0)
     N(0, 0.001) disturbances, ``eval_steps`` steps each. The samples are drawn once per disturbance (seeded) and
     replayed for every controller. Per disturbance: ``runs_violating`` (runs with any violating step),
     ``violating_steps`` (summed), ``max_abs_psi`` (over all runs and steps)."""
-    from sadp_mf.evaluate import roll, violations
+    from sadp_mf.evaluate import roll, violations  # torch and MuJoCo: only once plan() has checked the arguments
 
     specs = {
         "uniform": DisturbanceSpec(kind="uniform", amplitude=ROBUST_UNIFORM),
@@ -428,7 +428,7 @@ def run_compare(
             if e.reused:
                 m = read_metrics(e.run_dir)
             else:
-                from sadp_mf.run import run_experiment
+                from sadp_mf.run import run_experiment  # torch, MuJoCo, CasADi: only to train a row
 
                 m = run_experiment(e.cfg, e.run_dir, force=True, progress=progress)
             lat = sadp_latency(e, latency_steps)
@@ -460,7 +460,7 @@ def run_compare(
     (out / "robustness.json").write_text(json.dumps(table, indent=2))
     (out / "robustness.md").write_text(robustness_markdown(table))
     if figures:
-        from sadp_mf.figures import make_figures
+        from sadp_mf.figures import make_figures  # matplotlib and torch: only with figures
 
         make_figures(out)
     return result

@@ -14,9 +14,11 @@ import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
+import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
+from sadp_mf.atomic import atomic_write
 from sadp_mf.errors import UserError
 
 PositiveFloat = Annotated[float, Field(gt=0)]
@@ -496,8 +498,6 @@ class MPCConfig(_Section):
 
 def _check_states_file(path: str, n: int) -> None:
     """refine.states_file must be a .npy of finite states (N, n), N >= 1, read without pickles."""
-    import numpy as np
-
     try:
         x = np.load(path, allow_pickle=False)
     except Exception as e:  # noqa: BLE001 - any unreadable file is the same user mistake
@@ -803,8 +803,6 @@ def config_digest(cfg: Config) -> str:
 
 def write_resolved(cfg: Config, directory: str | Path, name: str = "config.yaml") -> Path:
     """Write the resolved config (every default filled in) beside an output."""
-    from sadp_mf.atomic import atomic_write
-
     out = Path(directory) / name
     text = yaml.safe_dump(config_to_dict(cfg), sort_keys=False)
     return atomic_write(out, lambda tmp: Path(tmp).write_text(text))  # never half a config.yaml to resume from

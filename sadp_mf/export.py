@@ -337,7 +337,7 @@ def torch_module(src: Source) -> torch.nn.Module:
 def onnx_bytes(src: Source) -> bytes:
     """The serialised ONNX model (float64, input ``x`` (B, n_in), output ``u`` (B, n_out), batch dynamic), the
     conventions as metadata properties and the doc string."""
-    import torch
+    import torch  # only for ONNX, as in torch_module
 
     module = torch_module(src)
     example = torch.zeros(2, src.widths[0], dtype=torch.float64)
@@ -388,7 +388,7 @@ def onnx_check(model: bytes | Path, src: Source, n: int = 10_000) -> float:
 
 def onnxruntime_available() -> bool:
     try:
-        import onnxruntime  # noqa: F401
+        import onnxruntime  # noqa: F401  # the optional [onnx] extra: is it installed?
     except ImportError:
         return False
     return True

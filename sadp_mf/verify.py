@@ -194,7 +194,7 @@ def verify_run(
     disc = cfg.problem.gamma ** np.arange(steps)
     extra = {}
     if optimality:
-        from sadp_mf.optimality import optimality_report, plot_gap_map, public
+        from sadp_mf.optimality import optimality_report, plot_gap_map, public  # CasADi (baselines.mpc): here only
 
         # over the evaluation's horizon (eval_steps), as metrics.json's, whatever --steps the safety runs take
         rep = optimality_report(cfg, policy, optimality, seed=seed, kernel_cache=cache_dir)

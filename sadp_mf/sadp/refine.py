@@ -53,7 +53,7 @@ from sadp_mf.sadp.adversary import adversaries
 from sadp_mf.sadp.rollout import model_safe_cost, rollout_model
 from sadp_mf.sadp.trajectories import optimal_trajectories
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # annotations only: refine takes the learner, never builds one
     from sadp_mf.sadp.algorithm import SADP
 
 
