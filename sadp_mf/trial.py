@@ -31,14 +31,13 @@ from sadp_mf.config import Config, config_from_dict, write_resolved
 from sadp_mf.errors import DivergenceError, UserError
 from sadp_mf.optimality import cache_dir, reference_costs
 from sadp_mf.plants.auv import make_plant
-from sadp_mf.policy import read_metrics
+from sadp_mf.policy import SADP_POLICY_FILE, read_metrics
 from sadp_mf.run import load_or_collect, run_experiment
 from sadp_mf.verify import verify_run
 
 RUN_DIR = "run"
 VERIFY_FILE = "verify.json"
 SADP_VERIFY_FILE = "verify_sadp.json"  # the same for SADP's own policy, where a refinement follows it
-SADP_POLICY = "policy_sadp.safetensors"
 SADP_VERIFY_STATES = 1000  # its disturbed runs: at most these (its safety is not the deployed one's)
 LOG_FILE = "trial.log"
 BUFFER_FILE = "buffer.h5"
@@ -178,10 +177,10 @@ def run_trial(
                 metrics = run_experiment(cfg, run_dir, resume=resumed, notify=notify)
             report = _verify(run_dir, directory / VERIFY_FILE, verify_states, verify_optimality, threads)
             own = None
-            if (run_dir / SADP_POLICY).is_file():  # SADP's own policy before the refinement, on the same states
+            if (run_dir / SADP_POLICY_FILE).is_file():  # SADP's own policy before the refinement, on the same states
                 own_states = min(verify_states, SADP_VERIFY_STATES)
                 own_path = directory / SADP_VERIFY_FILE
-                own = _verify(run_dir, own_path, own_states, verify_optimality, threads, SADP_POLICY)
+                own = _verify(run_dir, own_path, own_states, verify_optimality, threads, SADP_POLICY_FILE)
             summary = summarise(cfg, metrics, report, own)
             print(f"finished: {json.dumps(summary)}", flush=True)
         except DivergenceError as e:

@@ -311,15 +311,14 @@ def improve_by_lagrangian(
     index = torch.nonzero((multipliers > 0) | (g0 > -reach)).squeeze(-1)
     lam = multipliers[index]
 
+    def penalty_terms(g: torch.Tensor) -> torch.Tensor:  # PHR's terms of the pieces g of `index`
+        return ((lam + penalty * g).clamp(min=0.0) ** 2 - lam**2).sum() / (2 * penalty)
+
     def merit(actor: nn.Module) -> torch.Tensor:  # the augmented Lagrangian without the proximal term
         value = objective(actor)  # eq. (24)
-        if index.numel():
-            g = constraint(actor, index)
-            value = value + ((lam + penalty * g).clamp(min=0.0) ** 2 - lam**2).sum() / (2 * penalty)
-        return value
+        return value + penalty_terms(constraint(actor, index)) if index.numel() else value
 
-    with torch.no_grad():
-        merit0 = float(merit(actor))
+    merit0 = objective0 + (float(penalty_terms(g0[index])) if index.numel() else 0.0)  # at u_i, from g0
     for _ in range(steps):
         loss = merit(actor) + proximal * ((actor(states) - u_old) ** 2).sum(-1).mean()  # eq. (26)'s D as a penalty
         grads = torch.autograd.grad(loss, params)  # the actor's only: the critic and the J_c network stay as they are
