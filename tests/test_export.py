@@ -166,7 +166,14 @@ def test_cli_export_writes_once_and_refuses_to_overwrite(capsys, runs, tmp_path)
 
 
 @needs_onnx
-@pytest.mark.parametrize("name", ["relu-64-64", "elu-16", "softplus-16-8"])  # elu, softplus: rewritten
+@pytest.mark.parametrize(
+    "name",
+    [
+        "relu-64-64",
+        pytest.param("elu-16", marks=pytest.mark.slow),
+        pytest.param("softplus-16-8", marks=pytest.mark.slow),
+    ],
+)  # elu, softplus: rewritten (in the whole suite; the fast subset keeps one)
 def test_onnx_export_agrees_with_load_policy(runs, states, name, tmp_path):
     import onnx
 
@@ -196,6 +203,7 @@ def test_deployed_policy_layers_are_read_only_views(runs):
 
 
 @needs_cc
+@pytest.mark.slow  # compiles the C export (the fast subset keeps the other C tests)
 def test_bench_latency_table_side_by_side():
     from sadp_mf.bench import bench_latency
     from sadp_mf.config import MPCConfig, NetworksConfig

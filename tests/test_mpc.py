@@ -28,6 +28,7 @@ def test_reference_optimum_matches_known_values():
     assert free["discounted_cost"] < con["discounted_cost"]
 
 
+@pytest.mark.slow  # a robust NLP over the horizon: 2.6 s
 def test_robust_optimum_keeps_the_trajectory_in_the_viability_kernel():
     from sadp_mf.viability import viable_kernel
 
