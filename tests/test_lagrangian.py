@@ -121,3 +121,29 @@ def test_descent_shortens_a_move_that_ends_uphill_until_the_lagrangian_falls():
         assert log.objective_after <= log.objective_before or not descent
     assert (thetas[False] - 1.0) ** 2 > 0.01  # uphill: the move as Adam left it
     assert (thetas[True] - 1.0) ** 2 < 0.01 and thetas[True] != 0.9  # shortened, not refused
+
+
+def test_edge_proximal_shrinks_the_move_only_through_the_constraint_states_near_their_bound():
+    # min mean (theta x - 1)^2 from theta = 0 under theta * 1 <= bound: the bound 0.01 puts the constraint state
+    # within the PIM's reach (0.02 of its bound), 5.0 leaves it out; a large edge weight holds theta near 0 only in
+    # the first case, and weight 0 is the plain PIM bit for bit
+    x = 0.5 + torch.rand(64, 1, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    xk = torch.ones(1, 1, dtype=torch.float64)
+
+    def pim(bound: float, weight: float, edge: bool = True) -> float:
+        actor = _Gain(0.0)
+
+        def constraint(a, index):
+            g = a(xk)[:, 0] - bound
+            return g if index is None else g[index]
+
+        improve_by_lagrangian(
+            actor, torch.optim.Adam(actor.parameters(), lr=0.01), x, objective=lambda a: ((a(x) - 1.0) ** 2).mean(),
+            constraint=constraint, multipliers=torch.zeros(1, dtype=torch.float64), steps=10, penalty=10.0,
+            proximal=0.0, settings=_settings(delta=10.0), edge_states=xk if edge else None, edge_proximal=weight,
+        )  # fmt: skip
+        return float(actor.theta)
+
+    assert pim(0.01, 0.0) == pim(0.01, 0.0, edge=False)  # off: the PIM as without the option
+    assert abs(pim(0.01, 1000.0)) < 0.2 * abs(pim(0.01, 0.0))  # near its bound: the move held small
+    assert pim(5.0, 1000.0) == pim(5.0, 0.0)  # far from its bound: the state is not in the PIM's index

@@ -464,6 +464,7 @@ class SADP:
                 self.actor, self.actor_opt, states, objective=objective, constraint=constraint,
                 multipliers=self.multipliers, steps=cfg.pim.actor_steps, penalty=cfg.pim.penalty,
                 proximal=cfg.pim.proximal, settings=self.trust_region, constraint_now=constraint_now,
+                edge_states=cstates, edge_proximal=cfg.pim.edge_proximal,
             )  # fmt: skip
         else:
             pim = improve_policy(

@@ -270,6 +270,8 @@ def improve_by_lagrangian(
     reach: float = 0.02,
     constraint_now: torch.Tensor | None = None,
     descent: bool = True,
+    edge_states: torch.Tensor | None = None,
+    edge_proximal: float = 0.0,
 ) -> tuple[PIMLog, torch.Tensor]:
     """Problem (47) with one constraint per constraint state, g_k = J_c(x_k) - bound_k <= 0, by its augmented
     Lagrangian (Powell-Hestenes-Rockafellar) with the trust region (27) as the penalty `proximal` * D(u, u_i),
@@ -291,7 +293,8 @@ def improve_by_lagrangian(
             shortened until D <= delta, eq. 27); reach: the states more than `reach` below their bound with
             lambda_k = 0 are left out of the Adam steps (h units); constraint_now: ``constraint(actor, None)`` at
             u_i if the caller has already computed it; descent: the move is shortened also until L without
-            the proximal term is below its value at u_i (else u_i is kept; off only to test it).
+            the proximal term is below its value at u_i (else u_i is kept; off only to test it); edge_states: the
+            constraint states, (S, n), and edge_proximal: the weight of D over those of them in the Adam steps.
 
     Returns:
         the log (pieces: the states with lambda > 0 after the update), and the updated multipliers (S,).
@@ -319,8 +322,14 @@ def improve_by_lagrangian(
         return value + penalty_terms(constraint(actor, index)) if index.numel() else value
 
     merit0 = objective0 + (float(penalty_terms(g0[index])) if index.numel() else 0.0)  # at u_i, from g0
+    edge = edge_states[index] if edge_proximal and edge_states is not None and index.numel() else None
+    if edge is not None:  # D at the constraint states in the Adam steps: their successors' actions move little
+        with torch.no_grad():
+            u_edge = actor(edge)
     for _ in range(steps):
         loss = merit(actor) + proximal * ((actor(states) - u_old) ** 2).sum(-1).mean()  # eq. (26)'s D as a penalty
+        if edge is not None:
+            loss = loss + edge_proximal * ((actor(edge) - u_edge) ** 2).sum(-1).mean()
         grads = torch.autograd.grad(loss, params)  # the actor's only: the critic and the J_c network stay as they are
         for p, gp in zip(params, grads, strict=True):
             p.grad = gp
