@@ -42,6 +42,7 @@ def _learner(newton: bool, method: str = "trust_region") -> SADP:
             "training.initial_gain=[[0.9, 2.4]]",  # three times the LQR gain: a brake to relax
             "training.constraint_pool=64",
             "training.threads=1",
+            "training.batch=1024",  # a quarter of the file's: gain within 0.8 / 0.5 %, 39 s for both against 61 s
             f"pim.newton={str(newton).lower()}",
             f"pim.method={method}",
             *(["networks.actor=[16]"] if method == "trust_region" else []),  # the trust region's oracle as it was
