@@ -18,13 +18,9 @@ import sys
 
 from sadp_mf.sadp import algorithm
 
-
-def _rollout_safe_cost(self, x, actor):
-    """J_c(x) of `actor` by rollouts through the learner's model: the learned ensemble's mean here. (B,)."""
-    return self._model_safe_cost(x, actor)
-
-
-algorithm.SADP.safe_cost_now = _rollout_safe_cost  # in this process only; the J_c worker only fits the network
+# J_c(x) of the policy by rollouts through the learner's model (the learned ensemble's mean here), as the
+# model-based mode reads it; in this process only (the J_c worker only fits the network)
+algorithm.SADP.safe_cost_now = algorithm.SADP._model_safe_cost
 
 if __name__ == "__main__":  # the J_c worker process imports this module again (spawn): it must not start a run
     from sadp_mf.cli import main

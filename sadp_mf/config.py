@@ -317,10 +317,10 @@ class PIMConfig(_Section):
     proximal: Annotated[float, Field(ge=0)] = 1.0
     """lagrangian: weight of D(u, u_i) = E||u - u_i||^2 (eq. 26) in the objective (1 / rad^2): the trust region as
     a penalty, so that a step stays where the critic was fitted."""
-
     edge_proximal: Annotated[float, Field(ge=0)] = 0.0
     """lagrangian: weight of E||u - u_i||^2 over the PIM's constraint states near their bound, beside `proximal`
     (1 / rad^2): small moves where the one-step J_c network misses the successors' actions (docs/experiments.md)."""
+
     delta: PositiveFloat = 5e-3
     """Trust-region size delta of D(u, u_i) = E||u - u_i||^2 <= delta (rad^2)."""
     damping: PositiveFloat = 1e-2
