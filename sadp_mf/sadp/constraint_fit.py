@@ -29,7 +29,7 @@ from sadp_mf.problem import Utility
 from sadp_mf.sadp.adversary import adversaries
 from sadp_mf.sadp.constraint import safe_cost
 from sadp_mf.sadp.pev import fit_constraint_cost
-from sadp_mf.sadp.rollout import Rollouts, concat_rollouts, rollout_targets
+from sadp_mf.sadp.rollout import ModelSource, Rollouts, concat_rollouts, rollout_targets
 
 
 @torch.no_grad()
@@ -84,6 +84,31 @@ def constraint_targets(
     return roll, safe_cost(roll.h0, roll.h_seq, constraint.gamma_c, constraint.temperature, constraint.tolerance)
 
 
+def constraint_slopes(
+    model: nn.Module,
+    x0: torch.Tensor,
+    u0: torch.Tensor,
+    *,
+    actor: nn.Module,
+    disturbance: nn.Module,
+    w_bound: torch.Tensor,
+    box: StateBox,
+    constraint: ConstraintConfig,
+) -> torch.Tensor:
+    """dJ_c/du_0 of ``constraint_targets``' rows: the same N_c-step rollouts through a differentiable dynamics
+    module (the learned model), differentiated in the first action only. (S * B, m), adversary-major."""
+    c = constraint
+    out = []
+    for adversary in adversaries(c.adversary, actor, disturbance, w_bound):
+        u = u0.detach().clone().requires_grad_(True)
+        x1 = model(x0, u, adversary(x0))
+        hs = box.h(ModelSource(model).rollout(x1, c.n_c, actor, adversary))  # h(x_1) .. h(x_{N_c})
+        jc = safe_cost(box.h(x0), hs, c.gamma_c, c.temperature, c.tolerance)  # eq. (64)
+        (slope,) = torch.autograd.grad(jc.sum(), u)
+        out.append(slope)
+    return torch.cat(out)
+
+
 @dataclass
 class ConstraintFit:
     """What one fit reads and writes: the policy pair, the J_c network and its optimiser (in the learner: its
@@ -121,8 +146,21 @@ class ConstraintFit:
         `batches` ((steps, b) indices into the S * N target rows). Returns (mean abs error after the fit, max
         target)."""
         croll, target = self.targets(x, u)  # eq. (64)
+        c, slopes = self.constraint, None
+        if c.slope_weight:  # the targets' action slopes through the learned model
+            slopes = constraint_slopes(
+                self.source.model, x, u, actor=self.actor, disturbance=self.disturbance, w_bound=self.w_bound,
+                box=self.box, constraint=c,
+            )  # fmt: skip
         mae = fit_constraint_cost(
-            self.net, self.opt, croll, target, batches=batches, expectile=self.constraint.expectile
+            self.net,
+            self.opt,
+            croll,
+            target,
+            batches=batches,
+            expectile=c.expectile,
+            slopes=slopes,
+            slope_weight=c.slope_weight,
         )  # eqs. (63), (65)
         return mae, float(target.max())
 

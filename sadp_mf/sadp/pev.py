@@ -48,6 +48,26 @@ def _regress(net, opt, features, target, batches: torch.Tensor, expectile: float
     return float(loss.detach())
 
 
+def _regress_slopes(
+    net, opt, roll: Rollouts, target, slopes, weight: float, batches: torch.Tensor, expectile: float = 0.5
+) -> None:
+    """``_regress``'s steps on J_c with the action slope's squared error beside the value's (Sobolev training):
+    1/2 e^2 (expectile-weighted, or the sequence head's per step) + weight / 2 ||dJ_c/du - slope||^2, the
+    network's slope by autograd through its features. slopes (N, m) in h units per unit of u; weight in u^2."""
+    for idx in batches:
+        x, u = roll.x0[idx], roll.u0[idx].to(slopes.dtype).requires_grad_(True)
+        z = net.features(x, u, roll.w0[idx])
+        out = net.head(z)
+        e = out - target[idx]
+        value_loss = torch.where(e < 0, expectile, 1.0 - expectile) * e**2 if expectile != 0.5 else 0.5 * e**2
+        jc = net.value(z, x) if net.sequence else out  # eq. (64)
+        (slope,) = torch.autograd.grad(jc.sum(), u, create_graph=True)
+        loss = value_loss.mean() + 0.5 * weight * ((slope - slopes[idx]) ** 2).sum(-1).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+
 def evaluate_policy(
     critic: nn.Module,
     opt: torch.optim.Optimizer,
@@ -106,10 +126,14 @@ def fit_constraint_cost(
     *,
     batches: torch.Tensor,
     expectile: float = 0.5,
+    slopes: torch.Tensor | None = None,
+    slope_weight: float = 0.0,
 ) -> float:
     """Algorithm 1, step 4: regress J_c(x, u, w) on the rollout targets (eq. 64, in the form of constraint.py),
     one Adam step per row of `batches` (``minibatches``); expectile > 1/2 fits an upper expectile (see _regress).
     A sequence head (nets.ConstraintCost) regresses the rollouts' h sequences, of which J_c is computed.
+    With `slopes` (the targets' dJ_c/du, (N, m)) and `slope_weight` > 0, each step also matches the network's
+    action slope (``_regress_slopes``).
 
     Returns the mean absolute error of J_c after the fit.
     """
@@ -119,6 +143,9 @@ def fit_constraint_cost(
         fit_to = roll.h_seq.to(features.dtype) if net.sequence else target  # eq. (64)'s h(x_{t+l}), or J_c
         if net.sequence and net.net[-1].out_features != fit_to.shape[-1]:
             raise ValueError(f"sequence head of {net.net[-1].out_features} steps, rollouts of {fit_to.shape[-1]}")
-    _regress(net, opt, features, fit_to, batches, expectile)
+    if slopes is not None and slope_weight > 0:
+        _regress_slopes(net, opt, roll, fit_to, slopes.to(features.dtype), slope_weight, batches, expectile)
+    else:
+        _regress(net, opt, features, fit_to, batches, expectile)
     with torch.no_grad():
         return float((net.value(features, roll.x0) - target).abs().mean())
