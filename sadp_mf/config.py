@@ -324,10 +324,6 @@ class PIMConfig(_Section):
     edge_proximal: Annotated[float, Field(ge=0)] = 0.0
     """lagrangian: weight of E||u - u_i||^2 over the PIM's constraint states near their bound, beside `proximal`
     (1 / rad^2): small moves where the one-step J_c network misses the successors' actions (docs/experiments.md)."""
-    continuation: bool = False
-    """Model-free (learned dynamics), trust_region or lagrangian: each constraint state's J_c piece also reads the J_c
-    network along u_i's path, weighted by the chance that the peak comes later, so that the PIM sees the new
-    policy's actions at the successor states (sadp/continuation.py)."""
 
     delta: PositiveFloat = 5e-3
     """Trust-region size delta of D(u, u_i) = E||u - u_i||^2 <= delta (rad^2)."""
@@ -601,17 +597,6 @@ class Config(_Section):
                 "are the learned model's rollouts differentiated; model_based fits no J_c network, monte_carlo has "
                 "no differentiable model)"
             )
-        return self
-
-    @model_validator(mode="after")
-    def _continuation_needs_a_learned_model(self):
-        if self.pim.continuation and (self.mode != "model_free" or self.training.targets != "learned_dynamics"):
-            raise ValueError(
-                "pim.continuation needs mode: model_free with training.targets: learned_dynamics (the paths come "
-                "from the learned model; model_based reads J_c by eq. (67)'s rollouts, which see the continuation)"
-            )
-        if self.pim.continuation and self.pim.method == "gradient":
-            raise ValueError("pim.continuation needs a constrained PIM (pim.method: trust_region or lagrangian)")
         return self
 
     @model_validator(mode="after")

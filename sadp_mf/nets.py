@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from sadp_mf.plants.base import StateBox
-from sadp_mf.sadp.constraint import safe_cost
+from sadp_mf.sadp.constraint import cbf_weights, safe_cost
 
 _ACT = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "softplus": nn.Softplus}
 
@@ -27,6 +27,26 @@ def mlp(n_in: int, hidden: list[int], n_out: int, activation: str = "tanh") -> n
         d = h
     layers.append(nn.Linear(d, n_out))
     return nn.Sequential(*layers)
+
+
+def tangent(net: nn.Sequential, z: torch.Tensor, dz: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """net(z) and its derivative along dz, by forward mode written out layer by layer (one autograd pass then
+    fits both: half the time of differentiating a gradient, measured). z, dz: (B, d) -> (B, out), (B, out)."""
+    for layer in net:
+        if isinstance(layer, nn.Linear):
+            z, dz = layer(z), dz @ layer.weight.T
+        elif isinstance(layer, nn.Tanh):
+            z = torch.tanh(z)
+            dz = (1.0 - z**2) * dz
+        elif isinstance(layer, nn.ReLU):
+            z, dz = torch.relu(z), dz * (z > 0)
+        elif isinstance(layer, nn.ELU):
+            z, dz = layer(z), dz * torch.where(z > 0, 1.0, torch.exp(z.clamp(max=0.0)))
+        elif isinstance(layer, nn.Softplus):
+            z, dz = layer(z), dz * torch.sigmoid(z)
+        else:
+            raise TypeError(f"tangent: no derivative for {type(layer).__name__}")
+    return z, dz
 
 
 class _Scaled(nn.Module):
@@ -116,6 +136,33 @@ class ConstraintCost(Critic):
 
     def forward(self, x, u, w):
         return self.value(self.features(x, u, w), x).to(x.dtype)  # eq. (62)
+
+    def head_and_slope(self, x, u, w) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The head's output (J_c (B,) or the h sequence (B, N_c)), J_c (B,) and its action slope dJ_c/du (B, m),
+        in the network's precision, differentiable in the weights (``tangent``)."""
+        z = torch.cat([x, u, w], -1).to(self.scale.dtype) / self.scale
+        n, m = x.shape[-1], u.shape[-1]
+        out = jc = None
+        slopes = []
+        for j in range(m):
+            dz = torch.zeros_like(z)
+            dz[:, n + j] = 1.0 / self.scale[n + j]
+            if self.quadratic:  # d(z_a z_b) = dz_a z_b + z_a dz_b
+                a, b = torch.triu_indices(z.shape[-1], z.shape[-1])
+                feats, dfeats = quadratic_features(z), torch.cat([dz, dz[:, a] * z[:, b] + z[:, a] * dz[:, b]], -1)
+            else:
+                feats, dfeats = z, dz
+            y, dy = tangent(self.net, feats, dfeats)
+            if self.sequence:  # J_c = tau logsumexp(residual / tau): its derivative weighs the steps by softmax
+                jc = self.value(feats, x)
+                h0 = self.box.h(x).to(z.dtype)
+                residual = y - cbf_weights(y.shape[-1], self.gamma_c, y.dtype) * (h0.unsqueeze(-1) - self.level)
+                slopes.append((torch.softmax(residual / self.temperature, -1) * dy).sum(-1))
+                out = y
+            else:
+                out, jc = y.squeeze(-1), y.squeeze(-1)
+                slopes.append(dy.squeeze(-1))
+        return out, jc, torch.stack(slopes, -1)
 
 
 class Actor(_Scaled):

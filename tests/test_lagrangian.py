@@ -147,3 +147,29 @@ def test_edge_proximal_shrinks_the_move_only_through_the_constraint_states_near_
     assert pim(0.01, 0.0) == pim(0.01, 0.0, edge=False)  # off: the PIM as without the option
     assert abs(pim(0.01, 1000.0)) < 0.2 * abs(pim(0.01, 0.0))  # near its bound: the move held small
     assert pim(5.0, 1000.0) == pim(5.0, 0.0)  # far from its bound: the state is not in the PIM's index
+
+
+def test_the_objective_of_the_actions_gives_the_same_pim():
+    # the Adam steps with objective_of_actions (the actor run once on the states for the objective and D) are the
+    # same loss as with the objective of the actor, so the same PIM to rounding
+    x = 0.5 + torch.rand(64, 1, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    xk = torch.ones(1, 1, dtype=torch.float64)
+
+    def pim(shared: bool) -> tuple[float, float]:
+        actor = _Gain(0.0)
+
+        def constraint(a, index):
+            g = a(xk)[:, 0] - 0.6
+            return g if index is None else g[index]
+
+        _, lam = improve_by_lagrangian(
+            actor, torch.optim.Adam(actor.parameters(), lr=0.05), x, objective=lambda a: ((a(x) - 1.0) ** 2).mean(),
+            constraint=constraint, multipliers=torch.ones(1, dtype=torch.float64), steps=15, penalty=10.0,
+            proximal=0.5, settings=_settings(delta=10.0),
+            objective_of_actions=(lambda u: ((u - 1.0) ** 2).mean()) if shared else None,
+        )  # fmt: skip
+        return float(actor.theta), float(lam)
+
+    (theta_a, lam_a), (theta_b, lam_b) = pim(False), pim(True)
+    assert theta_a > 0.1  # it moved, against an active multiplier
+    assert abs(theta_a - theta_b) < 1e-12 and abs(lam_a - lam_b) < 1e-12

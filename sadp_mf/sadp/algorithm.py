@@ -32,7 +32,6 @@ from sadp_mf.problem import make_box, make_utility
 from sadp_mf.sadp.adversary import adversaries
 from sadp_mf.sadp.constraint_fit import ConstraintFit, ConstraintFitWorker
 from sadp_mf.sadp.constraint_set import BoundRule, PoolSpec, admit, bounds, draw_pool, fit_picks, robust
-from sadp_mf.sadp.continuation import Continuation
 from sadp_mf.sadp.improvement import (
     PIMLog,
     TrustRegion,
@@ -448,16 +447,15 @@ class SADP:
         with torch.no_grad():
             w_states = self.disturbance(states)
 
-        def objective(actor: nn.Module) -> torch.Tensor:
-            return self.critic(states, actor(states), w_states).mean()  # E V_i(x, u(x), w_i(x)), eq. (24)
+        def of_actions(u: torch.Tensor) -> torch.Tensor:
+            return self.critic(states, u, w_states).mean()  # E V_i(x, u(x), w_i(x)), eq. (24)
 
-        continuation = self._continuation() if cfg.pim.continuation and self.constrained else None
+        def objective(actor: nn.Module) -> torch.Tensor:
+            return of_actions(actor(states))
 
         def constraint(actor: nn.Module, index: torch.Tensor | None) -> torch.Tensor:
             # the pieces J_c(x_k) - bound_k, all or those of `index`; the PIM linearises the max by its nearly
             # active pieces (see solve_bundle)
-            if continuation is not None:  # the J_c network read along u_i's paths too (sadp/continuation.py)
-                return continuation.safe_cost(actor, index) - (bound if index is None else bound[index])
             if index is None:
                 return self.safe_cost_now(cstates, actor) - bound
             return self.safe_cost_now(cstates[index], actor) - bound[index]
@@ -469,7 +467,7 @@ class SADP:
                 self.actor, self.actor_opt, states, objective=objective, constraint=constraint,
                 multipliers=self.multipliers, steps=cfg.pim.actor_steps, penalty=cfg.pim.penalty,
                 proximal=cfg.pim.proximal, settings=self.trust_region, constraint_now=constraint_now,
-                edge_states=cstates, edge_proximal=cfg.pim.edge_proximal,
+                edge_states=cstates, edge_proximal=cfg.pim.edge_proximal, objective_of_actions=of_actions,
             )  # fmt: skip
         else:
             pim = improve_policy(
@@ -486,15 +484,6 @@ class SADP:
                 "reduce the constraint"
             )
         return pim
-
-    def _continuation(self) -> Continuation:
-        """The continuation of this PIM's constraint (pim.continuation): u_i's paths from the constraint states
-        through the learned model, read by the J_c network (sadp/continuation.py)."""
-        c = self.cfg.constraint
-        return Continuation(
-            self.cstates, self.actor, self.source.model, self.jc_net, self._adversaries(self.actor), self.box,
-            n_c=c.n_c, gamma_c=c.gamma_c, tau=c.temperature, level=c.tolerance,
-        )  # fmt: skip
 
     def _bookkeeping(self, i: int, t0: float, ev: Evaluation, pim: PIMLog, v_dist: float) -> dict:
         """Step 7: V_{i+1} on the monitor states (``converged`` tests |V_{i+1} - V_i| < DeltaV_eps), the

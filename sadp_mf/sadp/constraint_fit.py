@@ -29,7 +29,7 @@ from sadp_mf.problem import Utility
 from sadp_mf.sadp.adversary import adversaries
 from sadp_mf.sadp.constraint import safe_cost
 from sadp_mf.sadp.pev import fit_constraint_cost
-from sadp_mf.sadp.rollout import ModelSource, Rollouts, concat_rollouts, rollout_targets
+from sadp_mf.sadp.rollout import Rollouts, concat_rollouts, rollout_targets
 
 
 @torch.no_grad()
@@ -84,29 +84,28 @@ def constraint_targets(
     return roll, safe_cost(roll.h0, roll.h_seq, constraint.gamma_c, constraint.temperature, constraint.tolerance)
 
 
-def constraint_slopes(
-    model: nn.Module,
-    x0: torch.Tensor,
-    u0: torch.Tensor,
-    *,
-    actor: nn.Module,
-    disturbance: nn.Module,
-    w_bound: torch.Tensor,
-    box: StateBox,
-    constraint: ConstraintConfig,
-) -> torch.Tensor:
-    """dJ_c/du_0 of ``constraint_targets``' rows: the same N_c-step rollouts through a differentiable dynamics
-    module (the learned model), differentiated in the first action only. (S * B, m), adversary-major."""
-    c = constraint
-    out = []
-    for adversary in adversaries(c.adversary, actor, disturbance, w_bound):
-        u = u0.detach().clone().requires_grad_(True)
-        x1 = model(x0, u, adversary(x0))
-        hs = box.h(ModelSource(model).rollout(x1, c.n_c, actor, adversary))  # h(x_1) .. h(x_{N_c})
-        jc = safe_cost(box.h(x0), hs, c.gamma_c, c.temperature, c.tolerance)  # eq. (64)
-        (slope,) = torch.autograd.grad(jc.sum(), u)
-        out.append(slope)
-    return torch.cat(out)
+def targets_and_slopes(
+    source, x0: torch.Tensor, u0: torch.Tensor, *, step: float = 1e-4, **targets
+) -> tuple[Rollouts, torch.Tensor, torch.Tensor]:
+    """``constraint_targets`` with dJ_c/du_0 by central differences of the same rollouts: u_0 and u_0 +- step in
+    each input as one batch of (1 + 2 m) B rows (half the time of reverse-mode autograd through the N_c steps and a
+    second batch, measured). ``targets``: ``constraint_targets``' keyword arguments.
+
+    Returns (rollouts, J_c, slopes) of the B rows at u_0: S * B rows adversary-major, (S * B,), (S * B, m)."""
+    B, m = u0.shape
+    eye = step * torch.eye(m, dtype=u0.dtype)
+    u = torch.cat([u0, *(u0 + sign * eye[j] for j in range(m) for sign in (1.0, -1.0))])  # ((1 + 2 m) B, m)
+    roll, jc = constraint_targets(source, x0.repeat(1 + 2 * m, 1), u, **targets)
+    jc = jc.reshape(-1, 1 + 2 * m, B)  # adversary, (u_0, then input j +, input j -), row
+    S = jc.shape[0]
+    pm = jc[:, 1:].reshape(S, m, 2, B)
+    slopes = ((pm[:, :, 0] - pm[:, :, 1]) / (2 * step)).permute(0, 2, 1).reshape(-1, m)
+    rows = (torch.arange(S).unsqueeze(-1) * (1 + 2 * m) * B + torch.arange(B)).reshape(-1)  # the rows at u_0
+    at_u0 = Rollouts(
+        roll.x0[rows], roll.u0[rows], roll.w0[rows], roll.ret[rows], None, roll.h0[rows], roll.h_seq[rows],
+        roll.visited[:0],
+    )  # fmt: skip
+    return at_u0, jc[:, 0].reshape(-1), slopes
 
 
 @dataclass
@@ -145,13 +144,14 @@ class ConstraintFit:
         """Fit the network to the J_c targets of (x, u) ((N, n), (N, m)) under the policy, one Adam step per row of
         `batches` ((steps, b) indices into the S * N target rows). Returns (mean abs error after the fit, max
         target)."""
-        croll, target = self.targets(x, u)  # eq. (64)
         c, slopes = self.constraint, None
-        if c.slope_weight:  # the targets' action slopes through the learned model
-            slopes = constraint_slopes(
-                self.source.model, x, u, actor=self.actor, disturbance=self.disturbance, w_bound=self.w_bound,
-                box=self.box, constraint=c,
+        if c.slope_weight:  # the targets and their action slopes through the learned model
+            croll, target, slopes = targets_and_slopes(
+                self.source, x, u, actor=self.actor, disturbance=self.disturbance, w_bound=self.w_bound,
+                utility=self.utility, box=self.box, constraint=c, gamma=self.gamma,
             )  # fmt: skip
+        else:
+            croll, target = self.targets(x, u)  # eq. (64)
         mae = fit_constraint_cost(
             self.net,
             self.opt,

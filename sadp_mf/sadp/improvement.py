@@ -272,6 +272,7 @@ def improve_by_lagrangian(
     descent: bool = True,
     edge_states: torch.Tensor | None = None,
     edge_proximal: float = 0.0,
+    objective_of_actions: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> tuple[PIMLog, torch.Tensor]:
     """Problem (47) with one constraint per constraint state, g_k = J_c(x_k) - bound_k <= 0, by its augmented
     Lagrangian (Powell-Hestenes-Rockafellar) with the trust region (27) as the penalty `proximal` * D(u, u_i),
@@ -294,7 +295,9 @@ def improve_by_lagrangian(
             lambda_k = 0 are left out of the Adam steps (h units); constraint_now: ``constraint(actor, None)`` at
             u_i if the caller has already computed it; descent: the move is shortened also until L without
             the proximal term is below its value at u_i (else u_i is kept; off only to test it); edge_states: the
-            constraint states, (S, n), and edge_proximal: the weight of D over those of them in the Adam steps.
+            constraint states, (S, n), and edge_proximal: the weight of D over those of them in the Adam steps;
+            objective_of_actions: the objective as a function of the actions u(states) (N, m), if the caller has
+            it: the Adam steps then run the actor on the states once for it and D (the same loss, a third faster).
 
     Returns:
         the log (pieces: the states with lambda > 0 after the update), and the updated multipliers (S,).
@@ -327,7 +330,13 @@ def improve_by_lagrangian(
         with torch.no_grad():
             u_edge = actor(edge)
     for _ in range(steps):
-        loss = merit(actor) + proximal * ((actor(states) - u_old) ** 2).sum(-1).mean()  # eq. (26)'s D as a penalty
+        if objective_of_actions is None:
+            loss = merit(actor) + proximal * ((actor(states) - u_old) ** 2).sum(-1).mean()  # eq. (26)'s D as a penalty
+        else:  # the same loss, the actor run on the states once
+            u = actor(states)
+            loss = objective_of_actions(u) + proximal * ((u - u_old) ** 2).sum(-1).mean()
+            if index.numel():
+                loss = loss + penalty_terms(constraint(actor, index))
         if edge is not None:
             loss = loss + edge_proximal * ((actor(edge) - u_edge) ** 2).sum(-1).mean()
         grads = torch.autograd.grad(loss, params)  # the actor's only: the critic and the J_c network stay as they are

@@ -53,15 +53,11 @@ def _regress_slopes(
 ) -> None:
     """``_regress``'s steps on J_c with the action slope's squared error beside the value's (Sobolev training):
     1/2 e^2 (expectile-weighted, or the sequence head's per step) + weight / 2 ||dJ_c/du - slope||^2, the
-    network's slope by autograd through its features. slopes (N, m) in h units per unit of u; weight in u^2."""
+    network's slope by ``ConstraintCost.head_and_slope``. slopes (N, m) in h units per unit of u; weight in u^2."""
     for idx in batches:
-        x, u = roll.x0[idx], roll.u0[idx].to(slopes.dtype).requires_grad_(True)
-        z = net.features(x, u, roll.w0[idx])
-        out = net.head(z)
+        out, _, slope = net.head_and_slope(roll.x0[idx], roll.u0[idx], roll.w0[idx])
         e = out - target[idx]
         value_loss = torch.where(e < 0, expectile, 1.0 - expectile) * e**2 if expectile != 0.5 else 0.5 * e**2
-        jc = net.value(z, x) if net.sequence else out  # eq. (64)
-        (slope,) = torch.autograd.grad(jc.sum(), u, create_graph=True)
         loss = value_loss.mean() + 0.5 * weight * ((slope - slopes[idx]) ** 2).sum(-1).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
