@@ -3,22 +3,34 @@
 name: auv_model_free
 
 training:
-  constraint_worker: true  # the J_c fit in a worker process beside PEV (bit for bit the same run; it hides the fit
-                           # where the second core adds throughput: 1.08 against 1.73 s per PI iteration, measured)
+  constraint_worker: true  # the J_c fit in a worker process beside PEV (bit for bit the same run on the second
+                           # core: the learner waits 0.3 s per PI iteration for it instead of 1.3, measured)
   initial_q_scale: 100     # a harder initial brake than the default 30: robustly safe on 96.6 % of the kernel
   constraint_pool: 16384   # buffer states tried as constraint states: dense enough to pin the policy near the
                            # edge of the viability kernel, where the learned J_c is least accurate
+networks:
+  actor: [32, 32]          # as the model-based file's, for the Lagrangian PIM (docs/experiments.md)
 constraint:
   # The PIM constraint uses the learned J_c network only. Its error (mean ~0.008, 99th percentile of the
   # under-estimate ~0.03 against plant rollouts) is absorbed by a margin: J_c <= -0.02 (h units, 0.007 rad inside
-  # the box) at the constraint states, and a state the network puts above it may rise by at most 0.002 per PIM.
-  # States the initial policy keeps within +0.02 are constraint states too (admission): the ratchet holds those
-  # above the tolerance at their current J_c, so the states at the edge of the viable set keep their braking.
+  # the box) at the constraint states. States the initial policy keeps within +0.02 are constraint states too
+  # (admission): the ratchet holds those above the tolerance at their current J_c, so the states at the edge of
+  # the viable set keep their braking.
   tolerance: -0.02
   admission: 0.02
-  ratchet_slack: 0.002
+  ratchet_slack: 0.0
+  gamma_c: 1.0             # every step in the box, and the max over the horizon nearly exact: as the model-based
+  temperature: 0.0005      # file's
+  slope_weight: 0.05       # the fit matches the network's action slope too, which the PIM moves along: SADP's own
+                           # mean gap +4.01 / +3.68 / +3.53 % against +9.0 / +7.1 / +6.7 % at the best values-only
+                           # setting (seeds 0 / 1 / 2; docs/experiments.md)
+  steps: 200               # Adam steps of the fit per PI iteration: the worker's fit is the iteration's critical
+                           # path (300: +4.01 / +3.68 %, 200: +3.58 / +4.21 %, seeds 0 / 1)
 pim:
-  cut_rounds: 2             # pieces that rise above their bound outside the bundle join it (the pool is large)
+  method: lagrangian       # one multiplier per constraint state, as in the model-based file (the trust region with
+  actor_steps: 30          # the same slopes: +8.57 % against +4.01 %, seed 0)
+  actor_lr: 0.01
+  proximal: 0.3
 refine:
   # Beyond the paper: after SADP, a 2-64-64-1 actor fitted to open-loop optimal trajectories through the learned
   # model (never eq. 67) from 1024 learner-viable states and 1536 states of Omega, each start's box tightened where
@@ -31,6 +43,7 @@ refine:
                            # 4000 failing (seeds 0 / 1 / 2) against 10.9 / 8.3 / 31.7 % and 1 / 0 / 0
                            # (docs/experiments.md)
   hidden: [64, 64]
+  rounds: 3                # the failing starts stall after three rounds (18, 18, 18 of 2560 in rounds 3-5, two runs)
   tolerance: 0.0           # the learned model's own rollouts need no margin for a network's error
   temperature: 0.0005      # the max over the horizon nearly exact
   gamma_c: 1.0             # every step in the box, no CBF decay

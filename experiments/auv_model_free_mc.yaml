@@ -28,4 +28,4 @@ pev:
 pim:
   max_infeasible: 20       # from the first model-free runs, not re-measured (auv_model_free.yaml's runs have no
                            # infeasible PIM, and it keeps the default)
-  cut_rounds: 2             # as in auv_model_free.yaml
+  cut_rounds: 2             # pieces that rise above their bound outside the bundle join it (the pool is large)

@@ -87,20 +87,20 @@ def constraint_targets(
 def targets_and_slopes(
     source, x0: torch.Tensor, u0: torch.Tensor, *, step: float = 1e-4, **targets
 ) -> tuple[Rollouts, torch.Tensor, torch.Tensor]:
-    """``constraint_targets`` with dJ_c/du_0 by central differences of the same rollouts: u_0 and u_0 +- step in
-    each input as one batch of (1 + 2 m) B rows (half the time of reverse-mode autograd through the N_c steps and a
-    second batch, measured). ``targets``: ``constraint_targets``' keyword arguments.
+    """``constraint_targets`` with dJ_c/du_0 by forward differences of the same rollouts: u_0 and u_0 + step in
+    each input as one batch of (1 + m) B rows (a third of the time of reverse-mode autograd through the N_c steps
+    beside the targets' batch, measured; the difference's error, step / 2 times the curvature, is ~1e-3 of the slope
+    here). ``targets``: ``constraint_targets``' keyword arguments.
 
     Returns (rollouts, J_c, slopes) of the B rows at u_0: S * B rows adversary-major, (S * B,), (S * B, m)."""
     B, m = u0.shape
     eye = step * torch.eye(m, dtype=u0.dtype)
-    u = torch.cat([u0, *(u0 + sign * eye[j] for j in range(m) for sign in (1.0, -1.0))])  # ((1 + 2 m) B, m)
-    roll, jc = constraint_targets(source, x0.repeat(1 + 2 * m, 1), u, **targets)
-    jc = jc.reshape(-1, 1 + 2 * m, B)  # adversary, (u_0, then input j +, input j -), row
+    u = torch.cat([u0, *(u0 + eye[j] for j in range(m))])  # ((1 + m) B, m)
+    roll, jc = constraint_targets(source, x0.repeat(1 + m, 1), u, **targets)
+    jc = jc.reshape(-1, 1 + m, B)  # adversary, (u_0, then input j + step), row
+    slopes = ((jc[:, 1:] - jc[:, :1]) / step).permute(0, 2, 1).reshape(-1, m)
     S = jc.shape[0]
-    pm = jc[:, 1:].reshape(S, m, 2, B)
-    slopes = ((pm[:, :, 0] - pm[:, :, 1]) / (2 * step)).permute(0, 2, 1).reshape(-1, m)
-    rows = (torch.arange(S).unsqueeze(-1) * (1 + 2 * m) * B + torch.arange(B)).reshape(-1)  # the rows at u_0
+    rows = (torch.arange(S).unsqueeze(-1) * (1 + m) * B + torch.arange(B)).reshape(-1)  # the rows at u_0
     at_u0 = Rollouts(
         roll.x0[rows], roll.u0[rows], roll.w0[rows], roll.ret[rows], None, roll.h0[rows], roll.h_seq[rows],
         roll.visited[:0],
