@@ -16,6 +16,5 @@ constraint:
   tolerance: -0.02         # margin for the learned J_c's error, as in auv_model_free.yaml
   ratchet_slack: 0.002
 pim:
-  max_infeasible: 20       # from the first model-free runs, not re-measured (auv_model_free.yaml's runs have no
-                           # infeasible PIM, and it keeps the default)
+  max_infeasible: 20       # from the first model-free runs with the trust-region PIM, not re-measured
   cut_rounds: 2             # pieces that rise above their bound outside the bundle join it (the pool is large)

@@ -22,10 +22,11 @@ constraint:
   gamma_c: 1.0             # every step in the box, and the max over the horizon nearly exact: as the model-based
   temperature: 0.0005      # file's
   slope_weight: 0.05       # the fit matches the network's action slope too, which the PIM moves along: SADP's own
-                           # mean gap +4.01 / +3.68 / +3.53 % against +9.0 / +7.1 / +6.7 % at the best values-only
-                           # setting (seeds 0 / 1 / 2; docs/experiments.md)
-  steps: 200               # Adam steps of the fit per PI iteration: the worker's fit is the iteration's critical
-                           # path (300: +4.01 / +3.68 %, 200: +3.58 / +4.21 %, seeds 0 / 1)
+                           # mean gap +4.01 / +3.68 / +3.53 % (fit steps 300) against +9.0 / +7.1 / +6.7 % at the
+                           # best values-only setting (seeds 0 / 1 / 2; docs/experiments.md)
+  steps: 200               # Adam steps of the fit per PI iteration, which is the iteration's critical path (SADP's
+                           # own at 300: +4.01 / +3.68 %, 1 / 0 of 1000 failing; at 200: +3.58 / +4.21 %, 4 / 2;
+                           # seeds 0 / 1)
 pim:
   method: lagrangian       # one multiplier per constraint state, as in the model-based file (the trust region with
   actor_steps: 30          # the same slopes: +8.57 % against +4.01 %, seed 0)

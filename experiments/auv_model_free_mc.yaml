@@ -26,6 +26,5 @@ returns:
 pev:
   max_iters: 5              # inner PEV iterations per PI iteration (the targets move with the bootstraps; see above)
 pim:
-  max_infeasible: 20       # from the first model-free runs, not re-measured (auv_model_free.yaml's runs have no
-                           # infeasible PIM, and it keeps the default)
+  max_infeasible: 20       # from the first model-free runs with the trust-region PIM, not re-measured
   cut_rounds: 2             # pieces that rise above their bound outside the bundle join it (the pool is large)

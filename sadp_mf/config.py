@@ -279,7 +279,7 @@ class ConstraintConfig(_Section):
     slope_weight: Annotated[float, Field(ge=0)] = 0.0
     """Model-free with learned dynamics: weight (rad^2) of the squared error of the J_c network's action slope
     dJ_c/du against its targets' (the rollouts differentiated through the learned model) beside the squared error
-    of J_c; 0: values only. The PIM moves the actor along that slope (sadp/pev.py)."""
+    of J_c; 0: values only. The PIM moves the actor along that slope (``pev._regress_slopes``)."""
 
     @model_validator(mode="after")
     def _admission_above_tolerance(self):

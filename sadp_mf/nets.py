@@ -154,8 +154,8 @@ class ConstraintCost(Critic):
                 feats, dfeats = z, dz
             y, dy = tangent(self.net, feats, dfeats)
             if self.sequence:  # J_c = tau logsumexp(residual / tau): its derivative weighs the steps by softmax
-                jc = self.value(feats, x)
                 h0 = self.box.h(x).to(z.dtype)
+                jc = safe_cost(h0, y, self.gamma_c, self.temperature, self.level)  # eq. (64)
                 residual = y - cbf_weights(y.shape[-1], self.gamma_c, y.dtype) * (h0.unsqueeze(-1) - self.level)
                 slopes.append((torch.softmax(residual / self.temperature, -1) * dy).sum(-1))
                 out = y

@@ -108,7 +108,12 @@ def test_a_slope_weighted_fit_learns_the_action_slope_that_a_value_fit_misses():
 
 @pytest.mark.parametrize(
     "head,features,activation",
-    [("value", "linear", "tanh"), ("sequence", "quadratic", "relu"), ("value", "linear", "elu")],
+    [
+        ("value", "linear", "tanh"),
+        ("sequence", "quadratic", "relu"),
+        ("value", "linear", "elu"),
+        ("sequence", "linear", "softplus"),
+    ],
 )
 def test_the_networks_slope_by_hand_is_autograds(head, features, activation):
     from sadp_mf.nets import ConstraintCost
@@ -116,7 +121,8 @@ def test_the_networks_slope_by_hand_is_autograds(head, features, activation):
     cfg, box, *_ = _setup()
     torch.manual_seed(1)
     scale = torch.tensor([0.35, 0.6, 0.7, 0.05])
-    net = ConstraintCost(scale, [16, 16], activation, features, head=head, box=box, horizon=N_C, temperature=0.01)
+    net = ConstraintCost(scale, [16, 16], activation, features, head=head, box=box, horizon=N_C,
+                         gamma_c=0.3, temperature=0.01, level=-0.02)  # fmt: skip
     gen = torch.Generator().manual_seed(2)
     x, u, w = (torch.randn(64, d, generator=gen) * s for d, s in ((2, 0.2), (1, 0.3), (1, 0.05)))
     uu = u.clone().requires_grad_(True)
@@ -125,3 +131,40 @@ def test_the_networks_slope_by_hand_is_autograds(head, features, activation):
     assert torch.allclose(jc, net(x, u, w), atol=1e-6)
     assert out.shape == ((64, N_C) if head == "sequence" else (64,))
     assert torch.allclose(slope, exact, atol=1e-5 * float(exact.abs().max()) + 1e-7)
+
+
+def test_the_slopes_of_each_input_keep_the_rows_order():
+    # two inputs, x_{t+1} = A x + B u + E w, the policy u = -K x: each input's slope by forward differences is
+    # autograd's through the same rollouts, per adversary (+w, -w) in the targets' row order
+    from sadp_mf.plants.base import StateBox
+
+    box = StateBox(hard_index=(0,), hard_bound=(0.35,))
+    A = torch.tensor([[1.0, 0.1], [0.0, 0.9]], dtype=DT)
+    Bm = torch.tensor([[0.02, 0.0], [0.1, 0.05]], dtype=DT)
+
+    class Linear(nn.Module):
+        def forward(self, x, u, w):
+            return x @ A.T + u @ Bm.T + torch.cat([torch.zeros_like(w), w], -1)
+
+    class Gain(nn.Module):
+        def forward(self, x):
+            return -x @ torch.tensor([[1.0, 2.0], [0.5, 1.0]], dtype=DT).T
+
+    model, actor = Linear(), Gain()
+    gen = torch.Generator().manual_seed(4)
+    x = (torch.rand(50, 2, generator=gen, dtype=DT) - 0.5) * torch.tensor([0.6, 0.8], dtype=DT)
+    u = torch.randn(50, 2, generator=gen, dtype=DT) * 0.2
+    c = ConstraintConfig(n_c=10, gamma_c=0.3, temperature=0.01, tolerance=LEVEL)
+    kw = dict(actor=actor, disturbance=actor, w_bound=torch.tensor([0.05], dtype=DT), box=box, constraint=c)
+    roll, target, slopes = targets_and_slopes(ModelSource(model), x, u, utility=_no_utility, gamma=0.95, **kw)
+    exact = []
+    for w in (0.05, -0.05):
+        hold = ConstantDisturbance(torch.tensor([w], dtype=DT))
+        uu = u.clone().requires_grad_(True)
+        hs = box.h(ModelSource(model).rollout(model(x, uu, hold(x)), 10, actor, hold))
+        (g,) = torch.autograd.grad(safe_cost(box.h(x), hs, 0.3, 0.01, LEVEL).sum(), uu)
+        exact.append(g)
+    exact = torch.cat(exact)
+    assert slopes.shape == (100, 2) and torch.equal(roll.u0, torch.cat([u, u]))
+    assert float(exact[:, 0].abs().max()) > 1e-3 and float(exact[:, 1].abs().max()) > 1e-3
+    assert torch.allclose(slopes, exact, atol=1e-3 * float(exact.abs().max()))

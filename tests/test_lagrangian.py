@@ -155,7 +155,7 @@ def test_the_objective_of_the_actions_gives_the_same_pim():
     x = 0.5 + torch.rand(64, 1, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     xk = torch.ones(1, 1, dtype=torch.float64)
 
-    def pim(shared: bool) -> tuple[float, float]:
+    def pim(shared: bool, of_actions=lambda u: ((u - 1.0) ** 2).mean()) -> tuple[float, float]:
         actor = _Gain(0.0)
 
         def constraint(a, index):
@@ -166,10 +166,11 @@ def test_the_objective_of_the_actions_gives_the_same_pim():
             actor, torch.optim.Adam(actor.parameters(), lr=0.05), x, objective=lambda a: ((a(x) - 1.0) ** 2).mean(),
             constraint=constraint, multipliers=torch.ones(1, dtype=torch.float64), steps=15, penalty=10.0,
             proximal=0.5, settings=_settings(delta=10.0),
-            objective_of_actions=(lambda u: ((u - 1.0) ** 2).mean()) if shared else None,
+            objective_of_actions=of_actions if shared else None,
         )  # fmt: skip
         return float(actor.theta), float(lam)
 
     (theta_a, lam_a), (theta_b, lam_b) = pim(False), pim(True)
     assert theta_a > 0.1  # it moved, against an active multiplier
     assert abs(theta_a - theta_b) < 1e-12 and abs(lam_a - lam_b) < 1e-12
+    assert abs(pim(True, lambda u: ((u - 0.5) ** 2).mean())[0] - theta_a) > 1e-3  # the option is what the steps use

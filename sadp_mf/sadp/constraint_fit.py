@@ -89,8 +89,10 @@ def targets_and_slopes(
 ) -> tuple[Rollouts, torch.Tensor, torch.Tensor]:
     """``constraint_targets`` with dJ_c/du_0 by forward differences of the same rollouts: u_0 and u_0 + step in
     each input as one batch of (1 + m) B rows (a third of the time of reverse-mode autograd through the N_c steps
-    beside the targets' batch, measured; the difference's error, step / 2 times the curvature, is ~1e-3 of the slope
-    here). ``targets``: ``constraint_targets``' keyword arguments.
+    beside the targets' batch, measured). The difference errs by step / 2 times J_c's curvature in u (largest where
+    two steps of the horizon nearly tie for its max: about (slope difference)^2 / (4 tau)) and by the model's
+    rounding over the step (a float32 model: about 1e-3 of the slope); an adversary that switches with the input
+    (``opposing``) can make it jump. ``targets``: ``constraint_targets``' keyword arguments.
 
     Returns (rollouts, J_c, slopes) of the B rows at u_0: S * B rows adversary-major, (S * B,), (S * B, m)."""
     B, m = u0.shape
