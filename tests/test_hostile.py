@@ -383,14 +383,25 @@ def test_sigterm_and_ctrl_c_say_where_the_run_can_be_resumed(capsys, monkeypatch
         raise AssertionError("the signal did not interrupt")
 
     monkeypatch.setattr(sadp_mf.run, "run_experiment", run_experiment)
-    before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
-    got, _, err = _main(capsys, "run", SMOKE, "--out", tmp_path / "run", "--set", "seed=3")
+    # the handlers as an interactive shell leaves them: a background job's parent ignores SIGINT, and the CLI
+    # keeps an ignored signal ignored (put back after the test)
+    inherited = {
+        s: signal.signal(s, d)
+        for s, d in ((signal.SIGTERM, signal.SIG_DFL), (signal.SIGINT, signal.default_int_handler))
+    }
+    try:
+        before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+        got, _, err = _main(capsys, "run", SMOKE, "--out", tmp_path / "run", "--set", "seed=3")
+        after = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    finally:
+        for signum, handler in inherited.items():
+            signal.signal(signum, handler)
     assert got == code  # Ctrl-C was a silent exit 130 (typer turns the KeyboardInterrupt into Exit(130))
     assert err.strip().splitlines() == [
         f"sadp-mf: {name}; the run can be resumed with: sadp-mf run {SMOKE} --out {tmp_path / 'run'} "
         "--set seed=3 --resume"
     ]
-    assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before  # handlers restored
+    assert after == before  # handlers restored
 
 
 @pytest.mark.slow  # a real training run in a subprocess
