@@ -141,6 +141,8 @@ class ConstraintCost(Critic):
         """The head's output (J_c (B,) or the h sequence (B, N_c)), J_c (B,) and its action slope dJ_c/du (B, m),
         in the network's precision, differentiable in the weights (``tangent``)."""
         z = torch.cat([x, u, w], -1).to(self.scale.dtype) / self.scale
+        feats = quadratic_features(z) if self.quadratic else z  # as ``features``
+        a, b = torch.triu_indices(z.shape[-1], z.shape[-1])
         n, m = x.shape[-1], u.shape[-1]
         out = jc = None
         slopes = []
@@ -148,11 +150,8 @@ class ConstraintCost(Critic):
             dz = torch.zeros_like(z)
             dz[:, n + j] = 1.0 / self.scale[n + j]
             if self.quadratic:  # d(z_a z_b) = dz_a z_b + z_a dz_b
-                a, b = torch.triu_indices(z.shape[-1], z.shape[-1])
-                feats, dfeats = quadratic_features(z), torch.cat([dz, dz[:, a] * z[:, b] + z[:, a] * dz[:, b]], -1)
-            else:
-                feats, dfeats = z, dz
-            y, dy = tangent(self.net, feats, dfeats)
+                dz = torch.cat([dz, dz[:, a] * z[:, b] + z[:, a] * dz[:, b]], -1)
+            y, dy = tangent(self.net, feats, dz)
             if self.sequence:  # J_c = tau logsumexp(residual / tau): its derivative weighs the steps by softmax
                 h0 = self.box.h(x).to(z.dtype)
                 jc = safe_cost(h0, y, self.gamma_c, self.temperature, self.level)  # eq. (64)

@@ -320,9 +320,11 @@ def improve_by_lagrangian(
     def penalty_terms(g: torch.Tensor) -> torch.Tensor:  # PHR's terms of the pieces g of `index`
         return ((lam + penalty * g).clamp(min=0.0) ** 2 - lam**2).sum() / (2 * penalty)
 
-    def merit(actor: nn.Module) -> torch.Tensor:  # the augmented Lagrangian without the proximal term
-        value = objective(actor)  # eq. (24)
+    def penalised(value: torch.Tensor) -> torch.Tensor:  # value + the PHR terms of the actor's pieces now
         return value + penalty_terms(constraint(actor, index)) if index.numel() else value
+
+    def merit(actor: nn.Module) -> torch.Tensor:  # the augmented Lagrangian without the proximal term
+        return penalised(objective(actor))  # eq. (24)
 
     merit0 = objective0 + (float(penalty_terms(g0[index])) if index.numel() else 0.0)  # at u_i, from g0
     edge = edge_states[index] if edge_proximal and edge_states is not None and index.numel() else None
@@ -334,9 +336,7 @@ def improve_by_lagrangian(
             loss = merit(actor) + proximal * ((actor(states) - u_old) ** 2).sum(-1).mean()  # eq. (26)'s D as a penalty
         else:  # the same loss, the actor run on the states once
             u = actor(states)
-            loss = objective_of_actions(u) + proximal * ((u - u_old) ** 2).sum(-1).mean()
-            if index.numel():
-                loss = loss + penalty_terms(constraint(actor, index))
+            loss = penalised(objective_of_actions(u) + proximal * ((u - u_old) ** 2).sum(-1).mean())
         if edge is not None:
             loss = loss + edge_proximal * ((actor(edge) - u_edge) ** 2).sum(-1).mean()
         grads = torch.autograd.grad(loss, params)  # the actor's only: the critic and the J_c network stay as they are

@@ -28,6 +28,12 @@ def minibatches(n: int, steps: int, minibatch: int, gen: torch.Generator) -> tor
     return torch.stack([torch.randint(n, (b,), generator=gen) for _ in range(steps)])
 
 
+def _squared_error(e: torch.Tensor, expectile: float) -> torch.Tensor:
+    """Per element: 1/2 e^2 (eqs. (42), (63)), or with expectile != 1/2 the asymmetric tau e^2 where e < 0 and
+    (1 - tau) e^2 above (eq. (63) with asymmetric weights)."""
+    return 0.5 * e**2 if expectile == 0.5 else torch.where(e < 0, expectile, 1.0 - expectile) * e**2
+
+
 def _regress(net, opt, features, target, batches: torch.Tensor, expectile: float = 0.5) -> float:
     """Adam on 1/2 (net.head(features) - target)^2, one step per row of `batches` (minibatch row indices,
     (steps, b)); features (N, F) are fixed inputs, target (N,) or (N, K) like the head's output.
@@ -36,12 +42,7 @@ def _regress(net, opt, features, target, batches: torch.Tensor, expectile: float
     where above (expectile regression): tau > 1/2 fits an upper expectile, a net that errs on the high side."""
     loss = torch.tensor(0.0)
     for idx in batches:
-        pred = net.head(features[idx])
-        if expectile == 0.5:
-            loss = 0.5 * ((pred - target[idx]) ** 2).mean()  # eqs. (42), (63): E = 1/2 e^2
-        else:  # eq. (63) with asymmetric weights
-            e = pred - target[idx]
-            loss = (torch.where(e < 0, expectile, 1.0 - expectile) * e**2).mean()
+        loss = _squared_error(net.head(features[idx]) - target[idx], expectile).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()  # Adam on eq. (45) / (65)
@@ -56,9 +57,10 @@ def _regress_slopes(
     network's slope by ``ConstraintCost.head_and_slope``. slopes (N, m) in h units per unit of u; weight in u^2."""
     for idx in batches:
         out, _, slope = net.head_and_slope(roll.x0[idx], roll.u0[idx], roll.w0[idx])
-        e = out - target[idx]
-        value_loss = torch.where(e < 0, expectile, 1.0 - expectile) * e**2 if expectile != 0.5 else 0.5 * e**2
-        loss = value_loss.mean() + 0.5 * weight * ((slope - slopes[idx]) ** 2).sum(-1).mean()
+        loss = (
+            _squared_error(out - target[idx], expectile).mean()
+            + 0.5 * weight * ((slope - slopes[idx]) ** 2).sum(-1).mean()
+        )
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
