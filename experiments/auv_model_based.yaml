@@ -16,7 +16,8 @@ pim:
   proximal: 0.3            # SADP's own mean gap +3.84 / +4.25 / +4.33 % against +4.95 / +5.01 / +4.65 % at 1.0 (and
                            # +4.98 % at 0.1, seed 2; 40 PI iterations, docs/experiments.md)
 training:
-  pi_iterations: 60        # the PIM still improves after 40: +3.43 / +3.73 / +4.29 % against the 40's above
+  pi_iterations: 80        # the PIM still improves after 60: SADP's own +3.67 / +3.83 % against +4.00 / +4.00 %
+                           # (seeds 0 / 2; after 40 +4.43 % on seed 0, docs/experiments.md)
 refine:
   # Beyond the paper: after SADP, a 2-64-64-1 actor fitted to open-loop optimal trajectories through eq. (67)
   # from 1024 viable states and 1536 states of Omega, each start's box tightened where the actor's closed loop

@@ -11,12 +11,14 @@ training:
 networks:
   actor: [32, 32]          # as the model-based file's, for the Lagrangian PIM (docs/experiments.md)
 constraint:
-  # The PIM constraint uses the learned J_c network only. Its error (mean ~0.008, 99th percentile of the
-  # under-estimate ~0.03 against plant rollouts) is absorbed by a margin: J_c <= -0.02 (h units, 0.007 rad inside
-  # the box) at the constraint states. States the initial policy keeps within +0.02 are constraint states too
-  # (admission): the ratchet holds those above the tolerance at their current J_c, so the states at the edge of
-  # the viable set keep their braking.
-  tolerance: -0.02
+  # The PIM constraint uses the learned J_c network only. Its error (mean ~0.008 against plant rollouts) is
+  # absorbed by a margin: J_c <= -0.015 (h units, 0.005 rad inside the box) at the constraint states. The margin
+  # costs the optimum 0.85 % on average over the kernel (1.2 % at -0.02); SADP's own mean gap +3.65 / +3.24 / +3.01 %
+  # against -0.02's +4.23 / +6.60 / +3.43 %, 3 / 2 / 1 of 1000 disturbed runs failing (-0.01: +3.07 / +2.70 /
+  # +3.49 %, 9 / 2 / 1 failing; docs/experiments.md). States the initial policy keeps within +0.02 are constraint
+  # states too (admission): the ratchet holds those above the tolerance at their current J_c, so the states at the
+  # edge of the viable set keep their braking.
+  tolerance: -0.015
   admission: 0.02
   ratchet_slack: 0.0
   gamma_c: 1.0             # every step in the box, and the max over the horizon nearly exact: as the model-based
