@@ -277,9 +277,10 @@ class ConstraintConfig(_Section):
     """Expectile tau of the J_c network's fit (model-free only): its squared error weighs tau where the network is
     below its target (unsafe), 1 - tau above. 0.5: least squares (networks.constraint_head: sequence needs it)."""
     slope_weight: Annotated[float, Field(ge=0)] = 0.0
-    """Model-free with learned dynamics: weight (rad^2) of the squared error of the J_c network's action slope
-    dJ_c/du against its targets' (the rollouts differentiated through the learned model) beside the squared error
-    of J_c; 0: values only. The PIM moves the actor along that slope (``pev._regress_slopes``)."""
+    """Model-free: weight (rad^2) of the squared error of the J_c network's action slope dJ_c/du against its
+    targets' beside the squared error of J_c (the slopes: of the learned model's rollouts, or with Monte-Carlo
+    returns of paired plant episodes, sadp/returns.py); 0: values only. The PIM moves the actor along that slope
+    (``pev._regress_slopes``)."""
 
     @model_validator(mode="after")
     def _admission_above_tolerance(self):
@@ -590,13 +591,9 @@ class Config(_Section):
         return self
 
     @model_validator(mode="after")
-    def _slopes_need_a_learned_model(self):
-        if self.constraint.slope_weight and (self.mode != "model_free" or self.training.targets != "learned_dynamics"):
-            raise ValueError(
-                "constraint.slope_weight needs mode: model_free with training.targets: learned_dynamics (the slopes "
-                "are the learned model's rollouts differentiated; model_based fits no J_c network, monte_carlo has "
-                "no differentiable model)"
-            )
+    def _slopes_need_a_network(self):
+        if self.constraint.slope_weight and self.mode != "model_free":
+            raise ValueError("constraint.slope_weight needs mode: model_free (model_based fits no J_c network)")
         return self
 
     @model_validator(mode="after")

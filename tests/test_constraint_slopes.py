@@ -68,15 +68,15 @@ def _no_utility(x, u, w):
     return torch.zeros(x.shape[0], dtype=x.dtype)
 
 
-def test_the_slopes_need_a_learned_model():
+def test_the_slopes_need_a_j_c_network():
     key = "constraint.slope_weight=0.05"
     from sadp_mf.errors import UserError
 
-    with pytest.raises(UserError, match=key.split("=")[0].replace(".", r"\.")):
+    with pytest.raises(UserError, match=key.split("=")[0].replace(".", r"\.") + " needs mode: model_free"):
         load_config(SMOKE, ["mode=model_based", key])
-    with pytest.raises(UserError, match="learned_dynamics"):
-        load_config(SMOKE, ["training.targets=monte_carlo", "training.initial_gain=[[5.0,10.0]]",
-                            "training.pool_states=omega", key])  # fmt: skip
+    mc = load_config(SMOKE, ["training.targets=monte_carlo", "training.initial_gain=[[5.0,10.0]]",
+                             "training.pool_states=omega", key])  # fmt: skip
+    assert mc.constraint.slope_weight == 0.05  # paired plant episodes (tests/test_returns.py)
 
 
 def test_a_slope_weighted_fit_learns_the_action_slope_that_a_value_fit_misses():

@@ -12,7 +12,7 @@ from sadp_mf.plants.base import StateBox
 from sadp_mf.plants.meter import PlantMeter
 from sadp_mf.problem import Utility
 from sadp_mf.sadp.constraint import safe_cost
-from sadp_mf.sadp.returns import EpisodeBuffer, constraint_windows, lambda_returns, run_episodes
+from sadp_mf.sadp.returns import EpisodeBuffer, MonteCarloReturns, constraint_windows, lambda_returns, run_episodes
 from sadp_mf.sadp.rollout import PlantSource
 
 from .conftest import SMOKE
@@ -174,3 +174,34 @@ def test_monte_carlo_config_needs_a_given_gain_and_startable_pool():
         load_config(SMOKE, [*ok[::2], "training.initial_gain=[[5.0]]"])
     with pytest.raises(UserError, match="refine.steps"):
         load_config(SMOKE, [*ok, "refine.steps=10"])
+
+
+def test_paired_constraint_episodes_give_the_plants_action_slope_of_j_c():
+    """With constraint.slope_weight the constraint episodes store dJ_c/du_0 of the plant (paired episodes, the
+    input moved inwards at its bound): against autograd through the same linear plant written in torch."""
+    cfg = load_config(SMOKE, ["training.targets=monte_carlo", "training.initial_gain=[[5.0,10.0]]",
+                              "training.pool_states=omega", "constraint.slope_weight=0.05", "constraint.n_c=6",
+                              "constraint.gamma_c=1.0", "constraint.temperature=0.1"])  # fmt: skip
+    c, u_bound, w_bound = cfg.constraint, torch.tensor([0.79], dtype=torch.float64), torch.tensor([0.05])
+    utility = Utility(q=(0.5, 1.0), r=(1.0,), beta=0.014, box=BOX)
+    mc = MonteCarloReturns(
+        cfg.returns, _Plant(), utility, BOX, constraint=c, pev=cfg.pev, problem=cfg.problem,
+        u_bound=u_bound, w_bound=w_bound.to(torch.float64), gen=torch.Generator().manual_seed(0),
+    )  # fmt: skip
+    actor = lambda x: (-3.0 * x[:, 1:]).clamp(-0.79, 0.79)  # noqa: E731  (at its bound from the second state)
+    x0 = torch.tensor([[0.05, 0.2], [0.0, -0.3], [0.1, 0.1]], dtype=torch.float64)
+    ep, jc = mc.constraint_episodes(x0, actor, actor, 1, noise=False)
+    assert ep["slope"].shape == (6, 1) and len(mc.constraints) == 6  # 2 adversaries x 3 states, unmoved only
+
+    u0 = actor(x0.repeat(2, 1)).requires_grad_()
+    w = torch.cat([torch.full((3, 1), 0.05), torch.full((3, 1), -0.05)]).to(torch.float64)  # held, adversary-major
+    x, hs = x0.repeat(2, 1), []
+    for t in range(c.n_c):  # the plant of _Plant, differentiable
+        u = u0 if t == 0 else actor(x)
+        x = 0.9 * x + torch.cat([torch.zeros_like(u), u + w], 1)
+        hs.append(BOX.h(x))
+    by_autograd = safe_cost(BOX.h(x0.repeat(2, 1)), torch.stack(hs, 1), c.gamma_c, c.temperature, c.tolerance)
+    torch.testing.assert_close(jc, by_autograd.detach())
+    (grad,) = torch.autograd.grad(by_autograd.sum(), u0)
+    assert grad.abs().min() > 0.1  # every row's peak moves with its first input
+    torch.testing.assert_close(ep["slope"], grad, rtol=0, atol=5e-4)  # a forward difference (SLOPE_STEP)

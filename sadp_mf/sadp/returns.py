@@ -54,6 +54,13 @@ class EpisodeKeys:
     w: str = "w"  # (E, T, k)
     U: str = "U"  # (E, T): U(x_t, u_t, w_t), eq. (3)
     iteration: str = "iteration"  # (E,): the PI iteration whose policy ran the episode (0: the initial policy)
+    slope: str = "slope"  # (E, m): a constraint episode's dJ_c/du_0 (constraint.slope_weight > 0)
+
+
+# rad: the input move of the slopes' paired episodes. A forward difference errs by step / 2 times J_c's curvature,
+# up to (slope difference)^2 / (4 tau) where two steps of the horizon tie for the max (~4000 at tau = 5e-4); the
+# float64 plant's rounding over the step is ~1e-9 of the slope
+SLOPE_STEP = 1e-6
 
 
 KEYS = EpisodeKeys()
@@ -281,8 +288,11 @@ class MonteCarloReturns:
     ) -> tuple[TensorDict, torch.Tensor]:
         """N_c-step episodes from x0 (N, n) under each constraint adversary (one batch), the first input the
         policy's (plus N(0, constraint.action_noise) with ``noise``), appended to the constraint buffer
-        state-major (a state's episodes side by side, so that a partial overwrite keeps both). Returns the
-        episodes (adversary-major, S * N) and J_c at their starts, (S * N,) adversary-major."""
+        state-major (a state's episodes side by side, so that a partial overwrite keeps both). With
+        constraint.slope_weight > 0 every episode also runs with each input j moved by SLOPE_STEP (inwards at
+        the bound), the rest of it the same: under a held adversary the plant is deterministic, so the pair's
+        difference is the plant's dJ_c/du_0, stored as KEYS.slope (only the unmoved episodes are stored).
+        Returns the episodes (adversary-major, S * N) and J_c at their starts, (S * N,) adversary-major."""
         c, N = self.constraint_cfg, x0.shape[0]
         advs = adversaries(c.adversary, actor, disturbance, self.w_bound)
         xs = x0.repeat(len(advs), 1)  # adversary-major
@@ -290,15 +300,31 @@ class MonteCarloReturns:
         if noise:
             u0 = u0 + c.action_noise * torch.randn(u0.shape, generator=self.gen, dtype=u0.dtype)
             u0 = torch.maximum(torch.minimum(u0, self.u_bound), -self.u_bound)
-        adversary = Blocks(advs, N) if len(advs) > 1 else advs[0]
+        m, pairs = u0.shape[1], 1 + (u0.shape[1] if c.slope_weight else 0)
+        # the moves: +SLOPE_STEP in input j, -SLOPE_STEP where that would leave the bound; (m, S * N, m)
+        sign = torch.where(u0 + SLOPE_STEP > self.u_bound, -1.0, 1.0).to(u0.dtype)
+        moves = [SLOPE_STEP * sign * torch.eye(m, dtype=u0.dtype)[j] for j in range(pairs - 1)]
+        # rows (adversary, pair, state): each adversary's block holds its unmoved rows, then the moved ones
+        u_all = torch.stack([u0, *(u0 + d for d in moves)]).reshape(pairs, len(advs), N, m).transpose(0, 1)
+        u_all = u_all.reshape(-1, m)
+        x_all = x0.repeat(len(advs) * pairs, 1)
+        adversary = Blocks(advs, pairs * N) if len(advs) > 1 else advs[0]
         ep = run_episodes(
-            self.plant, xs, u0, adversary(xs), c.n_c, actor=actor, disturbance=adversary, utility=self.utility
-        )
+            self.plant, x_all, u_all, adversary(x_all), c.n_c, actor=actor, disturbance=adversary,
+            utility=self.utility,
+        )  # fmt: skip
+        roll = constraint_windows(ep, self.box, c.n_c)  # T = N_c: one window per episode, at its start
+        jc = safe_cost(roll.h0, roll.h_seq, c.gamma_c, c.temperature, c.tolerance).reshape(len(advs), pairs, N)
+        base = (torch.arange(len(advs)).unsqueeze(-1) * pairs * N + torch.arange(N)).reshape(-1)  # unmoved rows
+        ep = ep[base]
+        if pairs > 1:  # forward differences, adversary-major (S * N, m)
+            step = torch.stack([d.sum(-1) for d in moves], -1)  # the signed step of each input, (S * N, m)
+            diff = (jc[:, 1:] - jc[:, :1]).permute(0, 2, 1).reshape(-1, m)
+            ep[KEYS.slope] = diff / step
         ep[KEYS.iteration] = torch.full((xs.shape[0],), iteration, dtype=torch.int64)
         order = torch.arange(xs.shape[0]).reshape(len(advs), N).T.reshape(-1)  # state-major
         self.constraints.extend(ep[order])
-        roll = constraint_windows(ep, self.box, c.n_c)  # T = N_c: one window per episode, at its start
-        return ep, safe_cost(roll.h0, roll.h_seq, c.gamma_c, c.temperature, c.tolerance)
+        return ep, jc[:, 0].reshape(-1)
 
     def evaluate(self, critic, opt, actor, disturbance) -> PEVResult:
         """PEV on every stored value episode (``evaluate_on_episodes``)."""
@@ -322,11 +348,15 @@ class MonteCarloReturns:
         """Fit the J_c network to the CBF aggregates of the stored constraint episodes (or of ``episodes``),
         ``steps`` Adam steps (eqs. (63), (65)). Returns (mean abs error after the fit, max target)."""
         c = self.constraint_cfg
-        roll = constraint_windows(self.constraints.all() if episodes is None else episodes, self.box, c.n_c)
+        episodes = self.constraints.all() if episodes is None else episodes
+        roll = constraint_windows(episodes, self.box, c.n_c)  # T = N_c: one window per episode
         target = safe_cost(roll.h0, roll.h_seq, c.gamma_c, c.temperature, c.tolerance)  # eq. (64)
         size = self.pev_cfg.minibatch if c.minibatch is None else c.minibatch
         batches = minibatches(target.shape[0], steps, size, self.gen)
-        mae = fit_constraint_cost(net, opt, roll, target, batches=batches, expectile=c.expectile)
+        slopes = episodes[KEYS.slope] if c.slope_weight else None  # the paired episodes' dJ_c/du_0, (E, m)
+        mae = fit_constraint_cost(
+            net, opt, roll, target, batches=batches, expectile=c.expectile, slopes=slopes, slope_weight=c.slope_weight
+        )
         return mae, float(target.max())
 
     def pim_states(self, n: int) -> torch.Tensor:
