@@ -11,8 +11,8 @@ training:
   pool_states: omega        # constraint states drawn in Omega: an episode can start there (not mid-way in D_M)
   # constraint_pool stays at the default 4096: each pool state costs 2 x 25 plant steps under the initial policy
   # (205k transitions)
-  select: model_cost        # the iterate of the lowest predicted cost from x0 (the plant's own closed loop here);
-                            # no refinement follows, so the iterates' oscillation reaches the deployed policy
+  # the last iterate is returned (the default): the cheapest predicted from x0 (select: model_cost) gave the same
+  # +21.4 / +83.4 % over 200 kernel states (seeds 0 / 1), and with the Lagrangian PIM the initial brake (+235 %)
 constraint:
   tolerance: -0.02          # margin for the learned J_c's error, as in auv_model_free.yaml
   expectile: 0.8            # an upper-expectile fit: each constraint state's episode is ~25 iterations old on average
