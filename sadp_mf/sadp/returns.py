@@ -301,7 +301,7 @@ class MonteCarloReturns:
             u0 = u0 + c.action_noise * torch.randn(u0.shape, generator=self.gen, dtype=u0.dtype)
             u0 = torch.maximum(torch.minimum(u0, self.u_bound), -self.u_bound)
         m, pairs = u0.shape[1], 1 + (u0.shape[1] if c.slope_weight else 0)
-        # the moves: +SLOPE_STEP in input j, -SLOPE_STEP where that would leave the bound; (m, S * N, m)
+        # the moves, one per input j: +SLOPE_STEP in input j, -SLOPE_STEP where that would leave the bound; (S * N, m)
         sign = torch.where(u0 + SLOPE_STEP > self.u_bound, -1.0, 1.0).to(u0.dtype)
         moves = [SLOPE_STEP * sign * torch.eye(m, dtype=u0.dtype)[j] for j in range(pairs - 1)]
         # rows (adversary, pair, state): each adversary's block holds its unmoved rows, then the moved ones
