@@ -57,3 +57,15 @@ def safe_cost(h0: torch.Tensor, h_seq: torch.Tensor, gamma_c: float, tau: float,
 def smooth_max(values: torch.Tensor, tau: float) -> torch.Tensor:
     """tau * log sum exp(values / tau) >= max(values): the aggregate of J_c over states (eq. 12 as one inequality)."""
     return tau * torch.logsumexp(values / tau, dim=-1)
+
+
+def forward_slopes(jc: torch.Tensor, step: float | torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """dJ_c/du_0 by forward differences of rollouts laid out (adversary, input move, row): J_c (S, 1 + m, B) where
+    move 0 is u_0 and move j its input j moved by ``step`` (a scalar, or signed per row and input, (S * B, m)).
+
+    Returns J_c at u_0 (S * B,), the slopes (S * B, m), adversary-major, and the flat indices of the unmoved rows
+    in the (S, 1 + m, B) layout, (S * B,)."""
+    S, pairs, B = jc.shape
+    slopes = (jc[:, 1:] - jc[:, :1]).permute(0, 2, 1).reshape(-1, pairs - 1) / step
+    rows = (torch.arange(S).unsqueeze(-1) * pairs * B + torch.arange(B)).reshape(-1)
+    return jc[:, 0].reshape(-1), slopes, rows

@@ -27,7 +27,7 @@ from sadp_mf.config import ConstraintConfig
 from sadp_mf.plants.base import StateBox
 from sadp_mf.problem import Utility
 from sadp_mf.sadp.adversary import adversaries
-from sadp_mf.sadp.constraint import safe_cost
+from sadp_mf.sadp.constraint import forward_slopes, safe_cost
 from sadp_mf.sadp.pev import fit_constraint_cost
 from sadp_mf.sadp.rollout import Rollouts, concat_rollouts, rollout_targets
 
@@ -99,15 +99,12 @@ def targets_and_slopes(
     eye = step * torch.eye(m, dtype=u0.dtype)
     u = torch.cat([u0, *(u0 + eye[j] for j in range(m))])  # ((1 + m) B, m)
     roll, jc = constraint_targets(source, x0.repeat(1 + m, 1), u, **targets)
-    jc = jc.reshape(-1, 1 + m, B)  # adversary, (u_0, then input j + step), row
-    slopes = ((jc[:, 1:] - jc[:, :1]) / step).permute(0, 2, 1).reshape(-1, m)
-    S = jc.shape[0]
-    rows = (torch.arange(S).unsqueeze(-1) * (1 + m) * B + torch.arange(B)).reshape(-1)  # the rows at u_0
+    jc, slopes, rows = forward_slopes(jc.reshape(-1, 1 + m, B), step)  # adversary, (u_0, input j + step), row
     at_u0 = Rollouts(
         roll.x0[rows], roll.u0[rows], roll.w0[rows], roll.ret[rows], None, roll.h0[rows], roll.h_seq[rows],
         roll.visited[:0],
     )  # fmt: skip
-    return at_u0, jc[:, 0].reshape(-1), slopes
+    return at_u0, jc, slopes
 
 
 @dataclass

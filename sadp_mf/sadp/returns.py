@@ -40,7 +40,7 @@ from sadp_mf.config import ConstraintConfig, PEVConfig, ProblemConfig, ReturnsCo
 from sadp_mf.plants.base import Plant, StateBox
 from sadp_mf.problem import Utility
 from sadp_mf.sadp.adversary import Blocks, adversaries
-from sadp_mf.sadp.constraint import safe_cost
+from sadp_mf.sadp.constraint import forward_slopes, safe_cost
 from sadp_mf.sadp.pev import PEVResult, fit_constraint_cost, inner_loop, minibatches
 from sadp_mf.sadp.rollout import Rollouts
 
@@ -315,16 +315,15 @@ class MonteCarloReturns:
         )  # fmt: skip
         roll = constraint_windows(ep, self.box, c.n_c)  # T = N_c: one window per episode, at its start
         jc = safe_cost(roll.h0, roll.h_seq, c.gamma_c, c.temperature, c.tolerance).reshape(len(advs), pairs, N)
-        base = (torch.arange(len(advs)).unsqueeze(-1) * pairs * N + torch.arange(N)).reshape(-1)  # unmoved rows
-        ep = ep[base]
-        if pairs > 1:  # forward differences, adversary-major (S * N, m)
-            step = torch.stack([d.sum(-1) for d in moves], -1)  # the signed step of each input, (S * N, m)
-            diff = (jc[:, 1:] - jc[:, :1]).permute(0, 2, 1).reshape(-1, m)
-            ep[KEYS.slope] = diff / step
+        step = torch.stack([d.sum(-1) for d in moves], -1) if moves else 1.0  # each input's signed step, (S * N, m)
+        jc, slopes, base = forward_slopes(jc, step)
+        ep = ep[base]  # the unmoved episodes
+        if moves:
+            ep[KEYS.slope] = slopes
         ep[KEYS.iteration] = torch.full((xs.shape[0],), iteration, dtype=torch.int64)
         order = torch.arange(xs.shape[0]).reshape(len(advs), N).T.reshape(-1)  # state-major
         self.constraints.extend(ep[order])
-        return ep, jc[:, 0].reshape(-1)
+        return ep, jc
 
     def evaluate(self, critic, opt, actor, disturbance) -> PEVResult:
         """PEV on every stored value episode (``evaluate_on_episodes``)."""
