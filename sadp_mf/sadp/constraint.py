@@ -66,6 +66,6 @@ def forward_slopes(jc: torch.Tensor, step: float | torch.Tensor) -> tuple[torch.
     Returns J_c at u_0 (S * B,), the slopes (S * B, m), adversary-major, and the flat indices of the unmoved rows
     in the (S, 1 + m, B) layout, (S * B,)."""
     S, pairs, B = jc.shape
-    slopes = (jc[:, 1:] - jc[:, :1]).permute(0, 2, 1).reshape(-1, pairs - 1) / step
+    slopes = (jc[:, 1:] - jc[:, :1]).permute(0, 2, 1).reshape(S * B, pairs - 1) / step
     rows = (torch.arange(S).unsqueeze(-1) * pairs * B + torch.arange(B)).reshape(-1)
     return jc[:, 0].reshape(-1), slopes, rows
