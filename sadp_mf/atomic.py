@@ -6,7 +6,7 @@ A crash at any moment leaves either the old file or the new one under the final 
 from __future__ import annotations
 
 import os
-import tempfile
+import secrets
 from collections.abc import Callable
 from pathlib import Path
 
@@ -16,9 +16,17 @@ def atomic_write(path: str | Path, write: Callable[[str], None]) -> Path:
     path = Path(path)
     tmp = None
     try:  # a KeyboardInterrupt (Ctrl-C, or SIGTERM through the CLI's handler) at any point removes the file
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        os.close(fd)
-        os.chmod(tmp, 0o666 & ~_umask())  # the mode of a file written plainly (mkstemp makes it 0600)
+        for _ in range(100):
+            # named before it exists (tempfile.mkstemp names it only after creating it, so that an interrupt in
+            # between left the file behind); the umask applies, as to a file written plainly
+            tmp = str(path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp")
+            try:
+                os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+                break
+            except FileExistsError:  # another writer's: not ours to remove
+                tmp = None
+        else:
+            raise FileExistsError(f"{path}: no free temporary name beside it")
         write(tmp)
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
@@ -28,9 +36,3 @@ def atomic_write(path: str | Path, write: Callable[[str], None]) -> Path:
             Path(tmp).unlink(missing_ok=True)
         raise
     return path
-
-
-def _umask() -> int:
-    mask = os.umask(0o22)  # read by setting; restored at once
-    os.umask(mask)
-    return mask

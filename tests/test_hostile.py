@@ -431,3 +431,22 @@ def test_sigterm_in_a_real_run_leaves_no_temporary_file(tmp_path):
     assert len(lines) == 1 and lines[0].startswith("sadp-mf: terminated (SIGTERM); the run can be resumed with: ")
     assert lines[0].endswith("--resume") and f"--out {out}" in lines[0]
     assert not list(out.rglob(".*.tmp"))
+
+
+def test_an_interrupt_just_after_the_temporary_file_is_created_removes_it(tmp_path, monkeypatch):
+    # the CLI turns SIGTERM and Ctrl-C into exceptions at any bytecode: one landing right after the temporary
+    # file exists (before its name was bound, with tempfile.mkstemp) left it behind
+    import os
+
+    import sadp_mf.atomic as atomic
+
+    real_open = os.open
+
+    def open_then_interrupt(*args, **kwargs):
+        os.close(real_open(*args, **kwargs))
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(atomic.os, "open", open_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        atomic.atomic_write(tmp_path / "policy.safetensors", lambda tmp: None)
+    assert list(tmp_path.iterdir()) == []
