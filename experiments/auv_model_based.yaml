@@ -15,6 +15,10 @@ pim:
   actor_lr: 0.01           # chosen with the 2-32-32-1 actor (lr 0.03 went with 2-16-1; docs/experiments.md)
   proximal: 0.3            # SADP's own mean gap +3.84 / +4.25 / +4.33 % against +4.95 / +5.01 / +4.65 % at 1.0 (and
                            # +4.98 % at 0.1, seed 2; 40 PI iterations, docs/experiments.md)
+pev:
+  minibatch: 4096          # PEV's Adam steps on 4096 tuples, not 1024: less noise in the critic, which limits the PI
+                           # (SADP's own +4.02 / +3.34 / +3.49 % against +3.67 / +3.42 / +4.73 %, seeds 0 / 1 / 2 on
+                           # one D_M; docs/experiments.md)
 training:
   pi_iterations: 80        # the PIM still improves after 60: SADP's own +3.67 / +3.83 % against +4.00 / +4.00 %
                            # (seeds 0 / 2; after 40 +4.43 % on seed 0, docs/experiments.md)

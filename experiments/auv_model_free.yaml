@@ -10,6 +10,8 @@ training:
                            # edge of the viability kernel, where the learned J_c is least accurate
 networks:
   actor: [32, 32]          # as the model-based file's, for the Lagrangian PIM (docs/experiments.md)
+  critic: [32]             # SADP's own mean gap +3.55 / +3.96 / +3.14 % against +3.66 / +5.72 / +3.24 % with the
+                           # paper's 16 units (seeds 0 / 1 / 2 on one D_M; docs/experiments.md)
 constraint:
   # The PIM constraint uses the learned J_c network only. Its error (mean ~0.008 against plant rollouts) is
   # absorbed by a margin: J_c <= -0.015 (h units, 0.005 rad inside the box) at the constraint states. The margin
