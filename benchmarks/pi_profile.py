@@ -5,8 +5,8 @@ iterations of ``SADP.step`` (the J_c worker on, as in a run), each part timed.
 
 Prints the seconds per iteration and per part (the evaluation with its learned-model rollouts, PEV and the wait
 for the J_c fit on the second core; the PIM; the disturbance update; the bounds and the bookkeeping). It needs a
-model-free (learned dynamics) or model-based run directory with its buffer.h5 and checkpoint.pt. Run it alone:
-it is a timing.
+model-free (learned dynamics) or model-based run directory with its checkpoint.pt and D_M (its buffer.h5, or the
+config's data.buffer). Run it alone: it is a timing.
 """
 
 from __future__ import annotations
@@ -48,9 +48,11 @@ def main() -> None:
 
     try:
         cfg = load_run_config(a.run)
-        if not (a.run / "buffer.h5").is_file() or not (a.run / "checkpoint.pt").is_file():
-            raise UserError(f"{a.run}: needs buffer.h5 and checkpoint.pt (a finished run directory)")
-        data, _ = load_h5(a.run / "buffer.h5")
+        # D_M: the run's own, or the one it was given (data.buffer, as a sweep's trials are)
+        buffer = a.run / "buffer.h5" if cfg.data.buffer is None else Path(cfg.data.buffer)
+        if not buffer.is_file() or not (a.run / "checkpoint.pt").is_file():
+            raise UserError(f"{a.run}: needs checkpoint.pt and its D_M, {buffer} (a finished run directory)")
+        data, _ = load_h5(buffer)
         ckpt = load_checkpoint(a.run)
     except UserError as e:
         sys.exit(f"pi_profile.py: error: {e}")
