@@ -22,6 +22,9 @@ pev:
 training:
   pi_iterations: 80        # the PIM still improves after 60: SADP's own +3.67 / +3.83 % against +4.00 / +4.00 %
                            # (seeds 0 / 2; after 40 +4.43 % on seed 0, docs/experiments.md)
+  select: state_cost       # the iterate of lowest predicted cost (eq. (67)) over 256 constraint states, each relative
+                           # to the initial policy's: SADP's own +3.87 / +3.39 / +3.49 % against the last iterate's
+                           # +4.02 / +3.34 / +3.49 % (seeds 0 / 1 / 2; docs/experiments.md)
 refine:
   # Beyond the paper: after SADP, a 2-64-64-1 actor fitted to open-loop optimal trajectories through eq. (67)
   # from 1024 viable states and 1536 states of Omega, each start's box tightened where the actor's closed loop

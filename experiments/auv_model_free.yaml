@@ -8,6 +8,9 @@ training:
   initial_q_scale: 100     # a harder initial brake than the default 30: robustly safe on 96.6 % of the kernel
   constraint_pool: 16384   # buffer states tried as constraint states: dense enough to pin the policy near the
                            # edge of the viability kernel, where the learned J_c is least accurate
+  select: state_cost       # the iterate of lowest predicted cost (learned model) over 256 constraint states, each
+                           # relative to the initial policy's: SADP's own +3.31 / +3.74 / +3.14 % against the last
+                           # iterate's +3.55 / +3.96 / +3.14 % (seeds 0 / 1 / 2; docs/experiments.md)
 networks:
   actor: [32, 32]          # as the model-based file's, for the Lagrangian PIM (docs/experiments.md)
   critic: [32]             # SADP's own mean gap +3.55 / +3.96 / +3.14 % against +3.66 / +5.72 / +3.24 % with the

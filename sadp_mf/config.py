@@ -446,12 +446,18 @@ class TrainingConfig(_Section):
     """Model-free source of PEV and J_c targets: a learned dynamics model, or rollouts on the MuJoCo plant."""
     pi_iterations: PositiveInt = 40
     """i_N, the cap on policy iterations."""
-    select: Literal["last", "model_cost"] = "last"
-    """The returned policy: last (Algorithm 1) or model_cost, the iterate (initial policy included) of lowest discounted
-    cost from x0 over eval_steps by the learner's own source, among those feasible and predicted to stay in the box."""
+    select: Literal["last", "model_cost", "state_cost"] = "last"
+    """The returned policy: last (Algorithm 1), or among the iterates (initial policy included) whose PIM ended feasible
+    and whose predicted path from x0 stays in the box, by the learner's own source over eval_steps, the one of lowest
+    discounted nominal cost from x0 (model_cost) or of lowest mean cost over select_states constraint states, each
+    relative to the initial policy's cost from it (state_cost)."""
+    select_states: PositiveInt = 256
+    """select: state_cost: constraint states (drawn by a generator of their own from the seed) whose predicted costs
+    score the iterates."""
     select_screen_steps: PositiveInt | None = None
-    """select: model_cost only: the cheapest candidate whose closed loop (the learner's source, w = +omega_m and
-    -omega_m held this many steps) keeps every constraint state the initial policy keeps is returned. None: off."""
+    """select: model_cost or state_cost only: the cheapest candidate whose closed loop (the learner's source, w =
+    +omega_m and -omega_m held this many steps) keeps every constraint state the initial policy keeps is returned.
+    None: off."""
     threads: PositiveInt = 1
     """Torch threads of the learner and of the whole run's torch work; the MuJoCo rollout pool has ``data.threads``."""
     constraint_worker: bool = False
@@ -482,8 +488,8 @@ class TrainingConfig(_Section):
 
     @model_validator(mode="after")
     def _screen_needs_selection(self):
-        if self.select_screen_steps is not None and self.select != "model_cost":
-            raise ValueError("select_screen_steps needs select: model_cost (it screens the selected iterate)")
+        if self.select_screen_steps is not None and self.select == "last":
+            raise ValueError("select_screen_steps needs select: model_cost or state_cost (it screens the selected one)")
         return self
 
 

@@ -487,7 +487,8 @@ def run_experiment(
         save_module(sadp.actor, out / POLICY_FILE, "actor")
         save_module(sadp.disturbance, out / DISTURBANCE_FILE, "disturbance")
         with open(out / "log.csv", "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(sadp.log[0].keys()))
+            # every row's columns in order of appearance: a run resumed from an older checkpoint adds some
+            writer = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for row in sadp.log for k in row)))
             writer.writeheader()
             writer.writerows(sadp.log)
         ev = evaluate_run(cfg, plant, out, sadp)

@@ -266,6 +266,43 @@ def test_selected_policy_is_the_cheapest_admissible_iterate_by_the_learners_pred
     assert not all(torch.equal(p, q) for p, q in zip(now, nets[5], strict=True))
 
 
+def test_state_cost_selection_scores_each_iterate_over_the_selection_states_and_loads_the_lowest():
+    """training.select: state_cost: the selection states are select_states constraint states, their reference the
+    initial policy's predicted costs (a plain rollout of the model); each iterate's score is its mean cost ratio
+    over them (the initial policy's 1), and the admissible iterate of lowest score is loaded; a checkpoint carries
+    the states and the reference."""
+    sadp = smoke_learner(["training.select=state_cost", "training.select_states=8"])
+    cfg, states = sadp.cfg, sadp.selection.states
+    assert states.shape == (8, 2) and all(bool((sadp.cstates == x).all(1).any()) for x in states)
+
+    def by_hand(x):  # eval_steps through the rollout model with w = 0, discounted
+        cost, zero = torch.zeros(x.shape[0], dtype=torch.float64), torch.zeros(x.shape[0], 1, dtype=torch.float64)
+        with torch.no_grad():
+            for t in range(cfg.eval_steps):
+                u = sadp.actor(x)
+                cost += cfg.problem.gamma**t * sadp.utility(x, u, zero)
+                x = sadp.source.model(x, u, zero)
+        return cost
+
+    assert torch.allclose(sadp.selection.reference, by_hand(states), rtol=1e-12, atol=0)
+    assert sadp.selection.candidates[0]["cost"] == 1.0
+    nets, scores = {}, {0: (1.0, 0.0)}
+    for _ in range(3):
+        row = sadp.step()
+        assert abs(row["selection_score"] - float((by_hand(states) / sadp.selection.reference).mean())) < 1e-12
+        nets[row["iteration"]] = [p.detach().clone() for p in sadp.actor.parameters()]
+        if row["x0_predicted_max_h"] <= 0:
+            scores[row["iteration"]] = (row["selection_score"], max(0.0, row["pim_constraint_after"]))
+    state = sadp.state_dict()
+    last = max(0.0, row["pim_constraint_after"])
+    scores = {i: score for i, (score, violation) in scores.items() if violation <= last}  # no less feasible
+    best = min(scores, key=scores.get)
+    assert len(set(scores.values())) > 1 and sadp.select_policy() == best
+    if best:
+        assert all(torch.equal(p, q) for p, q in zip(sadp.actor.parameters(), nets[best], strict=True))
+    assert torch.equal(state["selection_states"], states) and state["selection_reference"] is sadp.selection.reference
+
+
 def test_ratchet_ceiling_stops_the_slack_at_the_initial_safe_cost_and_never_pushes_down(monkeypatch):
     """constraint.ratchet_ceiling: a state above the tolerance may rise by the slack, but not past its initial J_c
     (at least the tolerance) plus the ceiling; one already above it is held where it is."""
@@ -347,12 +384,12 @@ def test_selection_screen_rejects_an_iterate_that_loses_a_state_the_initial_poli
     # iteration 1 keeps the initial actor; iteration 2 is a do-nothing actor that lets the state drift out of the
     # box: the cheapest by the scripted predictions, rejected by the screen
     initial = {k: v.clone() for k, v in sadp.actor.state_dict().items()}
-    sadp.selection.consider(1, 1.0, -0.1, feasible=True)
+    sadp.selection.consider(1, 1.0, -0.1)
     with torch.no_grad():
         sadp.actor.net[-1].weight.zero_()  # u(x) = 0 everywhere (the actor is centred)
     lost = int((hand_max_h(kept) > 0).sum())
     assert lost > 0
-    sadp.selection.consider(2, 0.5, -0.1, feasible=True)
+    sadp.selection.consider(2, 0.5, -0.1)
     assert sadp.select_policy() == 1  # not 0: the initial policy's predicted cost is above 1.0
     assert [(s["iteration"], s["lost"]) for s in sadp.selection.screened] == [(2, lost), (1, 0)]
     assert all(torch.equal(sadp.actor.state_dict()[k], v) for k, v in initial.items())

@@ -11,7 +11,7 @@ from torch import nn
 from sadp_mf.config import ProblemConfig
 from sadp_mf.problem import make_box, make_utility
 from sadp_mf.sadp.rollout import ModelSource
-from sadp_mf.sadp.selection import Selection, predicted_cost, screen_max_h
+from sadp_mf.sadp.selection import Selection, predicted_cost, predicted_costs, screen_max_h, state_score
 
 DT = torch.float64
 W_BOUND = torch.tensor([0.05], dtype=DT)
@@ -72,16 +72,22 @@ def _set(net: nn.Module, value: float) -> None:
 
 def test_the_cheapest_admissible_iterate_is_loaded_with_its_disturbance_player():
     sel, actor, disturbance = _selection()
-    # (predicted cost, predicted max h, PIM feasible) of iterations 0..5
-    script = [(3.0, -0.1, True), (1.0, 0.01, True), (0.5, -0.1, False), (math.nan, -0.1, True), (2.0, -0.1, True)]
-    for i, (cost, max_h, feasible) in enumerate([*script, (2.5, -0.1, True)]):
+    # (score, predicted max h, PIM violation) of iterations 0..5; 5 is the last
+    script = [(3.0, -0.1, 0.0), (1.0, 0.01, 0.0), (0.5, -0.1, 1e-3), (math.nan, -0.1, 0.0), (2.0, -0.1, 0.0)]
+    for i, (cost, max_h, violation) in enumerate([*script, (2.5, -0.1, 0.0)]):
         _set(actor, i)
         _set(disturbance, 10 * i)
-        sel.consider(i, cost, max_h, feasible=feasible)
-    assert [c["iteration"] for c in sel.candidates] == [0, 4, 5]  # out of the box, infeasible, nan: not kept
-    assert sel.select(lambda x: torch.zeros(0)) == 4  # no screen states: the screen is not read
+        sel.consider(i, cost, max_h, violation)
+    assert [c["iteration"] for c in sel.candidates] == [0, 2, 4, 5]  # out of the box, nan: not kept
+    assert sel.select(lambda x: torch.zeros(0)) == 4  # 2 is less feasible than the last; no screen states
     assert float(actor.weight[0, 0]) == 4.0 and float(disturbance.weight[0, 0]) == 40.0
     assert sel.screened == []
+    _set(actor, 6)
+    sel.consider(6, 2.5, -0.1, 2e-3)  # a last iterate above its bounds by more than 2's: 2 is no less feasible
+    assert sel.select(lambda x: torch.zeros(0)) == 2 and float(actor.weight[0, 0]) == 2.0
+    _set(actor, 7)
+    sel.consider(7, 0.1, -0.1, 1e-2)  # the cheapest, but no candidate is less feasible: the last stays the pick
+    assert sel.select(lambda x: torch.zeros(0)) == 7
 
 
 def test_the_screen_passes_over_a_cheaper_iterate_that_loses_a_state_and_falls_back_to_the_fewest_lost():
@@ -89,7 +95,7 @@ def test_the_screen_passes_over_a_cheaper_iterate_that_loses_a_state_and_falls_b
     sel.screen_states = torch.zeros(3, 2, dtype=DT)
     for i, cost in enumerate([2.0, 1.0, 1.5]):
         _set(actor, i)
-        sel.consider(i, cost, -0.1, feasible=True)
+        sel.consider(i, cost, -0.1)
     lost = {0.0: 0, 1.0: 2, 2.0: 1}  # states each iterate loses, by its actor's weight
 
     def max_h(x):
@@ -105,5 +111,21 @@ def test_the_screen_passes_over_a_cheaper_iterate_that_loses_a_state_and_falls_b
 def test_select_last_keeps_nothing_and_leaves_the_last_iterate():
     sel, actor, _ = _selection(by_cost=False)
     _set(actor, 7.0)
-    sel.consider(1, 1.0, -0.1, feasible=True)
+    sel.consider(1, 1.0, -0.1)
     assert sel.candidates == [] and sel.select(lambda x: x) is None and float(actor.weight[0, 0]) == 7.0
+
+
+def test_the_batched_predictions_are_each_states_own_and_the_score_is_their_mean_ratio():
+    """predicted_costs from B states is predicted_cost from each; state_score is mean_k J_i(x_k) / J_0(x_k)."""
+    problem = ProblemConfig()
+    model, utility, box = Linear(), make_utility(problem), make_box(problem)
+    x = torch.tensor([[0.3, -0.3], [0.0, 0.2], [-0.1, 0.05]], dtype=DT)
+    fast, slow = gain_actor(1.0, 2.0), gain_actor(0.3, 0.5)
+    cost, max_h = predicted_costs(ModelSource(model), fast, utility, box, W_BOUND, x, 40, 0.95)
+    for k in range(3):
+        one = predicted_cost(ModelSource(model), fast, utility, box, W_BOUND, x[k : k + 1], 40, 0.95)
+        assert abs(float(cost[k]) - one[0]) < 1e-12 and float(max_h[k]) == one[1]
+    ref, _ = predicted_costs(ModelSource(model), slow, utility, box, W_BOUND, x, 40, 0.95)
+    want = sum(float(cost[k]) / float(ref[k]) for k in range(3)) / 3
+    assert abs(state_score(cost, ref) - want) < 1e-14 and state_score(ref, ref) == 1.0
+    assert state_score(torch.ones(1, dtype=DT), torch.zeros(1, dtype=DT)) == 1e12  # a state at the origin: no nan

@@ -44,7 +44,7 @@ from sadp_mf.sadp.initial import fit_initial_actor, initial_gain
 from sadp_mf.sadp.pev import PEVResult, evaluate_policy, minibatches
 from sadp_mf.sadp.returns import MonteCarloReturns
 from sadp_mf.sadp.rollout import PlantSource, make_source, mc_horizon, model_safe_cost, rollout_model, rollout_targets
-from sadp_mf.sadp.selection import Selection, predicted_cost, screen_max_h
+from sadp_mf.sadp.selection import Selection, predicted_cost, predicted_costs, screen_max_h, state_score
 
 DTYPE = torch.float64
 
@@ -146,7 +146,7 @@ class SADP:
         self.v_prev = math.inf
         self.infeasible_run = 0
         self.log: list[dict] = []
-        self.selection = Selection(self.actor, self.disturbance, by_cost=cfg.training.select == "model_cost")
+        self.selection = Selection(self.actor, self.disturbance, by_cost=cfg.training.select != "last")
         self.bound_rule = BoundRule.from_config(cfg.constraint)  # each constraint state's bound (constraint_set)
         self.active_margin: torch.Tensor | None = None  # J_c - bound per constraint state at the last PIM
         self.constrained = cfg.pim.method != "gradient"  # the PIM of problem (47); else ADHDP's gradient step
@@ -204,7 +204,13 @@ class SADP:
         if cfg.training.select_screen_steps is not None:  # the states the initial policy keeps by the source
             # a hair inside the box, so that no state flips on a different batch's float rounding
             self.selection.screen_states = self.cstates[self._screen_max_h(self.cstates) <= -1e-6]
-        self.selection.consider(0, *self.predicted_cost(), feasible=True)
+        self.selection.states = self.selection.reference = None
+        if cfg.training.select == "state_cost":  # a generator of its own: the training's draws stay as they are
+            pick = torch.randperm(self.cstates.shape[0], generator=torch.Generator().manual_seed(cfg.seed))
+            self.selection.states = self.cstates[pick[: cfg.training.select_states]]
+            self.selection.reference = self._predicted_costs(self.selection.states)
+        x0_cost, x0_max_h = self.predicted_cost()
+        self.selection.consider(0, self._selection_score(x0_cost), x0_max_h)
         self.init_info = {
             "initial_gain": K.tolist(),
             "initial_fit_rms": rms,
@@ -292,6 +298,21 @@ class SADP:
         path, as the learner's source predicts them (``selection.predicted_cost``)."""
         x0, steps, gamma = torch.tensor([self.cfg.problem.x0], dtype=DTYPE), self.cfg.eval_steps, self.cfg.problem.gamma
         return predicted_cost(self.source, self.actor, self.utility, self.box, self.w_bound, x0, steps, gamma)
+
+    def _predicted_costs(self, x: torch.Tensor) -> torch.Tensor:
+        """The current actor's discounted nominal cost over eval_steps from each state x (B, n), as the learner's
+        source predicts it (``selection.predicted_costs``). (B,)."""
+        cfg = self.cfg
+        args = (self.source, self.actor, self.utility, self.box, self.w_bound, x, cfg.eval_steps, cfg.problem.gamma)
+        return predicted_costs(*args)[0]
+
+    def _selection_score(self, x0_cost: float) -> float:
+        """The current actor's score for the selection (sadp/selection.py): the predicted cost from x0
+        (model_cost, last), or the mean predicted cost over the selection states relative to the initial
+        policy's (state_cost, ``selection.state_score``)."""
+        if self.selection.states is None:
+            return x0_cost
+        return state_score(self._predicted_costs(self.selection.states), self.selection.reference)
 
     def _screen_max_h(self, x: torch.Tensor) -> torch.Tensor:
         """The selection's screen of the current actor from the states x (B, n) over training.select_screen_steps
@@ -495,8 +516,9 @@ class SADP:
         self.v_prev = v_mon
         self.iteration = i
         x0_cost, x0_max_h = self.predicted_cost()
-        feasible = not self.constrained or pim.constraint_after <= 0  # the PIM constraint, with these bounds
-        self.selection.consider(i, x0_cost, x0_max_h, feasible=feasible)
+        violation = max(0.0, pim.constraint_after) if self.constrained else 0.0  # the PIM's, with these bounds
+        score = self._selection_score(x0_cost) if self.selection.by_cost else x0_cost
+        self.selection.consider(i, score, x0_max_h, violation)
         row = {
             "iteration": i,
             "pev_iterations": ev.pev.iterations,
@@ -512,6 +534,7 @@ class SADP:
             "delta_v": dv,
             "x0_predicted_cost": x0_cost,
             "x0_predicted_max_h": x0_max_h,
+            "selection_score": score,
             "seconds": time.perf_counter() - t0,
         }
         self.log.append(row)
@@ -548,6 +571,9 @@ class SADP:
             "init_info": getattr(self, "init_info", {}),
             "candidates": self.selection.candidates,
             "screen_states": self.selection.screen_states,
+            "selection_states": self.selection.states,
+            "selection_last_violation": self.selection.last_violation,
+            "selection_reference": self.selection.reference,
             "returns": None if self.returns is None else self.returns.state_dict(),  # the episode buffers
         }
 
@@ -573,6 +599,9 @@ class SADP:
         self.multipliers = state.get("multipliers", torch.zeros(self.cstates.shape[0], dtype=DTYPE))  # older files
         self.active_margin = state["active_margin"]
         self.selection.screen_states = state["screen_states"]
+        self.selection.states = state.get("selection_states")  # None in a checkpoint of 2026-12-24 or before
+        self.selection.reference = state.get("selection_reference")
+        self.selection.last_violation = state.get("selection_last_violation", 0.0)
         self.monitor = state["monitor"]
         self.init_info = dict(state["init_info"])
         self.selection.candidates = state["candidates"]

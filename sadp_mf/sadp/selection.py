@@ -1,12 +1,18 @@
 """The selection of the returned iterate (training.select; beyond the paper, whose Algorithm 1 returns the last).
 
-``last``: the last iterate is returned. ``model_cost``: every admissible iterate (its PIM ended feasible, its
-predicted path from x0 stays in the box, its predicted cost is finite; the initial policy included) is kept as a
-candidate, actor and disturbance player, and at the end the one with the lowest predicted cost from x0
-(``predicted_cost``) is loaded. With training.select_screen_steps the candidates are screened cheapest first and
-the first that keeps every screening state is loaded: the constraint states the initial policy keeps in the box
-for T steps under each held extreme disturbance (``screen_max_h``); if none keeps them all, the one that loses
-the fewest. The predictions are the learner's source's: eq. (67), the learned model, or the plant.
+``last``: the last iterate is returned. Otherwise every iterate whose predicted path from x0 stays in the box and
+whose score is finite (the initial policy included) is kept as a candidate, actor and disturbance player, with its
+PIM's constraint violation max(0, max_k J_c(x_k) - bound_k) after the step; at the end, among the candidates no
+less feasible than the last iterate (violation <= the last's: all feasible ones if the last is; the Lagrangian PIM
+ends within ~1e-4 above its bounds, the trust region's on them), the one with the lowest score is loaded:
+  * ``model_cost``: the predicted cost from x0 (``predicted_cost``);
+  * ``state_cost``: the mean over the selection states x_k (constraint states) of J_i(x_k) / J_0(x_k), each
+    state's predicted cost relative to the initial policy's (``predicted_costs``, ``state_score``): every state
+    counts alike, whatever its distance from the origin, as in the gap over initial states.
+With training.select_screen_steps the candidates are screened cheapest first and the first that keeps every
+screening state is loaded: the constraint states the initial policy keeps in the box for T steps under each held
+extreme disturbance (``screen_max_h``); if none keeps them all, the one that loses the fewest. The predictions are
+the learner's source's: eq. (67), the learned model, or the plant.
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ from sadp_mf.sadp.adversary import ConstantDisturbance, extremes
 
 
 @torch.no_grad()
-def predicted_cost(
+def predicted_costs(
     source,
     actor: nn.Module,
     utility: Utility,
@@ -32,16 +38,30 @@ def predicted_cost(
     x0: torch.Tensor,
     steps: int,
     gamma: float,
-) -> tuple[float, float]:
-    """The actor's discounted nominal cost sum_t gamma^t U(x_t, u_t, 0), t < steps, from x0 (1, n) through the
-    source (sadp/rollout.py), and the max of h over x_1 .. x_steps, the states the evaluation checks; w_bound
-    (k,) gives the disturbance's size."""
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The actor's discounted nominal cost sum_t gamma^t U(x_t, u_t, 0), t < steps, from each state of x0 (B, n)
+    through the source (sadp/rollout.py), and the max of h over x_1 .. x_steps, the states the evaluation checks;
+    w_bound (k,) gives the disturbance's size. (B,), (B,)."""
+    B, n = x0.shape
     calm = ConstantDisturbance(torch.zeros(1, w_bound.numel(), dtype=x0.dtype))
     x1 = source.first(x0, actor(x0), calm(x0))
-    xs = torch.cat([x0, source.rollout(x1, steps, actor, calm)[0]])  # x_0 .. x_T, (T + 1, n)
-    U = utility(xs[:-1], actor(xs[:-1]), calm(xs[:-1]))  # U_0 .. U_{T-1}, as the evaluation sums
-    cost = float(U @ gamma ** torch.arange(U.shape[0], dtype=x0.dtype))
-    return cost, float(box.h(xs[1:]).max())
+    xs = torch.cat([x0[:, None], source.rollout(x1, steps, actor, calm)], 1)  # x_0 .. x_T, (B, T + 1, n)
+    flat = xs[:, :-1].reshape(-1, n)
+    U = utility(flat, actor(flat), calm(flat)).reshape(B, steps)  # U_0 .. U_{T-1}, as the evaluation sums
+    cost = U @ gamma ** torch.arange(steps, dtype=x0.dtype)
+    return cost, box.h(xs[:, 1:].reshape(-1, n)).reshape(B, steps).amax(1)
+
+
+def predicted_cost(source, actor, utility, box, w_bound, x0: torch.Tensor, steps: int, gamma: float):
+    """``predicted_costs`` from one state x0 (1, n), as floats (cost, max h)."""
+    cost, max_h = predicted_costs(source, actor, utility, box, w_bound, x0, steps, gamma)
+    return float(cost[0]), float(max_h[0])
+
+
+def state_score(cost: torch.Tensor, reference: torch.Tensor) -> float:
+    """select: state_cost's score, mean_k J_i(x_k) / J_0(x_k): the costs (N,) relative to the initial policy's
+    (N,), each at least 1e-12 so that a state at the origin divides by no zero."""
+    return float((cost / reference.clamp_min(1e-12)).mean())
 
 
 @torch.no_grad()
@@ -68,26 +88,36 @@ class Selection:
 
     Args:
         actor, disturbance: the learner's policy pair (copied into a candidate, loaded from the one selected).
-        by_cost: training.select is model_cost (else nothing is kept and ``select`` returns None).
+        by_cost: training.select is not last (else nothing is kept and ``select`` returns None).
 
-    ``candidates`` (dicts: iteration, cost, actor, disturbance) and ``screen_states`` ((N, n) or None: no screen)
-    are checkpointed; ``screened`` records the last ``select``'s screen, cheapest first.
+    ``candidates`` (dicts: iteration, cost (the score), violation, actor, disturbance), ``last_violation`` (the last
+    iterate's), ``screen_states`` ((N, n) or None: no
+    screen), and for select: state_cost ``states`` (N, n) and ``reference`` (N,) (the selection states and the
+    initial policy's predicted costs from them; else None) are checkpointed; ``screened`` records the last
+    ``select``'s screen, cheapest first.
     """
 
     def __init__(self, actor: nn.Module, disturbance: nn.Module, by_cost: bool):
         self.actor, self.disturbance, self.by_cost = actor, disturbance, by_cost
         self.candidates: list[dict] = []
+        self.last_violation = 0.0
         self.screen_states: torch.Tensor | None = None
+        self.states: torch.Tensor | None = None
+        self.reference: torch.Tensor | None = None
         self.screened: list[dict] = []
 
-    def consider(self, iteration: int, cost: float, max_h: float, *, feasible: bool) -> None:
-        """Keep the current actor (and its disturbance player) as a candidate if it is admissible."""
-        if not self.by_cost or not (feasible and max_h <= 0 and math.isfinite(cost)):
+    def consider(self, iteration: int, cost: float, max_h: float, violation: float = 0.0) -> None:
+        """Keep the current actor (and its disturbance player) as a candidate if its score `cost` is finite and its
+        predicted path from x0 stays in the box (max_h <= 0); `violation` (>= 0) is its PIM's constraint violation,
+        remembered also as the last iterate's."""
+        self.last_violation = violation
+        if not self.by_cost or not (max_h <= 0 and math.isfinite(cost)):
             return
         # the disturbance player of the same iteration (updated against this actor), for the worst-case runs
         self.candidates.append(
-            {"iteration": iteration, "cost": cost, "actor": _copy(self.actor), "disturbance": _copy(self.disturbance)}
-        )
+            {"iteration": iteration, "cost": cost, "violation": violation, "actor": _copy(self.actor),
+             "disturbance": _copy(self.disturbance)}
+        )  # fmt: skip
 
     def select(self, max_h: Callable[[torch.Tensor], torch.Tensor]) -> int | None:
         """Load the selected candidate into the actor and the disturbance player; ``max_h(x)`` is the screen of
@@ -100,7 +130,9 @@ class Selection:
             return int(cand["iteration"])
 
         self.screened = []
-        for cand in sorted(self.candidates, key=lambda c: (c["cost"], c["iteration"])):
+        # no less feasible than the last iterate (a checkpoint of 2026-12-24 or before kept feasible ones only)
+        admissible = [c for c in self.candidates if c.get("violation", 0.0) <= self.last_violation]
+        for cand in sorted(admissible, key=lambda c: (c["cost"], c["iteration"])):
             load(cand)
             if self.screen_states is not None:
                 lost = int((max_h(self.screen_states) > 0).sum())
@@ -108,10 +140,10 @@ class Selection:
                 if lost:
                     continue
             return int(cand["iteration"])
-        if not self.candidates:
+        if not admissible:
             return None
         # none passed (the initial policy keeps its screening states, but it is a candidate only if its predicted
         # path from x0 stays in the box): the one that loses the fewest, the cheaper on ties, said in the record
         pick = min(self.screened, key=lambda r: (r["lost"], r["predicted_cost"]))
         self.screened.append({"iteration": pick["iteration"], "fallback": "no candidate kept every screening state"})
-        return load(next(c for c in self.candidates if c["iteration"] == pick["iteration"]))
+        return load(next(c for c in admissible if c["iteration"] == pick["iteration"]))
