@@ -290,6 +290,8 @@ def test_state_cost_selection_scores_each_iterate_over_the_selection_states_and_
     for _ in range(3):
         row = sadp.step()
         assert abs(row["selection_score"] - float((by_hand(states) / sadp.selection.reference).mean())) < 1e-12
+        # x0 rolled out in the same batch (the learned model rounds by its batch: float32)
+        assert abs(row["x0_predicted_cost"] / sadp.predicted_cost()[0] - 1) < 1e-6
         nets[row["iteration"]] = [p.detach().clone() for p in sadp.actor.parameters()]
         if row["x0_predicted_max_h"] <= 0:
             scores[row["iteration"]] = (row["selection_score"], max(0.0, row["pim_constraint_after"]))

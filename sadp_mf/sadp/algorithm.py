@@ -26,7 +26,7 @@ from torch import nn
 from sadp_mf.config import Config, ConstraintConfig, NetworksConfig
 from sadp_mf.data.buffer import make_replay_buffer
 from sadp_mf.errors import DivergenceError
-from sadp_mf.nets import Actor, ConstraintCost, Critic, Disturbance
+from sadp_mf.nets import Actor, ConstraintCost, Critic, Disturbance, flat_params
 from sadp_mf.plants.base import Plant
 from sadp_mf.problem import make_box, make_utility
 from sadp_mf.sadp.adversary import adversaries
@@ -167,6 +167,7 @@ class SADP:
             self.jc_opt,
         )
         self.worker: ConstraintFitWorker | None = None  # training.constraint_worker
+        self._scored: tuple[torch.Tensor, tuple[float, float, float]] | None = None  # ``_predictions``' last actor
 
     # -- Algorithm 1, initialisation ---------------------------------------------------------------------------
     def initialise(self) -> dict:
@@ -208,9 +209,10 @@ class SADP:
         if cfg.training.select == "state_cost":  # a generator of its own: the training's draws stay as they are
             pick = torch.randperm(self.cstates.shape[0], generator=torch.Generator().manual_seed(cfg.seed))
             self.selection.states = self.cstates[pick[: cfg.training.select_states]]
-            self.selection.reference = self._predicted_costs(self.selection.states)
-        x0_cost, x0_max_h = self.predicted_cost()
-        self.selection.consider(0, self._selection_score(x0_cost), x0_max_h)
+            self.selection.reference = self._predicted_costs(self.selection.states)[0]
+        self._scored = None
+        _, x0_max_h, score = self._predictions()
+        self.selection.consider(0, score, x0_max_h)
         self.init_info = {
             "initial_gain": K.tolist(),
             "initial_fit_rms": rms,
@@ -299,20 +301,29 @@ class SADP:
         x0, steps, gamma = torch.tensor([self.cfg.problem.x0], dtype=DTYPE), self.cfg.eval_steps, self.cfg.problem.gamma
         return predicted_cost(self.source, self.actor, self.utility, self.box, self.w_bound, x0, steps, gamma)
 
-    def _predicted_costs(self, x: torch.Tensor) -> torch.Tensor:
-        """The current actor's discounted nominal cost over eval_steps from each state x (B, n), as the learner's
-        source predicts it (``selection.predicted_costs``). (B,)."""
+    def _predicted_costs(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The current actor's discounted nominal cost over eval_steps from each state x (B, n) and the max of h
+        along each path, as the learner's source predicts them (``selection.predicted_costs``). (B,), (B,)."""
         cfg = self.cfg
         args = (self.source, self.actor, self.utility, self.box, self.w_bound, x, cfg.eval_steps, cfg.problem.gamma)
-        return predicted_costs(*args)[0]
+        return predicted_costs(*args)
 
-    def _selection_score(self, x0_cost: float) -> float:
-        """The current actor's score for the selection (sadp/selection.py): the predicted cost from x0
-        (model_cost, last), or the mean predicted cost over the selection states relative to the initial
-        policy's (state_cost, ``selection.state_score``)."""
+    def _predictions(self) -> tuple[float, float, float]:
+        """The current actor's predicted cost from x0, the max of h along that path, and its score for the
+        selection (sadp/selection.py): the cost from x0 (model_cost, last), or the mean predicted cost over the
+        selection states relative to the initial policy's (state_cost, ``selection.state_score``; x0 rolled
+        out in the same batch). An actor unchanged since the last call (a refused PIM) gets the same figures."""
         if self.selection.states is None:
-            return x0_cost
-        return state_score(self._predicted_costs(self.selection.states), self.selection.reference)
+            x0_cost, x0_max_h = self.predicted_cost()
+            return x0_cost, x0_max_h, x0_cost
+        theta = flat_params(self.actor)
+        if self._scored is not None and torch.equal(self._scored[0], theta):
+            return self._scored[1]
+        x0 = torch.tensor([self.cfg.problem.x0], dtype=DTYPE)
+        cost, max_h = self._predicted_costs(torch.cat([x0, self.selection.states]))
+        out = float(cost[0]), float(max_h[0]), state_score(cost[1:], self.selection.reference)
+        self._scored = (theta, out)
+        return out
 
     def _screen_max_h(self, x: torch.Tensor) -> torch.Tensor:
         """The selection's screen of the current actor from the states x (B, n) over training.select_screen_steps
@@ -515,9 +526,8 @@ class SADP:
         dv = abs(v_mon - self.v_prev)
         self.v_prev = v_mon
         self.iteration = i
-        x0_cost, x0_max_h = self.predicted_cost()
+        x0_cost, x0_max_h, score = self._predictions()
         violation = max(0.0, pim.constraint_after) if self.constrained else 0.0  # the PIM's, with these bounds
-        score = self._selection_score(x0_cost) if self.selection.by_cost else x0_cost
         self.selection.consider(i, score, x0_max_h, violation)
         row = {
             "iteration": i,
