@@ -11,4 +11,4 @@ dynamics: {steps: 200}
 pev: {max_iters: 3, steps_per_iter: 20, minibatch: 256}
 constraint: {steps: 40, warmup_steps: 100}
 pim: {disturbance_steps: 5}
-training: {pi_iterations: 3, min_pi_iterations: 1, batch: 512, initial_fit_steps: 200, select: model_cost}  # select: the selection's path in every test run
+training: {pi_iterations: 3, min_pi_iterations: 1, batch: 512, initial_fit_steps: 200, select: state_cost, select_states: 16}  # select: the selection's path in every test run

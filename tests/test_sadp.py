@@ -108,12 +108,17 @@ def test_model_free_never_calls_the_analytic_model(monkeypatch, tmp_path, target
     assert budget["buffer"]["transitions"] == cfg.data.transitions and budget["buffer"]["seconds"] > 0
     if targets == "learned_dynamics":
         assert budget["rollouts"]["transitions"] == 0 and budget["transitions"] == cfg.data.transitions
-    else:  # every episode counted: the pool's under the initial policy, each iteration's, the closed loops from x0
+    else:  # every episode counted: the pool's under the initial policy, each iteration's, the selection's
         r, adversaries = cfg.returns, 2
         pool = result["initial_policy"]["constraint_pool"] * adversaries * cfg.constraint.n_c
         per_iteration = r.episodes * r.episode_steps + r.constraint_episodes * adversaries * cfg.constraint.n_c
-        from_x0 = (result["pi_iterations"] + 1) * cfg.eval_steps  # training.select: model_cost's predictions
-        assert budget["rollouts"]["transitions"] == pool + 2 * per_iteration + from_x0
+        # training.select: state_cost's closed loops: the selection states under the initial policy (the
+        # reference), then x0 and those states for the initial policy and every iterate whose actor moved
+        files = [tmp_path / "run" / "iterates" / f"policy_{i:03d}.safetensors" for i in range(3)]
+        moved = sum(a.read_bytes() != b.read_bytes() for a, b in zip(files[:-1], files[1:], strict=True))
+        k = cfg.training.select_states
+        selection = (k + (1 + moved) * (1 + k)) * cfg.eval_steps
+        assert budget["rollouts"]["transitions"] == pool + 2 * per_iteration + selection
         assert budget["transitions"] == cfg.data.transitions + budget["rollouts"]["transitions"]
 
 
