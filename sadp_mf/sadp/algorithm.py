@@ -612,6 +612,7 @@ class SADP:
         self.selection.states = state.get("selection_states")  # None in a checkpoint of 2026-12-24 or before
         self.selection.reference = state.get("selection_reference")
         self.selection.last_violation = state.get("selection_last_violation", 0.0)
+        self._scored = None  # the figures of an actor are the loaded states' and model's
         self.monitor = state["monitor"]
         self.init_info = dict(state["init_info"])
         self.selection.candidates = state["candidates"]
