@@ -447,10 +447,11 @@ class TrainingConfig(_Section):
     pi_iterations: PositiveInt = 40
     """i_N, the cap on policy iterations."""
     select: Literal["last", "model_cost", "state_cost"] = "last"
-    """The returned policy: last (Algorithm 1), or among the iterates (initial policy included) whose PIM ended feasible
-    and whose predicted path from x0 stays in the box, by the learner's own source over eval_steps, the one of lowest
-    discounted nominal cost from x0 (model_cost) or of lowest mean cost over select_states constraint states, each
-    relative to the initial policy's cost from it (state_cost)."""
+    """The returned policy: last (Algorithm 1), or among the iterates (initial policy included) whose PIM ended no less
+    feasible than the last one's and whose predicted path from x0 stays in the box, by the learner's own source over
+    eval_steps, the one of lowest discounted nominal cost from x0 (model_cost) or of lowest mean cost over
+    select_states constraint states, each relative to the initial policy's cost from it (state_cost; without
+    constraint states, the cost from x0)."""
     select_states: PositiveInt = 256
     """select: state_cost: constraint states (drawn by a generator of their own from the seed) whose predicted costs
     score the iterates."""

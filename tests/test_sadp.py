@@ -112,12 +112,12 @@ def test_model_free_never_calls_the_analytic_model(monkeypatch, tmp_path, target
         r, adversaries = cfg.returns, 2
         pool = result["initial_policy"]["constraint_pool"] * adversaries * cfg.constraint.n_c
         per_iteration = r.episodes * r.episode_steps + r.constraint_episodes * adversaries * cfg.constraint.n_c
-        # training.select: state_cost's closed loops: the selection states under the initial policy (the
-        # reference), then x0 and those states for the initial policy and every iterate whose actor moved
+        # training.select: state_cost's closed loops: x0 and the selection states under the initial policy (the
+        # reference) and under every iterate whose actor moved
         files = [tmp_path / "run" / "iterates" / f"policy_{i:03d}.safetensors" for i in range(3)]
         moved = sum(a.read_bytes() != b.read_bytes() for a, b in zip(files[:-1], files[1:], strict=True))
         k = cfg.training.select_states
-        selection = (k + (1 + moved) * (1 + k)) * cfg.eval_steps
+        selection = (1 + moved) * (1 + k) * cfg.eval_steps
         assert budget["rollouts"]["transitions"] == pool + 2 * per_iteration + selection
         assert budget["transitions"] == cfg.data.transitions + budget["rollouts"]["transitions"]
 
@@ -275,7 +275,7 @@ def test_state_cost_selection_scores_each_iterate_over_the_selection_states_and_
     """training.select: state_cost: the selection states are select_states constraint states, their reference the
     initial policy's predicted costs (a plain rollout of the model); each iterate's score is its mean cost ratio
     over them (the initial policy's 1), and the admissible iterate of lowest score is loaded; a checkpoint carries
-    the states and the reference."""
+    the states, the reference and the last iterate's violation."""
     sadp = smoke_learner(["training.select=state_cost", "training.select_states=8"])
     cfg, states = sadp.cfg, sadp.selection.states
     assert states.shape == (8, 2) and all(bool((sadp.cstates == x).all(1).any()) for x in states)
@@ -291,7 +291,7 @@ def test_state_cost_selection_scores_each_iterate_over_the_selection_states_and_
 
     assert torch.allclose(sadp.selection.reference, by_hand(states), rtol=1e-12, atol=0)
     assert sadp.selection.candidates[0]["cost"] == 1.0
-    nets, scores = {}, {0: (1.0, 0.0)}
+    nets, scores = {0: [p.detach().clone() for p in sadp.actor.parameters()]}, {0: (1.0, 0.0)}
     for _ in range(3):
         row = sadp.step()
         assert abs(row["selection_score"] - float((by_hand(states) / sadp.selection.reference).mean())) < 1e-12
@@ -302,12 +302,22 @@ def test_state_cost_selection_scores_each_iterate_over_the_selection_states_and_
             scores[row["iteration"]] = (row["selection_score"], max(0.0, row["pim_constraint_after"]))
     state = sadp.state_dict()
     last = max(0.0, row["pim_constraint_after"])
-    scores = {i: score for i, (score, violation) in scores.items() if violation <= last}  # no less feasible
-    best = min(scores, key=scores.get)
-    assert len(set(scores.values())) > 1 and sadp.select_policy() == best
-    if best:
-        assert all(torch.equal(p, q) for p, q in zip(sadp.actor.parameters(), nets[best], strict=True))
-    assert torch.equal(state["selection_states"], states) and state["selection_reference"] is sadp.selection.reference
+    admissible = {i: score for i, (score, violation) in scores.items() if violation <= last}  # no less feasible
+    best = min(admissible, key=admissible.get)
+    assert len(set(admissible.values())) > 1 and sadp.select_policy() == best
+    assert all(torch.equal(p, q) for p, q in zip(sadp.actor.parameters(), nets[best], strict=True))
+    # the checkpoint round trip: a fresh learner picks the same, and an older checkpoint without the selection's
+    # states still loads (its candidates keep their scores)
+    fresh = smoke_learner(["training.select=state_cost", "training.select_states=8"])
+    fresh.load_state_dict(state)
+    assert torch.equal(fresh.selection.states, states)
+    assert torch.equal(fresh.selection.reference, sadp.selection.reference)
+    assert fresh.selection.last_violation == last and fresh.select_policy() == best
+    old = {k: v for k, v in state.items() if not k.startswith("selection_")}
+    fresh.load_state_dict(old)
+    assert fresh.selection.states is None and fresh.selection.last_violation == 0.0
+    feasible = {i: score for i, (score, violation) in scores.items() if violation == 0.0}
+    assert fresh.select_policy() == min(feasible, key=feasible.get)
 
 
 def test_ratchet_ceiling_stops_the_slack_at_the_initial_safe_cost_and_never_pushes_down(monkeypatch):

@@ -205,12 +205,15 @@ class SADP:
         if cfg.training.select_screen_steps is not None:  # the states the initial policy keeps by the source
             # a hair inside the box, so that no state flips on a different batch's float rounding
             self.selection.screen_states = self.cstates[self._screen_max_h(self.cstates) <= -1e-6]
-        self.selection.states = self.selection.reference = None
-        if cfg.training.select == "state_cost":  # a generator of its own: the training's draws stay as they are
+        self.selection.states = self.selection.reference = self._scored = None
+        if cfg.training.select == "state_cost" and self.cstates.shape[0]:  # none: the cost from x0 scores
+            # a generator of its own: the training's draws stay as they are
             pick = torch.randperm(self.cstates.shape[0], generator=torch.Generator().manual_seed(cfg.seed))
-            self.selection.states = self.cstates[pick[: cfg.training.select_states]]
-            self.selection.reference = self._predicted_costs(self.selection.states)[0]
-        self._scored = None
+            states = self.cstates[pick[: cfg.training.select_states]]
+            x0 = torch.tensor([cfg.problem.x0], dtype=DTYPE)
+            cost, max_h = self._predicted_costs(torch.cat([x0, states]))  # the batch of every later score
+            self.selection.states, self.selection.reference = states, cost[1:]
+            self._scored = (flat_params(self.actor), (float(cost[0]), float(max_h[0]), 1.0))  # J_0 / J_0
         _, x0_max_h, score = self._predictions()
         self.selection.consider(0, score, x0_max_h)
         self.init_info = {
@@ -583,6 +586,7 @@ class SADP:
             "screen_states": self.selection.screen_states,
             "selection_states": self.selection.states,
             "selection_last_violation": self.selection.last_violation,
+            "selection_scored": self._scored,  # a resumed run scores (and, on the plant, counts) as an unbroken one
             "selection_reference": self.selection.reference,
             "returns": None if self.returns is None else self.returns.state_dict(),  # the episode buffers
         }
@@ -612,7 +616,7 @@ class SADP:
         self.selection.states = state.get("selection_states")  # None in a checkpoint of 2026-12-24 or before
         self.selection.reference = state.get("selection_reference")
         self.selection.last_violation = state.get("selection_last_violation", 0.0)
-        self._scored = None  # the figures of an actor are the loaded states' and model's
+        self._scored = state.get("selection_scored")
         self.monitor = state["monitor"]
         self.init_info = dict(state["init_info"])
         self.selection.candidates = state["candidates"]

@@ -52,10 +52,25 @@ def predicted_costs(
     return cost, box.h(xs[:, 1:].reshape(-1, n)).reshape(B, steps).amax(1)
 
 
-def predicted_cost(source, actor, utility, box, w_bound, x0: torch.Tensor, steps: int, gamma: float):
-    """``predicted_costs`` from one state x0 (1, n), as floats (cost, max h)."""
-    cost, max_h = predicted_costs(source, actor, utility, box, w_bound, x0, steps, gamma)
-    return float(cost[0]), float(max_h[0])
+@torch.no_grad()
+def predicted_cost(
+    source,
+    actor: nn.Module,
+    utility: Utility,
+    box: StateBox,
+    w_bound: torch.Tensor,
+    x0: torch.Tensor,
+    steps: int,
+    gamma: float,
+) -> tuple[float, float]:
+    """``predicted_costs`` from one state x0 (1, n), as floats (cost, max h); the sum a plain dot product, so that
+    model_cost's figures round as they did before the batched form."""
+    calm = ConstantDisturbance(torch.zeros(1, w_bound.numel(), dtype=x0.dtype))
+    x1 = source.first(x0, actor(x0), calm(x0))
+    xs = torch.cat([x0, source.rollout(x1, steps, actor, calm)[0]])  # x_0 .. x_T, (T + 1, n)
+    U = utility(xs[:-1], actor(xs[:-1]), calm(xs[:-1]))  # U_0 .. U_{T-1}, as the evaluation sums
+    cost = float(U @ gamma ** torch.arange(U.shape[0], dtype=x0.dtype))
+    return cost, float(box.h(xs[1:]).max())
 
 
 def state_score(cost: torch.Tensor, reference: torch.Tensor) -> float:
