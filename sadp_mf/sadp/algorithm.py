@@ -209,12 +209,8 @@ class SADP:
         if cfg.training.select == "state_cost" and self.cstates.shape[0]:  # none: the cost from x0 scores
             # a generator of its own: the training's draws stay as they are
             pick = torch.randperm(self.cstates.shape[0], generator=torch.Generator().manual_seed(cfg.seed))
-            states = self.cstates[pick[: cfg.training.select_states]]
-            x0 = torch.tensor([cfg.problem.x0], dtype=DTYPE)
-            cost, max_h = self._predicted_costs(torch.cat([x0, states]))  # the batch of every later score
-            self.selection.states, self.selection.reference = states, cost[1:]
-            self._scored = (flat_params(self.actor), (float(cost[0]), float(max_h[0]), 1.0))  # J_0 / J_0
-        _, x0_max_h, score = self._predictions()
+            self.selection.states = self.cstates[pick[: cfg.training.select_states]]
+        _, x0_max_h, score = self._predictions()  # state_cost: the initial policy's costs become the reference
         self.selection.consider(0, score, x0_max_h)
         self.init_info = {
             "initial_gain": K.tolist(),
@@ -304,13 +300,6 @@ class SADP:
         x0, steps, gamma = torch.tensor([self.cfg.problem.x0], dtype=DTYPE), self.cfg.eval_steps, self.cfg.problem.gamma
         return predicted_cost(self.source, self.actor, self.utility, self.box, self.w_bound, x0, steps, gamma)
 
-    def _predicted_costs(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The current actor's discounted nominal cost over eval_steps from each state x (B, n) and the max of h
-        along each path, as the learner's source predicts them (``selection.predicted_costs``). (B,), (B,)."""
-        cfg = self.cfg
-        args = (self.source, self.actor, self.utility, self.box, self.w_bound, x, cfg.eval_steps, cfg.problem.gamma)
-        return predicted_costs(*args)
-
     def _predictions(self) -> tuple[float, float, float]:
         """The current actor's predicted cost from x0, the max of h along that path, and its score for the
         selection (sadp/selection.py): the cost from x0 (model_cost, last), or the mean predicted cost over the
@@ -322,8 +311,12 @@ class SADP:
         theta = flat_params(self.actor)
         if self._scored is not None and torch.equal(self._scored[0], theta):
             return self._scored[1]
-        x0 = torch.tensor([self.cfg.problem.x0], dtype=DTYPE)
-        cost, max_h = self._predicted_costs(torch.cat([x0, self.selection.states]))
+        cfg, x0 = self.cfg, torch.tensor([self.cfg.problem.x0], dtype=DTYPE)
+        x = torch.cat([x0, self.selection.states])  # x0 and the selection states in one batch
+        args = (self.source, self.actor, self.utility, self.box, self.w_bound, x, cfg.eval_steps, cfg.problem.gamma)
+        cost, max_h = predicted_costs(*args)
+        if self.selection.reference is None:  # the initial policy (initialise): J_0, so its score is exactly 1
+            self.selection.reference = cost[1:]
         out = float(cost[0]), float(max_h[0]), state_score(cost[1:], self.selection.reference)
         self._scored = (theta, out)
         return out

@@ -28,6 +28,17 @@ from sadp_mf.problem import Utility
 from sadp_mf.sadp.adversary import ConstantDisturbance, extremes
 
 
+def _closed_loop(source, actor: nn.Module, utility: Utility, w_bound: torch.Tensor, x0: torch.Tensor, steps: int):
+    """The actor's nominal closed loop (w = 0) from each state of x0 (B, n) through the source: the states
+    x_0 .. x_T (B, T + 1, n) and the utilities U_0 .. U_{T-1} (B, T), as the evaluation sums them."""
+    B, n = x0.shape
+    calm = ConstantDisturbance(torch.zeros(1, w_bound.numel(), dtype=x0.dtype))
+    x1 = source.first(x0, actor(x0), calm(x0))
+    xs = torch.cat([x0[:, None], source.rollout(x1, steps, actor, calm)], 1)
+    flat = xs[:, :-1].reshape(-1, n)
+    return xs, utility(flat, actor(flat), calm(flat)).reshape(B, steps)
+
+
 @torch.no_grad()
 def predicted_costs(
     source,
@@ -42,12 +53,8 @@ def predicted_costs(
     """The actor's discounted nominal cost sum_t gamma^t U(x_t, u_t, 0), t < steps, from each state of x0 (B, n)
     through the source (sadp/rollout.py), and the max of h over x_1 .. x_steps, the states the evaluation checks;
     w_bound (k,) gives the disturbance's size. (B,), (B,)."""
-    B, n = x0.shape
-    calm = ConstantDisturbance(torch.zeros(1, w_bound.numel(), dtype=x0.dtype))
-    x1 = source.first(x0, actor(x0), calm(x0))
-    xs = torch.cat([x0[:, None], source.rollout(x1, steps, actor, calm)], 1)  # x_0 .. x_T, (B, T + 1, n)
-    flat = xs[:, :-1].reshape(-1, n)
-    U = utility(flat, actor(flat), calm(flat)).reshape(B, steps)  # U_0 .. U_{T-1}, as the evaluation sums
+    xs, U = _closed_loop(source, actor, utility, w_bound, x0, steps)
+    B, _, n = xs.shape
     cost = U @ gamma ** torch.arange(steps, dtype=x0.dtype)
     return cost, box.h(xs[:, 1:].reshape(-1, n)).reshape(B, steps).amax(1)
 
@@ -65,12 +72,9 @@ def predicted_cost(
 ) -> tuple[float, float]:
     """``predicted_costs`` from one state x0 (1, n), as floats (cost, max h); the sum a plain dot product, so that
     model_cost's figures round as they did before the batched form."""
-    calm = ConstantDisturbance(torch.zeros(1, w_bound.numel(), dtype=x0.dtype))
-    x1 = source.first(x0, actor(x0), calm(x0))
-    xs = torch.cat([x0, source.rollout(x1, steps, actor, calm)[0]])  # x_0 .. x_T, (T + 1, n)
-    U = utility(xs[:-1], actor(xs[:-1]), calm(xs[:-1]))  # U_0 .. U_{T-1}, as the evaluation sums
-    cost = float(U @ gamma ** torch.arange(U.shape[0], dtype=x0.dtype))
-    return cost, float(box.h(xs[1:]).max())
+    xs, U = _closed_loop(source, actor, utility, w_bound, x0, steps)
+    cost = float(U[0] @ gamma ** torch.arange(steps, dtype=x0.dtype))
+    return cost, float(box.h(xs[0, 1:]).max())
 
 
 def state_score(cost: torch.Tensor, reference: torch.Tensor) -> float:
@@ -105,11 +109,10 @@ class Selection:
         actor, disturbance: the learner's policy pair (copied into a candidate, loaded from the one selected).
         by_cost: training.select is not last (else nothing is kept and ``select`` returns None).
 
-    ``candidates`` (dicts: iteration, cost (the score), violation, actor, disturbance), ``last_violation`` (the last
-    iterate's), ``screen_states`` ((N, n) or None: no
-    screen), and for select: state_cost ``states`` (N, n) and ``reference`` (N,) (the selection states and the
-    initial policy's predicted costs from them; else None) are checkpointed; ``screened`` records the last
-    ``select``'s screen, cheapest first.
+    ``candidates`` (dicts: iteration, cost (the score), violation, actor, disturbance), ``last_violation`` (the
+    last iterate's), ``screen_states`` ((N, n) or None: no screen), and for select: state_cost ``states`` (N, n)
+    and ``reference`` (N,) (the selection states and the initial policy's predicted costs from them; else None)
+    are checkpointed; ``screened`` records the last ``select``'s screen, cheapest first.
     """
 
     def __init__(self, actor: nn.Module, disturbance: nn.Module, by_cost: bool):
