@@ -437,6 +437,11 @@ class ReturnsConfig(_Section):
     constraint_capacity: PositiveInt = 2048
     """Constraint episodes the second replay buffer holds (2 * constraint_episodes * the PI iterations kept, and
     at the start the newest of the pool's episodes under the initial policy); oldest overwritten first."""
+    constraint_lam: Annotated[float, Field(ge=0, le=1)] | None = None
+    """None: the J_c fit on each stored constraint episode's start, its target the episode's own h sequence (stale
+    by the episode's age). A value: on every step of every stored episode, the h-sequence lambda-targets (R2) with
+    the network's bootstraps under the current policy, recomputed before each fit (networks.constraint_head:
+    sequence)."""
 
 
 class TrainingConfig(_Section):
@@ -601,6 +606,15 @@ class Config(_Section):
     def _slopes_need_a_network(self):
         if self.constraint.slope_weight and self.mode != "model_free":
             raise ValueError("constraint.slope_weight needs mode: model_free (model_based fits no J_c network)")
+        return self
+
+    @model_validator(mode="after")
+    def _constraint_lam_needs_the_sequence_head(self):
+        if self.returns.constraint_lam is not None and self.networks.constraint_head != "sequence":
+            raise ValueError(
+                "returns.constraint_lam needs networks.constraint_head: sequence (the lambda-targets bootstrap the "
+                "h sequence of the successor state)"
+            )
         return self
 
     @model_validator(mode="after")

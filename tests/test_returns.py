@@ -12,7 +12,15 @@ from sadp_mf.plants.base import StateBox
 from sadp_mf.plants.meter import PlantMeter
 from sadp_mf.problem import Utility
 from sadp_mf.sadp.constraint import safe_cost
-from sadp_mf.sadp.returns import EpisodeBuffer, MonteCarloReturns, constraint_windows, lambda_returns, run_episodes
+from sadp_mf.sadp.returns import (
+    EpisodeBuffer,
+    MonteCarloReturns,
+    bootstrapped_steps,
+    constraint_windows,
+    lambda_returns,
+    run_episodes,
+    sequence_lambda_targets,
+)
 from sadp_mf.sadp.rollout import PlantSource
 
 from .conftest import SMOKE
@@ -205,3 +213,65 @@ def test_paired_constraint_episodes_give_the_plants_action_slope_of_j_c():
     (grad,) = torch.autograd.grad(by_autograd.sum(), u0)
     assert grad.abs().min() > 0.1  # every row's peak moves with its first input
     torch.testing.assert_close(ep["slope"], grad, rtol=0, atol=5e-4)  # a forward difference (SLOPE_STEP)
+
+
+def test_sequence_lambda_targets_are_the_episodes_h_and_the_bootstraps_mixed_geometrically():
+    """(R2): lam = 1 gives each step's own h sequence along the episode, its tail beyond the end the last
+    bootstrap's; lam = 0 one step of h and the successor's bootstrap; in between the n-step sequences' geometric
+    mixture, by hand."""
+    gen = torch.Generator().manual_seed(2)
+    E, T, N = 2, 4, 4
+    h = torch.rand((E, T), generator=gen, dtype=torch.float64)  # h(x_1) .. h(x_T)
+    b = torch.rand((E, T, N), generator=gen, dtype=torch.float64)  # b_1 .. b_T
+    mc = sequence_lambda_targets(h, b, 1.0)
+    for t in range(T):
+        own = h[:, t:]  # h(x_{t+1}) .. h(x_T)
+        torch.testing.assert_close(mc[:, t], torch.cat([own, b[:, -1, : N - own.shape[1]]], 1), rtol=0, atol=0)
+    td = sequence_lambda_targets(h, b, 0.0)
+    torch.testing.assert_close(td, torch.cat([h.unsqueeze(-1), b[..., :-1]], -1), rtol=0, atol=0)
+
+    lam = 0.6
+
+    def n_step(t: int, k: int) -> torch.Tensor:  # k steps of h from x_{t+1}, then the bootstrap b_{t+k}
+        seq = torch.cat([h[:, t : t + k], b[:, t + k - 1]], 1)
+        return seq[:, :N]
+
+    y = sequence_lambda_targets(h, b, lam)
+    for t in range(T):
+        m = T - t  # the episode holds m steps after x_t; the longest sequence carries the rest of the weight
+        want = sum((1 - lam) * lam ** (k - 1) * n_step(t, k) for k in range(1, m)) + lam ** (m - 1) * n_step(t, m)
+        torch.testing.assert_close(y[:, t], want, rtol=0, atol=1e-12)
+
+
+def test_bootstrapped_steps_lay_every_step_out_start_first_with_the_held_disturbance():
+    class Seq(torch.nn.Module):  # a sequence head: b = (x_psi + u + w) * (1, 2, ..., N)
+        def features(self, x, u, w):
+            self.seen_w = w
+            return x[:, :1] + u + w
+
+        def head(self, z):
+            return z * torch.arange(1, 4, dtype=z.dtype)
+
+    gen = torch.Generator().manual_seed(3)
+    E, T = 2, 3
+    x = 0.3 * torch.rand((E, T + 1, 2), generator=gen, dtype=torch.float64)
+    u = torch.rand((E, T, 1), generator=gen, dtype=torch.float64)
+    w = torch.tensor([0.05, -0.05], dtype=torch.float64).reshape(E, 1, 1).expand(E, T, 1).clone()
+    ep = TensorDict({"x": x, "u": u, "w": w}, batch_size=[E])
+    net, actor = Seq(), lambda z: -z[:, 1:]  # noqa: E731
+    roll = bootstrapped_steps(ep, BOX, net, actor, 0.0)
+    assert roll.x0.shape == (E * T, 2) and roll.h_seq.shape == (E * T, 3)
+    torch.testing.assert_close(roll.x0[:E], x[:, 0])  # the starts first
+    torch.testing.assert_close(roll.x0[E : 2 * E], x[:, 1])
+    torch.testing.assert_close(roll.w0, w.transpose(0, 1).reshape(-1, 1))
+    # lam = 0, step 1 of episode 1: h(x_2) then b(x_2, u(x_2), w)[:2]
+    xn = x[1, 2]
+    b = (xn[0] - xn[1] + w[1, 0, 0]) * torch.tensor([1.0, 2.0], dtype=torch.float64)
+    torch.testing.assert_close(roll.h_seq[E + 1], torch.cat([BOX.h(xn.unsqueeze(0)), b]))
+
+
+def test_constraint_lam_needs_the_sequence_head():
+    ok = ["training.targets=monte_carlo", "training.initial_gain=[[5.0, 10.0]]", "training.pool_states=omega"]
+    load_config(SMOKE, [*ok, "returns.constraint_lam=0.5", "networks.constraint_head=sequence"])
+    with pytest.raises(UserError, match="returns.constraint_lam needs networks.constraint_head: sequence"):
+        load_config(SMOKE, [*ok, "returns.constraint_lam=0.5"])

@@ -6,6 +6,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import load_file
 
 import sadp_mf
 from sadp_mf.config import load_config
@@ -79,8 +80,9 @@ MC += ["returns.episodes=32", "returns.episode_steps=6", "returns.constraint_epi
 
 @pytest.mark.parametrize(
     ("targets", "method"),
-    [("learned_dynamics", "closed_loop"), ("learned_dynamics", "trajectories"), ("monte_carlo", None)],
-)
+    [("learned_dynamics", "closed_loop"), ("learned_dynamics", "trajectories"), ("monte_carlo", None),
+     ("monte_carlo", "lambda")],
+)  # fmt: skip
 def test_model_free_never_calls_the_analytic_model(monkeypatch, tmp_path, targets, method):
     _forbid_analytic_model(monkeypatch)  # a call of eq. (67) fails the run ...
     _block_analytic_import(monkeypatch)  # ... and so does an import of its module
@@ -89,6 +91,8 @@ def test_model_free_never_calls_the_analytic_model(monkeypatch, tmp_path, target
     # with the learned model, each refinement after the policy iteration runs too (through that model)
     refine = ["refine.steps=3", "refine.hidden=[16]", "refine.distil_steps=20", f"refine.method={method}"]
     refine = refine if targets == "learned_dynamics" else []
+    # the J_c fit on every step by the lambda-targets (R2), with the paired episodes' slopes at the starts
+    lam = ["returns.constraint_lam=0.5", "networks.constraint_head=sequence", "constraint.slope_weight=0.05"]
     cfg = load_config(
         SMOKE,
         [
@@ -99,6 +103,7 @@ def test_model_free_never_calls_the_analytic_model(monkeypatch, tmp_path, target
             "constraint.n_c=8",
             *refine,
             *(MC if targets == "monte_carlo" else []),
+            *(lam if method == "lambda" else []),
         ],
     )
     result = run_experiment(cfg, tmp_path / "run")
@@ -109,13 +114,14 @@ def test_model_free_never_calls_the_analytic_model(monkeypatch, tmp_path, target
     if targets == "learned_dynamics":
         assert budget["rollouts"]["transitions"] == 0 and budget["transitions"] == cfg.data.transitions
     else:  # every episode counted: the pool's under the initial policy, each iteration's, the selection's
-        r, adversaries = cfg.returns, 2
-        pool = result["initial_policy"]["constraint_pool"] * adversaries * cfg.constraint.n_c
-        per_iteration = r.episodes * r.episode_steps + r.constraint_episodes * adversaries * cfg.constraint.n_c
+        r, runs = cfg.returns, 2 * (2 if cfg.constraint.slope_weight else 1)  # adversaries x (paired) episodes
+        pool = result["initial_policy"]["constraint_pool"] * runs * cfg.constraint.n_c
+        per_iteration = r.episodes * r.episode_steps + r.constraint_episodes * runs * cfg.constraint.n_c
         # training.select: state_cost's closed loops: x0 and the selection states under the initial policy (the
         # reference) and under every iterate whose actor moved
         files = [tmp_path / "run" / "iterates" / f"policy_{i:03d}.safetensors" for i in range(3)]
-        moved = sum(a.read_bytes() != b.read_bytes() for a, b in zip(files[:-1], files[1:], strict=True))
+        weights = [load_file(f) for f in files]  # the tensors (a file's metadata order varies between writes)
+        moved = sum(any(not torch.equal(a[k], b[k]) for k in a) for a, b in zip(weights[:-1], weights[1:], strict=True))
         k = cfg.training.select_states
         selection = (1 + moved) * (1 + k) * cfg.eval_steps
         assert budget["rollouts"]["transitions"] == pool + 2 * per_iteration + selection

@@ -198,7 +198,10 @@ class SADP:
         self.active_margin = None
         if self.jc_fitted and self.cstates.shape[0]:  # before the first PIM
             if self.returns is not None:  # on every pool episode of the initial policy
-                self.returns.fit_jc(self.jc_net, self.jc_opt, cfg.constraint.warmup_steps, pool_episodes)
+                rounds = max(1, cfg.constraint.warmup_steps // cfg.constraint.steps)  # (R2)'s bootstraps settle
+                self.returns.fit_jc(
+                    self.jc_net, self.jc_opt, cfg.constraint.warmup_steps, self.actor, pool_episodes, rounds
+                )
             else:
                 self._fit_jc(self.rb.sample()["x"].to(DTYPE), cfg.constraint.warmup_steps)
         self.selection.screen_states = None
@@ -426,7 +429,7 @@ class SADP:
             n, share = cfg.returns.constraint_episodes, cfg.constraint.fit_active_share
             pick = fit_picks(self.cstates.shape[0], self.active_margin, n, share, self.gen)
             mc.constraint_episodes(self.cstates[pick], self.actor, self.disturbance, i, noise=True)
-            jc_mae, jc_max = mc.fit_jc(self.jc_net, self.jc_opt, cfg.constraint.steps)
+            jc_mae, jc_max = mc.fit_jc(self.jc_net, self.jc_opt, cfg.constraint.steps, self.actor)
             self._check("J_c fit error", jc_mae, i)
         pev = mc.evaluate(self.critic, self.critic_opt, self.actor, self.disturbance)  # step 5
         self._check("PEV loss", pev.loss, i)

@@ -54,13 +54,19 @@ def _regress_slopes(
 ) -> None:
     """``_regress``'s steps on J_c with the action slope's squared error beside the value's (Sobolev training):
     1/2 e^2 (expectile-weighted, or the sequence head's per step) + weight / 2 ||dJ_c/du - slope||^2, the
-    network's slope by ``ConstraintCost.head_and_slope``. slopes (N, m) in h units per unit of u; weight in u^2."""
+    network's slope by ``ConstraintCost.head_and_slope``. slopes (N, m) in h units per unit of u, or (R, m) for
+    the first R < N rows only (the slope term then the mean over a minibatch's rows that have one); weight in
+    u^2."""
+    R = slopes.shape[0]
     for idx in batches:
         out, _, slope = net.head_and_slope(roll.x0[idx], roll.u0[idx], roll.w0[idx])
-        loss = (
-            _squared_error(out - target[idx], expectile).mean()
-            + 0.5 * weight * ((slope - slopes[idx]) ** 2).sum(-1).mean()
-        )
+        if R < target.shape[0]:
+            has = idx < R
+            err = ((slope - slopes[idx.clamp(max=R - 1)]) ** 2).sum(-1)
+            slope_loss = torch.where(has, err, 0.0).sum() / has.sum().clamp(min=1)
+        else:
+            slope_loss = ((slope - slopes[idx]) ** 2).sum(-1).mean()
+        loss = _squared_error(out - target[idx], expectile).mean() + 0.5 * weight * slope_loss
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

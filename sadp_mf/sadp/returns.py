@@ -24,7 +24,16 @@ the constraint buffer's capacity alone.
 
 Constraint episodes: from constraint states, the first input the policy's (plus noise), then the policy, under
 each constraint adversary (the disturbance held at +omega_m and at -omega_m) for N_c steps: J_c of eq. (64) in the
-form of constraint.py from h along the episode.
+form of constraint.py from h along the episode. With returns.constraint_lam (the sequence head, which predicts
+the sequence y = h(x_{t+1}), ..., h(x_{t+N_c}) of which J_c is aggregated), every step t of every stored episode
+is a J_c sample (x_t, u_t, w), its target the h-sequence lambda-target
+
+    y_t[0] = h(x_{t+1}),   y_t[l] = lam y_{t+1}[l - 1] + (1 - lam) b_{t+1}[l - 1],   y_T = b_T,                  (R2)
+
+b_{t+1} the network's sequence at (x_{t+1}, u_i(x_{t+1}), w) under the current policy: with lam = 1 the episode's
+own h (the tail beyond its end bootstrapped), with lam = 0 one step of the plant and the network's prediction
+from there (the finite-horizon Bellman equation of the sequence, exact for a Q-form in (x, u, w) whatever policy
+ran the episode). A stored episode's staleness then fades at the rate lam instead of lasting its whole age.
 """
 
 from __future__ import annotations
@@ -217,6 +226,44 @@ def constraint_windows(episodes: TensorDict, box: StateBox, n_c: int) -> Rollout
     )
 
 
+def sequence_lambda_targets(h: torch.Tensor, boot: torch.Tensor, lam: float) -> torch.Tensor:
+    """The h-sequence lambda-targets (R2) of every step of episodes of T steps.
+
+    Args:
+        h: h(x_1) .. h(x_T), (E, T).
+        boot: b_1 .. b_T, the network's sequences at the successors x_{t+1} under the current policy, (E, T, N).
+    Returns:
+        y_0 .. y_{T-1}, (E, T, N).
+    """
+    out = torch.empty_like(boot)
+    y = boot[:, -1]  # y_T = b_T
+    for t in range(h.shape[1] - 1, -1, -1):
+        y = torch.cat([h[:, t : t + 1], lam * y[:, :-1] + (1.0 - lam) * boot[:, t, :-1]], -1)  # (R2)
+        out[:, t] = y
+    return out
+
+
+@torch.no_grad()
+def bootstrapped_steps(episodes: TensorDict, box: StateBox, net: nn.Module, actor: nn.Module, lam: float) -> Rollouts:
+    """Every step of constraint episodes of T steps as a J_c sample with its lambda-target (R2), step-major (the E
+    episodes' starts first, then their steps 1, ...); the bootstraps by the sequence head ``net`` under ``actor``
+    with the episode's held w. Returns Rollouts of E * T rows (h_seq the targets; ret, x_boot, visited unused)."""
+    x, u, w = episodes[KEYS.x], episodes[KEYS.u], episodes[KEYS.w]
+    E, T, n = u.shape[0], u.shape[1], x.shape[-1]
+    xn = x[:, 1:].reshape(E * T, n)
+    boot = net.head(net.features(xn, actor(xn), w.reshape(E * T, -1))).to(x.dtype).reshape(E, T, -1)
+    h = box.h(x)  # (E, T + 1)
+    y = sequence_lambda_targets(h[:, 1:], boot, lam)
+
+    def steps(a: torch.Tensor) -> torch.Tensor:  # (E, T, ...) -> (T * E, ...), step-major
+        return a.transpose(0, 1).reshape(E * T, *a.shape[2:])
+
+    return Rollouts(
+        x0=steps(x[:, :-1]), u0=steps(u), w0=steps(w), ret=torch.zeros(0, dtype=x.dtype), x_boot=None,
+        h0=steps(h[:, :-1]), h_seq=steps(y), visited=x[:, :0].reshape(0, n),
+    )  # fmt: skip
+
+
 class MonteCarloReturns:
     """The mode's data: the plant, the two episode buffers, and the fits on them.
 
@@ -343,19 +390,37 @@ class MonteCarloReturns:
             gen=self.gen,
         )
 
-    def fit_jc(self, net, opt, steps: int, episodes: TensorDict | None = None) -> tuple[float, float]:
+    def fit_jc(
+        self, net, opt, steps: int, actor: nn.Module, episodes: TensorDict | None = None, rounds: int = 1
+    ) -> tuple[float, float]:
         """Fit the J_c network to the CBF aggregates of the stored constraint episodes (or of ``episodes``),
-        ``steps`` Adam steps (eqs. (63), (65)). Returns (mean abs error after the fit, max target)."""
-        c = self.constraint_cfg
+        ``steps`` Adam steps (eqs. (63), (65)). With returns.constraint_lam: on every step of the episodes, the
+        targets (R2) recomputed ``rounds`` times under ``actor`` (the steps split between them), each minibatch
+        half episode starts (the constraint states), half later steps. Returns (mean abs error after the fit, max
+        target)."""
+        c, lam = self.constraint_cfg, self.settings.constraint_lam
         episodes = self.constraints.all() if episodes is None else episodes
-        roll = constraint_windows(episodes, self.box, c.n_c)  # T = N_c: one window per episode
-        target = safe_cost(roll.h0, roll.h_seq, c.gamma_c, c.temperature, c.tolerance)  # eq. (64)
         size = self.pev_cfg.minibatch if c.minibatch is None else c.minibatch
-        batches = minibatches(target.shape[0], steps, size, self.gen)
         slopes = episodes[KEYS.slope] if c.slope_weight else None  # the paired episodes' dJ_c/du_0, (E, m)
-        mae = fit_constraint_cost(
-            net, opt, roll, target, batches=batches, expectile=c.expectile, slopes=slopes, slope_weight=c.slope_weight
-        )
+        if lam is None:
+            roll = constraint_windows(episodes, self.box, c.n_c)  # T = N_c: one window per episode
+            target = safe_cost(roll.h0, roll.h_seq, c.gamma_c, c.temperature, c.tolerance)  # eq. (64)
+            batches = minibatches(target.shape[0], steps, size, self.gen)
+            mae = fit_constraint_cost(
+                net, opt, roll, target, batches=batches, expectile=c.expectile, slopes=slopes,
+                slope_weight=c.slope_weight,
+            )  # fmt: skip
+            return mae, float(target.max())
+        E, T = episodes[KEYS.u].shape[:2]
+        for r in range(rounds):
+            roll = bootstrapped_steps(episodes, self.box, net, actor, lam)  # (R2) under the current network
+            target = safe_cost(roll.h0, roll.h_seq, c.gamma_c, c.temperature, c.tolerance)  # eq. (64)
+            n = steps // rounds + (r < steps % rounds)
+            half = min(size, E * T) // 2
+            batches = torch.cat([minibatches(E, n, half, self.gen), E + minibatches(E * (T - 1), n, half, self.gen)], 1)
+            mae = fit_constraint_cost(
+                net, opt, roll, target, batches=batches, slopes=slopes, slope_weight=c.slope_weight
+            )  # the slopes belong to the first E rows, the starts
         return mae, float(target.max())
 
     def pim_states(self, n: int) -> torch.Tensor:
