@@ -442,6 +442,10 @@ class ReturnsConfig(_Section):
     by the episode's age). A value: on every step of every stored episode, the h-sequence lambda-targets (R2) with
     the network's bootstraps under the current policy, recomputed before each fit (networks.constraint_head:
     sequence)."""
+    continuation_steps: Annotated[int, Field(ge=0)] = 0
+    """K: the PIM's J_c at each constraint state adds the first-order effect of the new policy's inputs at the
+    first K successors along the state's latest plant episode (sadp/continuation.py, (C1); networks.constraint_head:
+    sequence). 0: the plain J_c(x, u'(x)) of the network."""
 
 
 class TrainingConfig(_Section):
@@ -609,11 +613,23 @@ class Config(_Section):
         return self
 
     @model_validator(mode="after")
-    def _constraint_lam_needs_the_sequence_head(self):
-        if self.returns.constraint_lam is not None and self.networks.constraint_head != "sequence":
+    def _sequence_options_need_the_sequence_head(self):
+        if self.returns.continuation_steps >= self.constraint.n_c:
+            raise ValueError(
+                f"returns.continuation_steps {self.returns.continuation_steps} must be below constraint.n_c "
+                f"{self.constraint.n_c} (a successor's input moves the steps after it)"
+            )
+        if self.networks.constraint_head == "sequence":
+            return self
+        if self.returns.constraint_lam is not None:
             raise ValueError(
                 "returns.constraint_lam needs networks.constraint_head: sequence (the lambda-targets bootstrap the "
                 "h sequence of the successor state)"
+            )
+        if self.returns.continuation_steps:
+            raise ValueError(
+                "returns.continuation_steps needs networks.constraint_head: sequence (each successor's input "
+                "moves the later steps of the h sequence)"
             )
         return self
 

@@ -194,6 +194,8 @@ class SADP:
         admission = cfg.constraint.tolerance if cfg.constraint.admission is None else cfg.constraint.admission
         # also reported (not used) by the unconstrained ADHDP; c_init: the initial policy's J_c there (rollouts)
         self.cstates, self.c_init = admit(pool, robust(jc, pool.shape[0]), admission)
+        if self.returns is not None:  # returns.continuation_steps: the admitted states' paths
+            self.returns.follow(pool_episodes, keep=robust(jc, pool.shape[0]) <= admission)
         self.multipliers = torch.zeros(self.cstates.shape[0], dtype=DTYPE)
         self.active_margin = None
         if self.jc_fitted and self.cstates.shape[0]:  # before the first PIM
@@ -428,9 +430,12 @@ class SADP:
         if self.jc_fitted and self.cstates.shape[0]:  # steps 3-4, eqs. (62)-(65)
             n, share = cfg.returns.constraint_episodes, cfg.constraint.fit_active_share
             pick = fit_picks(self.cstates.shape[0], self.active_margin, n, share, self.gen)
-            mc.constraint_episodes(self.cstates[pick], self.actor, self.disturbance, i, noise=True)
+            episodes, _ = mc.constraint_episodes(self.cstates[pick], self.actor, self.disturbance, i, noise=True)
+            mc.follow(episodes, index=pick)
             jc_mae, jc_max = mc.fit_jc(self.jc_net, self.jc_opt, cfg.constraint.steps, self.actor)
             self._check("J_c fit error", jc_mae, i)
+            if mc.continuation is not None:  # (C1)'s slopes by the fitted network under u_i
+                mc.continuation.freeze(self.jc_net, self.actor, self._adversaries(self.actor))
         pev = mc.evaluate(self.critic, self.critic_opt, self.actor, self.disturbance)  # step 5
         self._check("PEV loss", pev.loss, i)
         if pev.residual > cfg.pev.max_residual:
@@ -484,12 +489,15 @@ class SADP:
         def objective(actor: nn.Module) -> torch.Tensor:
             return of_actions(actor(states))
 
+        continuation = None if self.returns is None else self.returns.continuation
+
         def constraint(actor: nn.Module, index: torch.Tensor | None) -> torch.Tensor:
             # the pieces J_c(x_k) - bound_k, all or those of `index`; the PIM linearises the max by its nearly
             # active pieces (see solve_bundle)
-            if index is None:
-                return self.safe_cost_now(cstates, actor) - bound
-            return self.safe_cost_now(cstates[index], actor) - bound[index]
+            x, b = (cstates, bound) if index is None else (cstates[index], bound[index])
+            if continuation is not None:  # with the successors' inputs, (C1)
+                return continuation.safe_cost(self.jc_net, actor, x, self._adversaries(actor), index) - b
+            return self.safe_cost_now(x, actor) - b
 
         if not self.constrained:  # ADHDP: plain gradient descent on the critic, no state constraint
             pim = gradient_step(self.actor, self.actor_opt, objective, cfg.pim.actor_steps)

@@ -50,6 +50,7 @@ from sadp_mf.plants.base import Plant, StateBox
 from sadp_mf.problem import Utility
 from sadp_mf.sadp.adversary import Blocks, adversaries
 from sadp_mf.sadp.constraint import forward_slopes, safe_cost
+from sadp_mf.sadp.continuation import Continuation
 from sadp_mf.sadp.pev import PEVResult, fit_constraint_cost, inner_loop, minibatches
 from sadp_mf.sadp.rollout import Rollouts
 
@@ -298,6 +299,7 @@ class MonteCarloReturns:
         self.u_bound, self.w_bound, self.gen = u_bound, w_bound, gen
         self.values = EpisodeBuffer(settings.capacity)
         self.constraints = EpisodeBuffer(settings.constraint_capacity)
+        self.continuation: Continuation | None = None  # returns.continuation_steps: the constraint states' paths
 
     def _uniform(self, n: int, bound: torch.Tensor) -> torch.Tensor:
         return (2 * torch.rand((n, bound.numel()), generator=self.gen, dtype=bound.dtype) - 1) * bound
@@ -372,6 +374,21 @@ class MonteCarloReturns:
         self.constraints.extend(ep[order])
         return ep, jc
 
+    def follow(self, episodes: TensorDict, *, index: torch.Tensor | None = None, keep: torch.Tensor | None = None):
+        """With returns.continuation_steps: the successors of constraint episodes (``constraint_episodes``'
+        adversary-major output) become the paths of (C1): of the constraint states ``index`` (N,), or of the
+        pool's episodes those whose start ``keep`` admits (a mask over the pool, (P,)), as all of them."""
+        K = self.settings.continuation_steps
+        if not K:
+            return
+        x = episodes[KEYS.x]
+        n_states = keep.numel() if index is None else index.numel()
+        paths = x[:, 1 : K + 1].reshape(x.shape[0] // n_states, n_states, K, x.shape[-1])  # (S, N, K, n)
+        if index is None:
+            self.continuation = Continuation(paths if keep is None else paths[:, keep])
+        else:
+            self.continuation.update(index, paths)
+
     def evaluate(self, critic, opt, actor, disturbance) -> PEVResult:
         """PEV on every stored value episode (``evaluate_on_episodes``)."""
         p = self.pev_cfg
@@ -436,8 +453,11 @@ class MonteCarloReturns:
         return torch.cat([starts, later])
 
     def state_dict(self) -> dict:
-        return {"values": self.values.state_dict(), "constraints": self.constraints.state_dict()}
+        paths = None if self.continuation is None else self.continuation.paths
+        return {"values": self.values.state_dict(), "constraints": self.constraints.state_dict(), "paths": paths}
 
     def load_state_dict(self, state: dict) -> None:
         self.values.load_state_dict(state["values"])
         self.constraints.load_state_dict(state["constraints"])
+        paths = state.get("paths")  # None: no continuation (or a checkpoint of 2026-12-24 or before)
+        self.continuation = None if paths is None else Continuation(paths)
