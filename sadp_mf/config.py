@@ -325,6 +325,9 @@ class PIMConfig(_Section):
     edge_proximal: Annotated[float, Field(ge=0)] = 0.0
     """lagrangian: weight of E||u - u_i||^2 over the PIM's constraint states near their bound, beside `proximal`
     (1 / rad^2): small moves where the one-step J_c network misses the successors' actions (docs/experiments.md)."""
+    max_rise: Annotated[float, Field(ge=0)] | None = None
+    """lagrangian: the move is also shortened until no constraint state's J_c - bound exceeds max(0, its value at
+    u_i) + max_rise, by the PIM's own constraint (h units; else u_i is kept). None: no such check."""
 
     delta: PositiveFloat = 5e-3
     """Trust-region size delta of D(u, u_i) = E||u - u_i||^2 <= delta (rad^2)."""

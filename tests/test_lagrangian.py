@@ -174,3 +174,29 @@ def test_the_objective_of_the_actions_gives_the_same_pim():
     assert theta_a > 0.1  # it moved, against an active multiplier
     assert abs(theta_a - theta_b) < 1e-12 and abs(lam_a - lam_b) < 1e-12
     assert abs(pim(True, lambda u: ((u - 0.5) ** 2).mean())[0] - theta_a) > 1e-3  # the option is what the steps use
+
+
+def test_max_rise_shortens_a_move_that_lifts_a_state_the_adam_steps_left_out():
+    # min mean (theta x - 1)^2 from theta = 0 with a piece g = 2 theta - 0.5 - 1.0: at theta = 0 it is 1.5 below
+    # its bound, beyond the PIM's reach, so the Adam steps ignore it and move theta to ~0.9, where g = +0.3; with
+    # max_rise 0.01 the move is shortened until g <= 0.01 (theta <= 0.755), not refused
+    x = 0.5 + torch.rand(64, 1, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+
+    def objective(a):
+        return ((a(x) - 1.0) ** 2).mean()
+
+    def constraint(a, index):
+        g = 2.0 * a.theta - 1.5
+        return g if index is None else g[index]
+
+    thetas = {}
+    for rise in (None, 0.01):
+        actor = _Gain(0.0)
+        opt = torch.optim.Adam(actor.parameters(), lr=0.1)
+        improve_by_lagrangian(
+            actor, opt, x, objective=objective, constraint=constraint, multipliers=torch.zeros(1, dtype=torch.float64),
+            steps=40, penalty=10.0, proximal=0.0, settings=_settings(delta=10.0), max_rise=rise,
+        )  # fmt: skip
+        thetas[rise] = float(actor.theta)
+    assert 2 * thetas[None] - 1.5 > 0.1  # the piece rose far above its bound
+    assert 0.5 < thetas[0.01] and 2 * thetas[0.01] - 1.5 <= 0.01  # shortened to within the rise

@@ -507,6 +507,7 @@ class SADP:
                 multipliers=self.multipliers, steps=cfg.pim.actor_steps, penalty=cfg.pim.penalty,
                 proximal=cfg.pim.proximal, settings=self.trust_region, constraint_now=constraint_now,
                 edge_states=cstates, edge_proximal=cfg.pim.edge_proximal, objective_of_actions=of_actions,
+                max_rise=cfg.pim.max_rise,
             )  # fmt: skip
         else:
             pim = improve_policy(

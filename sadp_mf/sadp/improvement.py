@@ -273,6 +273,7 @@ def improve_by_lagrangian(
     edge_states: torch.Tensor | None = None,
     edge_proximal: float = 0.0,
     objective_of_actions: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    max_rise: float | None = None,
 ) -> tuple[PIMLog, torch.Tensor]:
     """Problem (47) with one constraint per constraint state, g_k = J_c(x_k) - bound_k <= 0, by its augmented
     Lagrangian (Powell-Hestenes-Rockafellar) with the trust region (27) as the penalty `proximal` * D(u, u_i),
@@ -297,7 +298,9 @@ def improve_by_lagrangian(
             the proximal term is below its value at u_i (else u_i is kept; off only to test it); edge_states: the
             constraint states, (S, n), and edge_proximal: the weight of D over those of them in the Adam steps;
             objective_of_actions: the objective as a function of the actions u(states) (N, m), if the caller has
-            it: the Adam steps then run the actor on the states once for it and D (the same loss, a third faster).
+            it: the Adam steps then run the actor on the states once for it and D (the same loss, a third faster);
+        max_rise: the move is also shortened until every piece is at most max(0, its value at u_i) + max_rise
+            (None: not checked), so that no state the Adam steps left out, or overshot, rises far above its bound.
 
     Returns:
         the log (pieces: the states with lambda > 0 after the update), and the updated multipliers (S,).
@@ -351,7 +354,11 @@ def improve_by_lagrangian(
         while True:
             set_flat_params(actor, theta0 + fraction * (theta1 - theta0))
             d = float(((actor(states) - u_old) ** 2).sum(-1).mean())
-            if d <= delta and not (descent and float(merit(actor)) > merit0):
+            if (
+                d <= delta
+                and not (descent and float(merit(actor)) > merit0)
+                and _within(max_rise, g0, constraint, actor)
+            ):
                 break
             if shortened == backtracks:  # none within the trust region: u_i kept
                 set_flat_params(actor, theta0)
@@ -367,6 +374,13 @@ def improve_by_lagrangian(
         objective1, c1, d, int((new > 0).sum()),
     )  # fmt: skip
     return log, new
+
+
+def _within(max_rise: float | None, g0: torch.Tensor, constraint: Pieces, actor: nn.Module) -> bool:
+    """Whether every piece of ``constraint`` is at most max(0, g0) + max_rise (True without a check or pieces)."""
+    if max_rise is None or not g0.numel():
+        return True
+    return bool((constraint(actor, None) <= g0.clamp(min=0.0) + max_rise).all())
 
 
 def newton_fraction(objective: Scalar, actor: nn.Module, params: list, g: torch.Tensor, step: torch.Tensor) -> float:
