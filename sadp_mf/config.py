@@ -445,6 +445,10 @@ class ReturnsConfig(_Section):
     by the episode's age). A value: on every step of every stored episode, the h-sequence lambda-targets (R2) with
     the network's bootstraps under the current policy, recomputed before each fit (networks.constraint_head:
     sequence)."""
+    value_slope_weight: Annotated[float, Field(ge=0)] = 0.0
+    """Each value episode also runs with each first input moved by 1e-6 (the rest the same): the pair's difference
+    is the plant's d G_0 / d u_0 (the tail by the critic), which the critic's action slope then matches with this
+    weight beside its values at the episodes' starts (u^2 units). 0: values only."""
     continuation_steps: Annotated[int, Field(ge=0)] = 0
     """K: the PIM's J_c at each constraint state adds the first-order effect of the new policy's inputs at the
     first K successors along the state's latest plant episode (sadp/continuation.py, (C1); networks.constraint_head:

@@ -87,6 +87,26 @@ class Critic(_Scaled):
     def forward(self, x, u, w):
         return self.head(self.features(x, u, w)).to(x.dtype)  # eq. (41)
 
+    def action_tangents(self, x, u, w) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The net's output y and its derivative dy/du_j for each input j (``tangent``), in the network's
+        precision: m pairs of (B, out)."""
+        z = torch.cat([x, u, w], -1).to(self.scale.dtype) / self.scale
+        feats = quadratic_features(z) if self.quadratic else z  # as ``features``
+        a, b = torch.triu_indices(z.shape[-1], z.shape[-1])
+        n, m = x.shape[-1], u.shape[-1]
+        pairs = []
+        for j in range(m):
+            dz = torch.zeros_like(z)
+            dz[:, n + j] = 1.0 / self.scale[n + j]
+            if self.quadratic:  # d(z_a z_b) = dz_a z_b + z_a dz_b
+                dz = torch.cat([dz, dz[:, a] * z[:, b] + z[:, a] * dz[:, b]], -1)
+            pairs.append(tangent(self.net, feats, dz))
+        return pairs
+
+    def action_slope(self, x, u, w) -> torch.Tensor:
+        """dV/du (B, m), in the network's precision, differentiable in the weights (``tangent``)."""
+        return torch.stack([dy.squeeze(-1) for _, dy in self.action_tangents(x, u, w)], -1)
+
 
 class ConstraintCost(Critic):
     """Constraint-cost network J_c(x, u, w) (eq. 62), fitted to the N_c-step rollouts of eq. (64).
@@ -137,34 +157,18 @@ class ConstraintCost(Critic):
     def forward(self, x, u, w):
         return self.value(self.features(x, u, w), x).to(x.dtype)  # eq. (62)
 
-    def _action_tangents(self, x, u, w) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """The net's output y and its derivative dy/du_j for each input j (``tangent``), in the network's
-        precision: m pairs of (B, out)."""
-        z = torch.cat([x, u, w], -1).to(self.scale.dtype) / self.scale
-        feats = quadratic_features(z) if self.quadratic else z  # as ``features``
-        a, b = torch.triu_indices(z.shape[-1], z.shape[-1])
-        n, m = x.shape[-1], u.shape[-1]
-        pairs = []
-        for j in range(m):
-            dz = torch.zeros_like(z)
-            dz[:, n + j] = 1.0 / self.scale[n + j]
-            if self.quadratic:  # d(z_a z_b) = dz_a z_b + z_a dz_b
-                dz = torch.cat([dz, dz[:, a] * z[:, b] + z[:, a] * dz[:, b]], -1)
-            pairs.append(tangent(self.net, feats, dz))
-        return pairs
-
     def sequence_slopes(self, x, u, w) -> torch.Tensor:
         """The sequence head's action slopes d h(x_{t+l}) / du, (B, N_c, m), in the network's precision."""
         if not self.sequence:
             raise ValueError("sequence_slopes needs the sequence head")
-        return torch.stack([dy for _, dy in self._action_tangents(x, u, w)], -1)
+        return torch.stack([dy for _, dy in self.action_tangents(x, u, w)], -1)
 
     def head_and_slope(self, x, u, w) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The head's output (J_c (B,) or the h sequence (B, N_c)), J_c (B,) and its action slope dJ_c/du (B, m),
         in the network's precision, differentiable in the weights (``tangent``)."""
         out = jc = None
         slopes = []
-        for y, dy in self._action_tangents(x, u, w):
+        for y, dy in self.action_tangents(x, u, w):
             if self.sequence:  # J_c = tau logsumexp(residual / tau): its derivative weighs the steps by softmax
                 h0 = self.box.h(x).to(y.dtype)
                 jc = safe_cost(h0, y, self.gamma_c, self.temperature, self.level)  # eq. (64)

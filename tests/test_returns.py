@@ -275,3 +275,50 @@ def test_constraint_lam_needs_the_sequence_head():
     load_config(SMOKE, [*ok, "returns.constraint_lam=0.5", "networks.constraint_head=sequence"])
     with pytest.raises(UserError, match="returns.constraint_lam needs networks.constraint_head: sequence"):
         load_config(SMOKE, [*ok, "returns.constraint_lam=0.5"])
+
+
+def test_paired_value_episodes_give_the_plants_cost_slope_and_the_critic_matches_it():
+    """With returns.value_slope_weight each value episode runs again with its first input moved: the pair's
+    discounted cost difference is the plant's d(sum_t gamma^t U_t)/du_0 (autograd through the same linear plant in
+    torch), and PEV with the slope term fits the critic's action slope at the starts far closer than without."""
+    cfg = load_config(SMOKE, ["training.targets=monte_carlo", "training.initial_gain=[[5.0,10.0]]",
+                              "training.pool_states=omega", "returns.value_slope_weight=1.0", "returns.episodes=64",
+                              "returns.episode_steps=5"])  # fmt: skip
+    utility = Utility(q=(0.5, 1.0), r=(1.0,), beta=0.014, box=BOX)
+    u_bound, w_bound = torch.tensor([0.79], dtype=torch.float64), torch.tensor([0.05], dtype=torch.float64)
+    mc = MonteCarloReturns(
+        cfg.returns, _Plant(), utility, BOX, constraint=cfg.constraint, pev=cfg.pev, problem=cfg.problem,
+        u_bound=u_bound, w_bound=w_bound, gen=torch.Generator().manual_seed(0),
+    )  # fmt: skip
+    actor = lambda x: (-0.5 * x[:, 1:] - 0.2 * x[:, :1]).clamp(-0.79, 0.79)  # noqa: E731  (a stable closed loop)
+    dist = lambda x: 0.02 * torch.tanh(x[:, :1])  # noqa: E731
+    ep = mc.value_episodes(actor, dist, 1)
+    assert ep["cost_slope"].shape == (64, 1) and len(mc.values) == 64  # the unmoved episodes only
+
+    u0 = ep["u"][:, 0].clone().requires_grad_()
+    x, w0, total = ep["x"][:, 0], ep["w"][:, 0], 0.0
+    for t in range(5):  # the plant of _Plant, differentiable
+        u, w = (u0, w0) if t == 0 else (actor(x), dist(x))
+        total = total + cfg.problem.gamma**t * utility(x, u, w)
+        x = 0.9 * x + torch.cat([torch.zeros_like(u), u + w], 1)
+    (grad,) = torch.autograd.grad(total.sum(), u0)
+    torch.testing.assert_close(ep["cost_slope"], grad, rtol=0, atol=1e-4)  # a forward difference (SLOPE_STEP)
+    torch.testing.assert_close(ep["x_moved"][:, 0], ep["x"][:, -1], rtol=0, atol=1e-5)  # a tiny move
+
+    from sadp_mf.nets import Critic
+
+    errors = {}
+    for weight in (0.0, 1.0):
+        torch.manual_seed(0)
+        critic = Critic(torch.tensor([0.348, 0.348, 0.79, 0.05]), [16], "tanh", "quadratic").double()
+        opt = torch.optim.Adam(critic.parameters(), lr=3e-3)
+        mc.settings = cfg.returns.model_copy(update={"value_slope_weight": weight})
+        for _ in range(15):
+            mc.evaluate(critic, opt, actor, dist)
+        start = (ep["x"][:, 0], ep["u"][:, 0], ep["w"][:, 0])
+        with torch.no_grad():
+            tail = critic(ep["x_moved"][:, 0], actor(ep["x_moved"][:, 0]), dist(ep["x_moved"][:, 0]))
+            tail = tail - critic(ep["x"][:, -1], actor(ep["x"][:, -1]), dist(ep["x"][:, -1]))
+            want = ep["cost_slope"][:, 0] + cfg.problem.gamma**5 * tail / ep["step"][:, 0]
+            errors[weight] = float((critic.action_slope(*start)[:, 0].to(want.dtype) - want).abs().mean())
+    assert errors[1.0] < 0.5 * errors[0.0]

@@ -72,6 +72,22 @@ def _regress_slopes(
         opt.step()
 
 
+def regress_value_slopes(critic, opt, features, target, batches, starts, slopes, weight: float, start_batches) -> float:
+    """``_regress``'s steps with the action slope's squared error at the episodes' starts beside the values
+    (Sobolev training): 1/2 (V - target)^2 on the rows of `batches` + weight / 2 ||dV/du - slope||^2 on the starts
+    of the same row of `start_batches`. starts: (x, u, w) of the E starts; slopes (E, m)."""
+    loss = torch.tensor(0.0)
+    x, u, w = starts
+    for idx, sidx in zip(batches, start_batches, strict=True):
+        value = 0.5 * ((critic.head(features[idx]) - target[idx]) ** 2).mean()  # eq. (45)
+        slope = critic.action_slope(x[sidx], u[sidx], w[sidx])
+        loss = value + 0.5 * weight * ((slope - slopes[sidx].to(slope.dtype)) ** 2).sum(-1).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    return float(value.detach())
+
+
 def evaluate_policy(
     critic: nn.Module,
     opt: torch.optim.Optimizer,
@@ -103,16 +119,22 @@ def evaluate_policy(
     return inner_loop(critic, opt, features, v_prev, target, eps, max_iters, steps_per_iter, minibatch, gen)
 
 
-def inner_loop(critic, opt, features, v_prev, target, eps, max_iters, steps_per_iter, minibatch, gen) -> PEVResult:
+def inner_loop(
+    critic, opt, features, v_prev, target, eps, max_iters, steps_per_iter, minibatch, gen, regress=None
+) -> PEVResult:
     """The inner iterations j of PEV: ``target()`` (evaluated without gradient, with the critic V_{i,j-1}) and a
     regression of V_{i,j} on it (eqs. (43), (45)), until mean |V_{j+1} - V_j| < eps or max_iters iterations.
-    features (N, F) are the samples' fixed inputs, v_prev (N,) the critic's values on them before the loop."""
+    features (N, F) are the samples' fixed inputs, v_prev (N,) the critic's values on them before the loop;
+    ``regress(y, batches)``: the regression's steps, if not ``_regress``'s."""
     residual, loss, j = float("inf"), float("nan"), 0
     for j in range(1, max_iters + 1):  # noqa: B007 - j is reported after the loop
         with torch.no_grad():
             y = target()
         batches = minibatches(y.shape[0], steps_per_iter, minibatch, gen)
-        loss = _regress(critic, opt, features, y, batches)  # eqs. (43), (45)
+        if regress is None:
+            loss = _regress(critic, opt, features, y, batches)  # eqs. (43), (45)
+        else:
+            loss = regress(y, batches)
         with torch.no_grad():
             v = critic.head(features)
             residual = float((v - v_prev).abs().mean())

@@ -51,7 +51,7 @@ from sadp_mf.problem import Utility
 from sadp_mf.sadp.adversary import Blocks, adversaries
 from sadp_mf.sadp.constraint import forward_slopes, safe_cost
 from sadp_mf.sadp.continuation import Continuation
-from sadp_mf.sadp.pev import PEVResult, fit_constraint_cost, inner_loop, minibatches
+from sadp_mf.sadp.pev import PEVResult, fit_constraint_cost, inner_loop, minibatches, regress_value_slopes
 from sadp_mf.sadp.rollout import Rollouts
 
 
@@ -65,6 +65,10 @@ class EpisodeKeys:
     U: str = "U"  # (E, T): U(x_t, u_t, w_t), eq. (3)
     iteration: str = "iteration"  # (E,): the PI iteration whose policy ran the episode (0: the initial policy)
     slope: str = "slope"  # (E, m): a constraint episode's dJ_c/du_0 (constraint.slope_weight > 0)
+    # returns.value_slope_weight > 0, a value episode's pairs, one per input j moved by step_j:
+    cost_slope: str = "cost_slope"  # (E, m): (sum_t gamma^t (U_t^(j) - U_t)) / step_j over the T steps
+    x_moved: str = "x_moved"  # (E, m, n): x_T^(j), the moved episode's last state (its tail's bootstrap)
+    step: str = "step"  # (E, m): the signed move step_j
 
 
 # rad: the input move of the slopes' paired episodes. A forward difference errs by step / 2 times J_c's curvature,
@@ -182,10 +186,14 @@ def evaluate_on_episodes(
     steps_per_iter: int,
     minibatch: int,
     gen: torch.Generator,
+    slope_weight: float = 0.0,
 ) -> PEVResult:
     """PEV (Algorithm 1, step 5) on stored episodes: until mean |V_{j+1} - V_j| < eps or max_iters inner
     iterations, each recomputing the targets (R1) with the critic V_{i,j-1} at the current policy pair (eq. (44))
-    and regressing V_{i,j} on them (eqs. (43), (45))."""
+    and regressing V_{i,j} on them (eqs. (43), (45)). With slope_weight > 0 and paired episodes (KEYS.cost_slope),
+    the critic's action slope at the episodes' starts also matches the pairs' d G_0 / d u_0, each inner iteration
+    its tail bootstrapped by V_{i,j-1}: cost_slope_j + gamma^T (V(x_T^(j)) - V(x_T)) / step_j
+    (``pev.regress_value_slopes``)."""
     E, T = episodes[KEYS.U].shape
     x = episodes[KEYS.x]
     n = x.shape[-1]
@@ -201,7 +209,23 @@ def evaluate_on_episodes(
         v_next = critic.head(next_feats).reshape(E, T)  # V_{i,j-1}(x_{t+1}, u_i, w_i)
         return lambda_returns(episodes[KEYS.U], v_next, gamma, lam).reshape(E * T)  # eqs. (40), (44)
 
-    return inner_loop(critic, opt, feats, v_prev, target, eps, max_iters, steps_per_iter, minibatch, gen)
+    if not (slope_weight and KEYS.cost_slope in episodes.keys()):
+        return inner_loop(critic, opt, feats, v_prev, target, eps, max_iters, steps_per_iter, minibatch, gen)
+    step, m = episodes[KEYS.step], episodes[KEYS.step].shape[-1]
+    with torch.no_grad():
+        xm = episodes[KEYS.x_moved].reshape(E * m, n)
+        moved_feats = critic.features(xm, actor(xm), disturbance(xm))
+        end_feats = next_feats.reshape(E, T, -1)[:, -1]  # x_T's
+    starts = (x[:, 0], episodes[KEYS.u][:, 0], episodes[KEYS.w][:, 0])
+
+    def regress(y: torch.Tensor, batches: torch.Tensor) -> float:
+        with torch.no_grad():  # the pairs' tails by V_{i,j-1}
+            tail = critic.head(moved_feats).reshape(E, m) - critic.head(end_feats).unsqueeze(-1)
+            slopes = episodes[KEYS.cost_slope] + gamma**T * tail.to(step.dtype) / step
+        start_batches = minibatches(E, batches.shape[0], min(minibatch // 4, E), gen)
+        return regress_value_slopes(critic, opt, feats, y, batches, starts, slopes, slope_weight, start_batches)
+
+    return inner_loop(critic, opt, feats, v_prev, target, eps, max_iters, steps_per_iter, minibatch, gen, regress)
 
 
 def constraint_windows(episodes: TensorDict, box: StateBox, n_c: int) -> Rollouts:
@@ -301,6 +325,12 @@ class MonteCarloReturns:
         self.constraints = EpisodeBuffer(settings.constraint_capacity)
         self.continuation: Continuation | None = None  # returns.continuation_steps: the constraint states' paths
 
+    def _moves(self, u0: torch.Tensor) -> list[torch.Tensor]:
+        """The paired episodes' input moves, one per input j: +SLOPE_STEP in input j, -SLOPE_STEP where that would
+        leave the bound. m of (B, m)."""
+        sign = torch.where(u0 + SLOPE_STEP > self.u_bound, -1.0, 1.0).to(u0.dtype)
+        return [SLOPE_STEP * sign * torch.eye(u0.shape[1], dtype=u0.dtype)[j] for j in range(u0.shape[1])]
+
     def _uniform(self, n: int, bound: torch.Tensor) -> torch.Tensor:
         return (2 * torch.rand((n, bound.numel()), generator=self.gen, dtype=bound.dtype) - 1) * bound
 
@@ -324,9 +354,19 @@ class MonteCarloReturns:
             [torch.maximum(torch.minimum(u_pol, self.u_bound), -self.u_bound), self._uniform(E - half, self.u_bound)]
         )
         w0 = torch.cat([disturbance(x0[:half]), self._uniform(E - half, self.w_bound)])
+        moves = self._moves(u0) if r.value_slope_weight else []
         ep = run_episodes(
-            self.plant, x0, u0, w0, r.episode_steps, actor=actor, disturbance=disturbance, utility=self.utility
-        )
+            self.plant, x0.repeat(1 + len(moves), 1), torch.cat([u0, *(u0 + d for d in moves)]),
+            w0.repeat(1 + len(moves), 1), r.episode_steps, actor=actor, disturbance=disturbance, utility=self.utility,
+        )  # fmt: skip
+        if moves:  # the pairs (one batch): their discounted cost differences and last states
+            disc = self.problem_cfg.gamma ** torch.arange(r.episode_steps, dtype=u0.dtype)
+            G = (ep[KEYS.U] * disc).sum(-1).reshape(1 + len(moves), E)
+            step = torch.stack([d.sum(-1) for d in moves], -1)  # (E, m)
+            xT = ep[KEYS.x][:, -1].reshape(1 + len(moves), E, -1)
+            ep = ep[:E]
+            ep[KEYS.cost_slope] = (G[1:] - G[:1]).T / step
+            ep[KEYS.x_moved], ep[KEYS.step] = xT[1:].transpose(0, 1), step
         ep[KEYS.iteration] = torch.full((E,), iteration, dtype=torch.int64)
         self.values.extend(ep)
         return ep
@@ -349,10 +389,9 @@ class MonteCarloReturns:
         if noise:
             u0 = u0 + c.action_noise * torch.randn(u0.shape, generator=self.gen, dtype=u0.dtype)
             u0 = torch.maximum(torch.minimum(u0, self.u_bound), -self.u_bound)
-        m, pairs = u0.shape[1], 1 + (u0.shape[1] if c.slope_weight else 0)
-        # the moves, one per input j: +SLOPE_STEP in input j, -SLOPE_STEP where that would leave the bound; (S * N, m)
-        sign = torch.where(u0 + SLOPE_STEP > self.u_bound, -1.0, 1.0).to(u0.dtype)
-        moves = [SLOPE_STEP * sign * torch.eye(m, dtype=u0.dtype)[j] for j in range(pairs - 1)]
+        m = u0.shape[1]
+        moves = self._moves(u0) if c.slope_weight else []
+        pairs = 1 + len(moves)
         # rows (adversary, pair, state): each adversary's block holds its unmoved rows, then the moved ones
         u_all = torch.stack([u0, *(u0 + d for d in moves)]).reshape(pairs, len(advs), N, m).transpose(0, 1)
         u_all = u_all.reshape(-1, m)
@@ -405,6 +444,7 @@ class MonteCarloReturns:
             steps_per_iter=p.steps_per_iter,
             minibatch=p.minibatch,
             gen=self.gen,
+            slope_weight=self.settings.value_slope_weight,
         )
 
     def fit_jc(
