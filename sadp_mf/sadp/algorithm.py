@@ -490,6 +490,8 @@ class SADP:
             return of_actions(actor(states))
 
         continuation = None if self.returns is None else self.returns.continuation
+        if continuation is not None and continuation.u_ref is None:  # not frozen: no J_c fit this iteration
+            continuation = None
 
         def constraint(actor: nn.Module, index: torch.Tensor | None) -> torch.Tensor:
             # the pieces J_c(x_k) - bound_k, all or those of `index`; the PIM linearises the max by its nearly
