@@ -1,6 +1,7 @@
 # SADP model-free with Monte-Carlo returns: the critic and the J_c network fitted to the returns and CBF
 # aggregates of on-policy episodes on the MuJoCo plant, kept in bounded replay buffers (sadp/returns.py). No learned
-# model, no analytic model, no refinement (it differentiates through a model).
+# model, no analytic model, no refinement (it differentiates through a model). Measurements of every setting
+# below: docs/experiments.md, "The Monte-Carlo-return mode".
 name: auv_model_free_mc
 
 training:
@@ -9,22 +10,36 @@ training:
                                # one from): round numbers of the order of the LQR gains of the other modes
                                # (Q x 100 on eq. (67): [4.6, 10.5]); the run measures which states it keeps
   pool_states: omega        # constraint states drawn in Omega: an episode can start there (not mid-way in D_M)
-  # constraint_pool stays at the default 4096: each pool state costs 2 x 25 plant steps under the initial policy
-  # (205k transitions)
-  # the last iterate is returned (the default): the cheapest predicted from x0 (select: model_cost) gave the same
-  # +21.4 / +83.4 % over 200 kernel states (seeds 0 / 1), and with the Lagrangian PIM the initial brake (+235 %)
+  # constraint_pool stays at the default 4096: each pool state costs 2 x 2 x 25 plant steps under the initial
+  # policy (the paired episodes of the slopes); the last iterate is returned (the default)
+networks:
+  actor: [32, 32]           # as the learned-dynamics file's, for the Lagrangian PIM
+  constraint_head: sequence # the network predicts h(x_{t+1}) .. h(x_{t+N_c}); J_c is their CBF aggregate, and the
+                            # PIM sees each successor's input through it (returns.continuation_steps)
 constraint:
-  tolerance: -0.02          # margin for the learned J_c's error, as in auv_model_free.yaml
-  expectile: 0.8            # an upper-expectile fit: each constraint state's episode is ~25 iterations old on average
-                            # and the network errs low between them (seed 0: 1 of 4000 failing against 73 at 0.5)
+  tolerance: -0.02          # margin for the learned J_c's error
   admission: 0.02
-  ratchet_slack: 0.002
+  ratchet_slack: 0.0
+  gamma_c: 1.0              # every step in the box, the max over the horizon nearly exact: as the other files
+  temperature: 0.0005
+  slope_weight: 0.05        # the fit matches the plant's dJ_c/du_0 from paired episodes (the first input moved)
 returns:
-  episodes: 128             # new value episodes per PI iteration (3840 plant steps), each fit on the last 6 iterations'
-  capacity: 768             # (seed 0, with pev.max_iters 5: +11.6 % mean gap over 32 states against +19.6 % with 256
-                            # per iteration kept 4 and max_iters 10; docs/experiments.md)
+  episodes: 128             # new value episodes per PI iteration (3840 plant steps, twice with the pairs), each fit
+  capacity: 768             # on the last 6 iterations'
+  value_slope_weight: 0.3   # the critic's action slope matches the paired value episodes' dG/du_0: its slope error
+                            # at the last policy 0.33 -> 0.045 against the plant's 0.13 (seed 0), mean gap +22.0 ->
+                            # +8.3 % (seed 0; seed 1 +12.2 -> +15.6 %, 1 -> 0 failing)
+  continuation_steps: 8     # the PIM's J_c adds the new policy's inputs at 8 successors (C1): the ratchet no longer
+                            # drifts (constraint states ending outside the box 601 -> 32, seed 1, all of them
+                            # admitted above the tolerance), 0 / 0 of 1000 failing against 9 / 59 without
 pev:
-  max_iters: 5              # inner PEV iterations per PI iteration (the targets move with the bootstraps; see above)
+  max_iters: 5              # inner PEV iterations per PI iteration (the targets move with the bootstraps)
 pim:
-  max_infeasible: 20       # from the first model-free runs with the trust-region PIM, not re-measured
-  cut_rounds: 2             # pieces that rise above their bound outside the bundle join it (the pool is large)
+  method: lagrangian        # one multiplier per constraint state (the trust-region step held seed 1 at its brake)
+  actor_steps: 30
+  actor_lr: 0.01
+  proximal: 0.3
+  max_rise: 0.01            # no state rises far above its bound in one PIM: (C1) is first-order in the move, and
+                            # without it some PIMs ended 0.3-0.6 above a bound (the multipliers then pin the policy)
+  max_infeasible: 20        # from the first model-free runs with the trust-region PIM, not re-measured
+  cut_rounds: 2             # (the trust-region PIM's; kept so the measured runs reproduce bit for bit)
