@@ -13,7 +13,9 @@ tuple (x_t, u_t, w_t) of an episode is a critic sample, with the lambda-return o
 
 V(x) = V_{i,j-1}(x, u_i(x), w_i(x)), the critic of the previous inner iteration (eq. (44)). With lam = 1 this is
 sum_{l=t}^{T-1} gamma^(l-t) U_l + gamma^(T-t) V(x_T): eq. (40) with N_p = T - t, the truncated episode's tail
-bootstrapped by the critic.
+bootstrapped by the critic. With returns.value_slope_weight each value episode also runs with its first input
+moved by SLOPE_STEP (the plant is deterministic under the policy pair): the pair's difference of discounted cost,
+plus gamma^T times its tails' difference by V, is the plant's dG_0/du_0, which the critic's action slope matches.
 
 Staleness: the buffers hold the episodes of the last few PI iterations (``returns.capacity``; the oldest are
 overwritten first), so an episode's steps after its first may have been run by a policy up to capacity / episodes
