@@ -313,7 +313,7 @@ def test_paired_value_episodes_give_the_plants_cost_slope_and_the_critic_matches
         critic = Critic(torch.tensor([0.348, 0.348, 0.79, 0.05]), [16], "tanh", "quadratic").double()
         opt = torch.optim.Adam(critic.parameters(), lr=3e-3)
         mc.settings = cfg.returns.model_copy(update={"value_slope_weight": weight})
-        for _ in range(15):
+        for _ in range(6):
             mc.evaluate(critic, opt, actor, dist)
         start = (ep["x"][:, 0], ep["u"][:, 0], ep["w"][:, 0])
         with torch.no_grad():

@@ -91,8 +91,11 @@ def test_model_free_never_calls_the_analytic_model(monkeypatch, tmp_path, target
     # with the learned model, each refinement after the policy iteration runs too (through that model)
     refine = ["refine.steps=3", "refine.hidden=[16]", "refine.distil_steps=20", f"refine.method={method}"]
     refine = refine if targets == "learned_dynamics" else []
-    # the J_c fit on every step by the lambda-targets (R2), with the paired episodes' slopes at the starts
-    lam = ["returns.constraint_lam=0.5", "networks.constraint_head=sequence", "constraint.slope_weight=0.05"]
+    # the J_c fit on every step by the lambda-targets (R2), with the paired episodes' slopes at the starts, the PIM
+    # with the successors (C1), the critic's slopes from paired value episodes
+    lam = ["returns.constraint_lam=0.5", "networks.constraint_head=sequence", "constraint.slope_weight=0.05",
+           "returns.continuation_steps=3", "returns.value_slope_weight=0.3", "pim.method=lagrangian",
+           "pim.max_rise=0.01"]  # fmt: skip
     cfg = load_config(
         SMOKE,
         [
@@ -116,7 +119,8 @@ def test_model_free_never_calls_the_analytic_model(monkeypatch, tmp_path, target
     else:  # every episode counted: the pool's under the initial policy, each iteration's, the selection's
         r, runs = cfg.returns, 2 * (2 if cfg.constraint.slope_weight else 1)  # adversaries x (paired) episodes
         pool = result["initial_policy"]["constraint_pool"] * runs * cfg.constraint.n_c
-        per_iteration = r.episodes * r.episode_steps + r.constraint_episodes * runs * cfg.constraint.n_c
+        value_runs = 2 if r.value_slope_weight else 1  # the value episodes' pairs
+        per_iteration = r.episodes * r.episode_steps * value_runs + r.constraint_episodes * runs * cfg.constraint.n_c
         # training.select: state_cost's closed loops: x0 and the selection states under the initial policy (the
         # reference) and under every iterate whose actor moved
         files = [tmp_path / "run" / "iterates" / f"policy_{i:03d}.safetensors" for i in range(3)]
