@@ -103,9 +103,14 @@ class Critic(_Scaled):
             pairs.append(tangent(self.net, feats, dz))
         return pairs
 
+    def output_slopes(self, x, u, w) -> torch.Tensor:
+        """d net / du for every output of the net, (B, out, m), in the network's precision, differentiable in the
+        weights (``tangent``)."""
+        return torch.stack([dy for _, dy in self.action_tangents(x, u, w)], -1)
+
     def action_slope(self, x, u, w) -> torch.Tensor:
-        """dV/du (B, m), in the network's precision, differentiable in the weights (``tangent``)."""
-        return torch.stack([dy.squeeze(-1) for _, dy in self.action_tangents(x, u, w)], -1)
+        """dV/du (B, m) (``output_slopes`` of the one output)."""
+        return self.output_slopes(x, u, w)[:, 0]
 
 
 class ConstraintCost(Critic):
@@ -161,7 +166,7 @@ class ConstraintCost(Critic):
         """The sequence head's action slopes d h(x_{t+l}) / du, (B, N_c, m), in the network's precision."""
         if not self.sequence:
             raise ValueError("sequence_slopes needs the sequence head")
-        return torch.stack([dy for _, dy in self.action_tangents(x, u, w)], -1)
+        return self.output_slopes(x, u, w)
 
     def head_and_slope(self, x, u, w) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The head's output (J_c (B,) or the h sequence (B, N_c)), J_c (B,) and its action slope dJ_c/du (B, m),
