@@ -478,8 +478,9 @@ class TrainingConfig(_Section):
     threads: PositiveInt = 1
     """Torch threads of the learner and of the whole run's torch work; the MuJoCo rollout pool has ``data.threads``."""
     constraint_worker: bool = False
-    """Fit the J_c network in a worker process while PEV runs (model-free with learned_dynamics targets, pim.method not
-    gradient; else no effect). Bit for bit the same run: left out of the digest (resume or compare with it switched)."""
+    """Fit the J_c network in a worker process while PEV runs (model-free, pim.method not gradient; with Monte-Carlo
+    targets not with returns.constraint_lam; else no effect). Bit for bit the same run: left out of the digest
+    (resume or compare with it switched)."""
     min_pi_iterations: Annotated[int, Field(ge=0)] = 5
     """Iterations run before the convergence test may stop the loop."""
     delta_v_eps: PositiveFloat = 1e-6

@@ -1,5 +1,6 @@
 """The J_c fit in a worker process (training.constraint_worker): the same run bit for bit, failures reported."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -34,6 +35,42 @@ def test_the_worker_gives_the_same_run_bit_for_bit(head):
     (nets_a, rows_a), (nets_b, rows_b) = runs[False], runs[True]
     assert rows_a == rows_b  # J_c fit error, PIM case, c, predicted cost: every logged figure
     assert all(rows_a[i]["jc_fit_mae"] > 0 for i in range(2))  # a fit happened, in the worker for run b
+    for k in nets_a:
+        assert all(torch.equal(nets_a[k][n], nets_b[k][n]) for n in nets_a[k]), k
+
+
+MC_SETS = ["training.targets=monte_carlo", "training.initial_gain=[[5.0, 10.0]]", "training.pool_states=omega",
+           "training.constraint_pool=128", "returns.episodes=16", "returns.episode_steps=6",
+           "returns.constraint_episodes=16", "constraint.n_c=8", "constraint.steps=40", "constraint.warmup_steps=40",
+           "networks.constraint_head=sequence", "constraint.slope_weight=0.05", "returns.continuation_steps=3",
+           "pim.method=lagrangian"]  # fmt: skip
+
+
+def test_the_worker_gives_the_same_monte_carlo_run_bit_for_bit():
+    """The Monte-Carlo-return mode's fit on the plant episodes' targets, in the worker while PEV runs."""
+    from sadp_mf.data.collect import collect
+    from sadp_mf.plants.auv import make_plant
+    from sadp_mf.sadp.algorithm import SADP
+
+    from .conftest import SMOKE, load_config
+
+    runs = {}
+    for worker in (False, True):
+        cfg = load_config(SMOKE, [*MC_SETS, f"training.constraint_worker={str(worker).lower()}"])
+        plant = make_plant(cfg)
+        data = collect(plant, cfg.data, np.random.default_rng(0), problem=cfg.problem)
+        sadp = SADP(cfg, data, plant=plant)
+        try:
+            sadp.initialise()
+            for _ in range(2):
+                sadp.step()
+            assert (sadp.worker is not None) == worker
+        finally:
+            sadp.close()
+            plant.close()
+        runs[worker] = _state(sadp)
+    (nets_a, rows_a), (nets_b, rows_b) = runs[False], runs[True]
+    assert rows_a == rows_b and all(rows_a[i]["jc_fit_mae"] > 0 for i in range(2))
     for k in nets_a:
         assert all(torch.equal(nets_a[k][n], nets_b[k][n]) for n in nets_a[k]), k
 

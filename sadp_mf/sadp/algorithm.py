@@ -14,6 +14,7 @@ the run returns.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -257,9 +258,12 @@ class SADP:
 
     def _start_worker(self) -> None:
         """The J_c fit's worker process (training.constraint_worker), started once (it boots in the background)."""
-        wanted = self.cfg.training.constraint_worker and self.jc_fitted and not self.monte_carlo_targets
-        if self.worker is None and wanted:
-            self.worker = ConstraintFitWorker(self.jc_fit, self.cfg.training.threads)
+        cfg = self.cfg  # the Monte-Carlo-return mode's fit on given targets, without the lambda-targets' rounds
+        given = self.monte_carlo_targets and cfg.returns.constraint_lam is None
+        wanted = cfg.training.constraint_worker and self.jc_fitted and (given or not self.monte_carlo_targets)
+        if self.worker is None and wanted:  # the plant stays here: the worker fits on the targets it is given
+            fit = dataclasses.replace(self.jc_fit, source=None) if given else self.jc_fit
+            self.worker = ConstraintFitWorker(fit, cfg.training.threads)
 
     def close(self) -> None:
         """Stop the J_c worker process, if any (a finished or abandoned learner; a worker never closed stops at
@@ -427,17 +431,25 @@ class SADP:
         cfg, mc = self.cfg, self.returns
         mc.value_episodes(self.actor, self.disturbance, i)  # step 2
         jc_mae, jc_max = float("nan"), float("nan")
-        if self.jc_fitted and self.cstates.shape[0]:  # steps 3-4, eqs. (62)-(65)
+        fitting = self.jc_fitted and self.cstates.shape[0]
+        if fitting:  # steps 3-4, eqs. (62)-(65), beside PEV with the worker
             n, share = cfg.returns.constraint_episodes, cfg.constraint.fit_active_share
             pick = fit_picks(self.cstates.shape[0], self.active_margin, n, share, self.gen)
             episodes, _ = mc.constraint_episodes(self.cstates[pick], self.actor, self.disturbance, i, noise=True)
             mc.follow(episodes, index=pick)
-            jc_mae, jc_max = mc.fit_jc(self.jc_net, self.jc_opt, cfg.constraint.steps, self.actor)
+            self._start_worker()
+            if self.worker is not None:
+                self.worker.submit(self.jc_fit.given_job(*mc.fit_inputs(cfg.constraint.steps)))
+            else:
+                jc_mae, jc_max = mc.fit_jc(self.jc_net, self.jc_opt, cfg.constraint.steps, self.actor)
+        pev = mc.evaluate(self.critic, self.critic_opt, self.actor, self.disturbance)  # step 5
+        self._check("PEV loss", pev.loss, i)
+        if fitting:
+            if self.worker is not None:
+                jc_mae, jc_max = self.jc_fit.load(self.worker.result())
             self._check("J_c fit error", jc_mae, i)
             if mc.continuation is not None:  # (C1)'s slopes by the fitted network under u_i
                 mc.continuation.freeze(self.jc_net, self.actor, self._adversaries(self.actor))
-        pev = mc.evaluate(self.critic, self.critic_opt, self.actor, self.disturbance)  # step 5
-        self._check("PEV loss", pev.loss, i)
         if pev.residual > cfg.pev.max_residual:
             raise DivergenceError(f"PI iteration {i}: PEV residual {pev.residual:.3g} exceeds {cfg.pev.max_residual}")
         return Evaluation(pev, jc_mae, jc_max, mc.pim_states(cfg.training.batch))

@@ -171,13 +171,31 @@ class ConstraintFit:
             "net": self.net.state_dict(), "opt": self.opt.state_dict(),
         }  # fmt: skip
 
+    def given_job(
+        self, roll: Rollouts, target: torch.Tensor, batches: torch.Tensor, slopes: torch.Tensor | None
+    ) -> dict:
+        """A fit on given targets as a message (the Monte-Carlo-return mode's, of plant episodes: sadp/returns.py):
+        ``fit_constraint_cost``'s inputs and the network's state it starts from."""
+        return {
+            "roll": roll, "target": target, "batches": batches, "slopes": slopes,
+            "net": self.net.state_dict(), "opt": self.opt.state_dict(),
+        }  # fmt: skip
+
     def run(self, job: dict) -> dict:
         """Load a job's state, fit, and return the state it ends with (the worker's side)."""
-        self.actor.load_state_dict(job["actor"])
-        self.disturbance.load_state_dict(job["disturbance"])
         self.net.load_state_dict(job["net"])
         self.opt.load_state_dict(job["opt"])
-        mae, target_max = self(job["x"], job["u"], job["batches"])
+        if "roll" in job:  # given targets (``given_job``): no rollouts here
+            c = self.constraint
+            mae = fit_constraint_cost(
+                self.net, self.opt, job["roll"], job["target"], batches=job["batches"], expectile=c.expectile,
+                slopes=job["slopes"], slope_weight=c.slope_weight,
+            )  # fmt: skip
+            target_max = float(job["target"].max())
+        else:
+            self.actor.load_state_dict(job["actor"])
+            self.disturbance.load_state_dict(job["disturbance"])
+            mae, target_max = self(job["x"], job["u"], job["batches"])
         return {"net": self.net.state_dict(), "opt": self.opt.state_dict(), "mae": mae, "target_max": target_max}
 
     def load(self, result: dict) -> tuple[float, float]:

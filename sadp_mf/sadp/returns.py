@@ -449,6 +449,18 @@ class MonteCarloReturns:
             slope_weight=self.settings.value_slope_weight,
         )
 
+    def fit_inputs(self, steps: int, episodes: TensorDict | None = None):
+        """What ``fit_jc`` regresses without returns.constraint_lam, for a fit here or in the J_c worker: the
+        tuples of the stored constraint episodes (or of ``episodes``), their targets (eq. (64)), the minibatches of
+        ``steps`` Adam steps (drawn here, from the learner's generator) and the pairs' slopes (or None)."""
+        c = self.constraint_cfg
+        episodes = self.constraints.all() if episodes is None else episodes
+        size = self.pev_cfg.minibatch if c.minibatch is None else c.minibatch
+        roll = constraint_windows(episodes, self.box, c.n_c)  # T = N_c: one window per episode
+        target = safe_cost(roll.h0, roll.h_seq, c.gamma_c, c.temperature, c.tolerance)  # eq. (64)
+        batches = minibatches(target.shape[0], steps, size, self.gen)
+        return roll, target, batches, episodes[KEYS.slope] if c.slope_weight else None
+
     def fit_jc(
         self, net, opt, steps: int, actor: nn.Module, episodes: TensorDict | None = None, rounds: int = 1
     ) -> tuple[float, float]:
@@ -462,9 +474,7 @@ class MonteCarloReturns:
         size = self.pev_cfg.minibatch if c.minibatch is None else c.minibatch
         slopes = episodes[KEYS.slope] if c.slope_weight else None  # the paired episodes' dJ_c/du_0, (E, m)
         if lam is None:
-            roll = constraint_windows(episodes, self.box, c.n_c)  # T = N_c: one window per episode
-            target = safe_cost(roll.h0, roll.h_seq, c.gamma_c, c.temperature, c.tolerance)  # eq. (64)
-            batches = minibatches(target.shape[0], steps, size, self.gen)
+            roll, target, batches, slopes = self.fit_inputs(steps, episodes)
             mae = fit_constraint_cost(
                 net, opt, roll, target, batches=batches, expectile=c.expectile, slopes=slopes,
                 slope_weight=c.slope_weight,
