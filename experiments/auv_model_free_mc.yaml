@@ -10,10 +10,13 @@ training:
                                # one from): round numbers of the order of the LQR gains of the other modes
                                # (Q x 100 on eq. (67): [4.6, 10.5]); the run measures which states it keeps
   pool_states: omega        # constraint states drawn in Omega: an episode can start there (not mid-way in D_M)
+  constraint_worker: true   # the J_c fit in a worker process beside PEV (bit for bit the same run on the second core)
   # constraint_pool stays at the default 4096: each pool state costs 2 x 2 x 25 plant steps under the initial
   # policy (the paired episodes of the slopes); the last iterate is returned (the default)
 networks:
-  actor: [32, 32]           # as the learned-dynamics file's, for the Lagrangian PIM
+  actor: [128, 128]         # the edge states, which must brake within a few hundredths of psi of those that need
+                            # not, couple less to the pinned ones: mean gap +3.83 / +4.83 / +4.69 % against [32, 32]'s
+                            # +7.49 / +6.90 / +4.85 % (seeds 0 / 1 / 2; [64, 64]: +4.99 / +14.3 %)
   constraint_head: sequence # the network predicts h(x_{t+1}) .. h(x_{t+N_c}); J_c is their CBF aggregate, and the
                             # PIM sees each successor's input through it (returns.continuation_steps)
 constraint:

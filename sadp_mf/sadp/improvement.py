@@ -349,23 +349,22 @@ def improve_by_lagrangian(
     # the trust region (27) as the paper's: the Adam steps' move theta - theta_0 shortened until D <= delta and
     # until the augmented Lagrangian is below its value at u_i (Adam's path may end uphill: docs/experiments.md)
     theta1 = flat_params(actor)
-    fraction, shortened = 1.0, 0
+    fraction, shortened, g1 = 1.0, 0, None
     with torch.no_grad():
         while True:
             set_flat_params(actor, theta0 + fraction * (theta1 - theta0))
             d = float(((actor(states) - u_old) ** 2).sum(-1).mean())
-            if (
-                d <= delta
-                and not (descent and float(merit(actor)) > merit0)
-                and _within(max_rise, g0, constraint, actor)
-            ):
-                break
+            if d <= delta and not (descent and float(merit(actor)) > merit0):
+                g1 = _pieces_within(max_rise, g0, constraint, actor)
+                if g1 is not False:  # the pieces at the accepted point (None: not computed)
+                    break
             if shortened == backtracks:  # none within the trust region: u_i kept
                 set_flat_params(actor, theta0)
-                fraction, d = 0.0, 0.0
+                fraction, d, g1 = 0.0, 0.0, None
                 break
             fraction, shortened = fraction * backtrack_ratio, shortened + 1
-        g1 = constraint(actor, None) if multipliers.numel() else multipliers
+        if g1 is None:
+            g1 = constraint(actor, None) if multipliers.numel() else multipliers
         objective1 = float(objective(actor))
     new = (multipliers + penalty * g1).clamp(min=0.0)  # the multipliers' update
     c1 = float(g1.max()) if g1.numel() else -1.0
@@ -376,11 +375,13 @@ def improve_by_lagrangian(
     return log, new
 
 
-def _within(max_rise: float | None, g0: torch.Tensor, constraint: Pieces, actor: nn.Module) -> bool:
-    """Whether every piece of ``constraint`` is at most max(0, g0) + max_rise (True without a check or pieces)."""
+def _pieces_within(max_rise: float | None, g0: torch.Tensor, constraint: Pieces, actor: nn.Module):
+    """The pieces of ``constraint`` (S,) if every one is at most max(0, g0) + max_rise, else False; None without a
+    check or pieces (then nothing is computed)."""
     if max_rise is None or not g0.numel():
-        return True
-    return bool((constraint(actor, None) <= g0.clamp(min=0.0) + max_rise).all())
+        return None
+    g = constraint(actor, None)
+    return g if bool((g <= g0.clamp(min=0.0) + max_rise).all()) else False
 
 
 def newton_fraction(objective: Scalar, actor: nn.Module, params: list, g: torch.Tensor, step: torch.Tensor) -> float:
