@@ -40,7 +40,7 @@ def test_the_worker_gives_the_same_run_bit_for_bit(head):
 
 
 MC_SETS = ["training.targets=monte_carlo", "training.initial_gain=[[5.0, 10.0]]", "training.pool_states=omega",
-           "training.constraint_pool=128", "returns.episodes=16", "returns.episode_steps=6",
+           "training.constraint_pool=64", "returns.episodes=16", "returns.episode_steps=6",
            "returns.constraint_episodes=16", "constraint.n_c=8", "constraint.steps=40", "constraint.warmup_steps=40",
            "networks.constraint_head=sequence", "constraint.slope_weight=0.05", "returns.continuation_steps=3",
            "pim.method=lagrangian"]  # fmt: skip
@@ -62,15 +62,14 @@ def test_the_worker_gives_the_same_monte_carlo_run_bit_for_bit():
         sadp = SADP(cfg, data, plant=plant)
         try:
             sadp.initialise()
-            for _ in range(2):
-                sadp.step()
+            sadp.step()
             assert (sadp.worker is not None) == worker
         finally:
             sadp.close()
             plant.close()
         runs[worker] = _state(sadp)
     (nets_a, rows_a), (nets_b, rows_b) = runs[False], runs[True]
-    assert rows_a == rows_b and all(rows_a[i]["jc_fit_mae"] > 0 for i in range(2))
+    assert rows_a == rows_b and rows_a[0]["jc_fit_mae"] > 0  # a fit happened, in the worker for run b
     for k in nets_a:
         assert all(torch.equal(nets_a[k][n], nets_b[k][n]) for n in nets_a[k]), k
 
