@@ -41,8 +41,9 @@ pev:
   max_iters: 5              # inner PEV iterations per PI iteration (the targets move with the bootstraps)
 pim:
   method: lagrangian        # one multiplier per constraint state (the trust-region step held seed 1 at its brake)
-  actor_steps: 60           # the Adam steps per PIM: mean gap +7.49 / +6.90 / +4.85 % against 30 steps' +6.55 / +15.6 /
-                            # +12.3 % (seeds 0 / 1 / 2), 4.7 s per PI iteration against 3.6 (alone)
+  actor_steps: 60           # the Adam steps per PIM: with the [32, 32] actor mean gap +7.49 / +6.90 / +4.85 % against
+                            # 30 steps' +6.55 / +15.6 / +12.3 % (seeds 0 / 1 / 2); with [128, 128] (40 iterations)
+                            # +3.83 % against +4.57 % (seed 0)
   actor_lr: 0.01
   proximal: 0.3
   max_rise: 0.01            # no state rises far above its bound in one PIM: (C1) is first-order in the move, and

@@ -46,19 +46,22 @@ PI_ITERATIONS = 8  # per repeat of the PI-iteration benchmark, the first a warm-
 def run_benchmarks(
     config: Path | None, *, transitions: int, repeats: int, only: str | None = None, sets: list[str] | None = None
 ) -> dict:
-    """All benchmarks (or one of collection, latency, pi_iteration); ``sets`` (``key=value``) override the
-    PI-iteration benchmark's experiment files (every case alike)."""
+    """All benchmarks (or one of collection, latency, pi_iteration, pi_iteration_mc); ``sets`` (``key=value``)
+    override the PI-iteration benchmarks' experiment files (every case alike)."""
     cfg = load_config(config) if config is not None else Config()
     if sets:  # checked before any benchmark runs
-        if only not in (None, "pi_iteration"):
-            raise UserError(f"bench --set: applies to the pi_iteration benchmark only, not to --only {only}")
+        if only not in (None, "pi_iteration", "pi_iteration_mc"):
+            raise UserError(f"bench --set: applies to the PI-iteration benchmarks only, not to --only {only}")
         pi_iteration_configs(PI_ITERATIONS, sets)
+        if only != "pi_iteration":
+            pi_iteration_mc_configs(PI_ITERATIONS, sets)
     parts = {
         "collection": lambda: bench_collection(cfg, transitions, repeats),
         "latency": lambda: bench_latency(cfg),
         "pi_iteration_seconds": lambda: bench_pi_iteration(repeats=repeats, sets=sets),
+        "pi_iteration_mc_seconds": lambda: bench_pi_iteration_mc(sets=sets),  # one repeat: see its docstring
     }
-    return {k: f() for k, f in parts.items() if only is None or k.startswith(only)}
+    return {k: f() for k, f in parts.items() if only is None or k in (only, f"{only}_seconds")}
 
 
 # The C benchmark harness: `calls` calls of the exported policy per repeat on 1024 states of the box (cycled, so
@@ -233,6 +236,50 @@ def pi_iteration_configs(iterations: int, sets: list[str] | None = None) -> dict
         "experiments/model_based": ("auv_model_based", n),
     }
     return {k: load_config(root / f"{name}.yaml", [*case, *(sets or [])]) for k, (name, case) in cases.items()}
+
+
+def pi_iteration_mc_configs(iterations: int, sets: list[str] | None = None) -> dict[str, Config]:
+    """The Monte-Carlo PI-iteration benchmark's cases, validated as ``pi_iteration_configs``'."""
+    pi_iteration_configs(iterations, sets)  # the same checks of --set
+    path = Path(str(resources.files("sadp_mf.experiments"))) / "auv_model_free_mc.yaml"
+    n = [f"training.pi_iterations={iterations}", *(sets or [])]
+    return {
+        "monte_carlo": load_config(path, n),
+        "monte_carlo_in_process": load_config(path, [*n, "training.constraint_worker=false"]),
+    }
+
+
+def bench_pi_iteration_mc(iterations: int = PI_ITERATIONS, repeats: int = 1, sets: list[str] | None = None) -> dict:
+    """Median seconds per PI iteration (iterations 2..``iterations``, every repeat) of the Monte-Carlo-return
+    experiment (``auv_model_free_mc.yaml``: its J_c fit in a worker process beside PEV) and of the same with the
+    fit in the learner's process, the plant's episodes included (they are the mode's data). One repeat by
+    default: each case's initialisation runs the constraint pool's 409,600 plant steps and a 3000-step fit."""
+    import torch  # torch, MuJoCo and the learner only in this benchmark, as above
+
+    from sadp_mf.data.collect import collect
+    from sadp_mf.plants.auv import make_plant
+    from sadp_mf.sadp.algorithm import SADP
+
+    cfgs = pi_iteration_mc_configs(iterations, sets)
+    plant = make_plant(cfgs["monte_carlo"])
+    try:
+        data = collect(plant, cfgs["monte_carlo"].data, np.random.default_rng(0), problem=cfgs["monte_carlo"].problem)
+        torch.set_num_threads(cfgs["monte_carlo"].training.threads)
+        times: dict[str, list[float]] = {k: [] for k in cfgs}
+        for _ in range(repeats):
+            for key, cfg in cfgs.items():
+                sadp = SADP(cfg, data, plant=plant)
+                try:
+                    sadp.initialise()
+                    times[key] += [sadp.step()["seconds"] for _ in range(iterations)][1:]  # the first: warm-up
+                finally:
+                    sadp.close()
+    finally:
+        plant.close()
+    out = {k: round(statistics.median(v), 3) for k, v in times.items()}
+    out["iterations_timed"] = {k: len(v) for k, v in times.items()}
+    out["worker_speedup"] = round(out["monte_carlo_in_process"] / out["monte_carlo"], 2)
+    return out
 
 
 def bench_pi_iteration(iterations: int = PI_ITERATIONS, repeats: int = 2, sets: list[str] | None = None) -> dict:

@@ -181,18 +181,21 @@ def bench(
     transitions: Annotated[int, typer.Option(help="transitions for the collection benchmark")] = 100_000,
     repeats: Annotated[int, typer.Option(help="repetitions; the median is reported")] = 3,
     config: Annotated[Path | None, typer.Option(help="experiment YAML (default: built-in defaults)")] = None,
-    only: Annotated[str | None, typer.Option(help="run one benchmark: collection, latency or pi_iteration")] = None,
+    only: Annotated[
+        str | None, typer.Option(help="run one benchmark: collection, latency, pi_iteration or pi_iteration_mc")
+    ] = None,
     sets: SetOpt = None,
 ) -> None:
     """Benchmarks (printed as JSON): collection throughput, control latency at batch 1 (the deployed policy as C
     in a C loop and through ctypes, numpy, ONNX Runtime; MPC with IPOPT and with RTI), seconds per PI iteration
-    model-based vs model-free (--set overrides its experiments' keys)."""
+    model-based vs model-free and of the Monte-Carlo-return mode with and without its J_c worker (--set overrides
+    their experiments' keys)."""
     from sadp_mf.bench import run_benchmarks  # config and export here; torch and MuJoCo per benchmark
 
     if repeats < 1 or transitions < 1:
         raise UserError(f"--repeats {repeats} / --transitions {transitions}: both must be >= 1")
-    if only is not None and only not in ("collection", "latency", "pi_iteration"):
-        raise UserError(f"--only {only!r}: expected collection, latency or pi_iteration")
+    if only is not None and only not in ("collection", "latency", "pi_iteration", "pi_iteration_mc"):
+        raise UserError(f"--only {only!r}: expected collection, latency, pi_iteration or pi_iteration_mc")
     typer.echo(
         json.dumps(run_benchmarks(config, transitions=transitions, repeats=repeats, only=only, sets=sets), indent=2)
     )

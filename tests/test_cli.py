@@ -64,6 +64,8 @@ def test_user_mistakes_exit_2_with_one_line(capsys, tmp_path):
         ("bench", "--only", "pi_iteration", "--set", "mode=model_based"),  # each case's mode is the benchmark's
         ("bench", "--only", "pi_iteration", "--set", "constraint.nope=1"),
         ("bench", "--only", "latency", "--set", "constraint.steps=2"),  # --set is the PI-iteration benchmark's
+        ("bench", "--only", "pi_iteration_mc", "--set", "returns.continuation_steps=30"),  # >= N_c: the MC file's
+        ("bench", "--only", "pi_iteration_montecarlo"),
     ]
     for args in cases:
         code, _, err = cli_main(capsys, *args)
