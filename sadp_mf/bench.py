@@ -230,7 +230,8 @@ def pi_iteration_configs(iterations: int, sets: list[str] | None = None) -> dict
     root = Path(str(resources.files("sadp_mf.experiments")))  # experiments/ (see pyproject.toml)
     n = [f"training.pi_iterations={iterations}"]
     cases = {
-        "same_settings/model_based": ("auv_model_free", [*n, "mode=model_based"]),
+        # the J_c network's slope fit is model-free only (model-based has no J_c network): off, all else as the file
+        "same_settings/model_based": ("auv_model_free", [*n, "mode=model_based", "constraint.slope_weight=0"]),
         "same_settings/model_free": ("auv_model_free", n),  # the experiment: the J_c fit in a worker process
         "same_settings/model_free_in_process": ("auv_model_free", [*n, "training.constraint_worker=false"]),
         "experiments/model_based": ("auv_model_based", n),

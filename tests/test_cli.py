@@ -75,6 +75,18 @@ def test_user_mistakes_exit_2_with_one_line(capsys, tmp_path):
     assert not (tmp_path / "x.h5").exists()
 
 
+def test_the_benchmarks_cases_load_from_the_experiment_files():
+    # each PI-iteration case is an experiment file with the case's overrides: a file's model-free-only key must not
+    # break the model-based case of the same settings (it did, silently, until the benchmark was run)
+    from sadp_mf.bench import pi_iteration_configs, pi_iteration_mc_configs
+
+    cases = pi_iteration_configs(2)
+    assert cases["same_settings/model_based"].mode == "model_based"
+    assert cases["same_settings/model_free"].constraint.slope_weight > 0  # the file's, untouched
+    mc = pi_iteration_mc_configs(2)
+    assert mc["monte_carlo"].training.constraint_worker and not mc["monte_carlo_in_process"].training.constraint_worker
+
+
 def test_run_refuses_a_buffer_of_another_plant(capsys, tmp_path):
     # D_M collected on a plant with scaled damping is not data of the nominal plant: refused, exit 2, one line
     buf = tmp_path / "other.h5"
