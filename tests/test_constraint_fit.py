@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from .conftest import smoke_learner
+from sadp_mf.config import load_config
+
+from .conftest import SMOKE, smoke_learner
 
 pytestmark = pytest.mark.slow  # trains smoke runs
 
@@ -51,8 +53,6 @@ def test_the_worker_gives_the_same_monte_carlo_run_bit_for_bit():
     from sadp_mf.data.collect import collect
     from sadp_mf.plants.auv import make_plant
     from sadp_mf.sadp.algorithm import SADP
-
-    from .conftest import SMOKE, load_config
 
     runs = {}
     for worker in (False, True):

@@ -375,7 +375,9 @@ def improve_by_lagrangian(
     return log, new
 
 
-def _pieces_within(max_rise: float | None, g0: torch.Tensor, constraint: Pieces, actor: nn.Module):
+def _pieces_within(
+    max_rise: float | None, g0: torch.Tensor, constraint: Pieces, actor: nn.Module
+) -> torch.Tensor | bool | None:
     """The pieces of ``constraint`` (S,) if every one is at most max(0, g0) + max_rise, else False; None without a
     check or pieces (then nothing is computed)."""
     if max_rise is None or not g0.numel():
