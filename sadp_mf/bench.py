@@ -239,6 +239,23 @@ def pi_iteration_configs(iterations: int, sets: list[str] | None = None) -> dict
     return {k: load_config(root / f"{name}.yaml", [*case, *(sets or [])]) for k, (name, case) in cases.items()}
 
 
+def _timed_iterations(sadp, iterations: int) -> list[float]:
+    """The seconds of PI iterations 2..``iterations`` of a learner, initialised here (the first iteration is a
+    warm-up, not timed); the learner is closed after."""
+    try:
+        sadp.initialise()
+        return [sadp.step()["seconds"] for _ in range(iterations)][1:]
+    finally:
+        sadp.close()
+
+
+def _medians(times: dict[str, list[float]]) -> dict:
+    """Each case's median seconds (3 decimals) and how many iterations it timed."""
+    out: dict = {k: round(statistics.median(v), 3) for k, v in times.items()}
+    out["iterations_timed"] = {k: len(v) for k, v in times.items()}
+    return out
+
+
 def pi_iteration_mc_configs(iterations: int, sets: list[str] | None = None) -> dict[str, Config]:
     """The Monte-Carlo PI-iteration benchmark's cases, validated as ``pi_iteration_configs``'."""
     pi_iteration_configs(iterations, sets)  # the same checks of --set
@@ -269,16 +286,10 @@ def bench_pi_iteration_mc(iterations: int = PI_ITERATIONS, repeats: int = 1, set
         times: dict[str, list[float]] = {k: [] for k in cfgs}
         for _ in range(repeats):
             for key, cfg in cfgs.items():
-                sadp = SADP(cfg, data, plant=plant)
-                try:
-                    sadp.initialise()
-                    times[key] += [sadp.step()["seconds"] for _ in range(iterations)][1:]  # the first: warm-up
-                finally:
-                    sadp.close()
+                times[key] += _timed_iterations(SADP(cfg, data, plant=plant), iterations)
     finally:
         plant.close()
-    out = {k: round(statistics.median(v), 3) for k, v in times.items()}
-    out["iterations_timed"] = {k: len(v) for k, v in times.items()}
+    out = _medians(times)
     out["worker_speedup"] = round(out["monte_carlo_in_process"] / out["monte_carlo"], 2)
     return out
 
@@ -313,14 +324,8 @@ def bench_pi_iteration(iterations: int = PI_ITERATIONS, repeats: int = 2, sets: 
     for _ in range(repeats):
         for key, cfg in cfgs.items():
             dyn = learned if cfg.mode == "model_free" else make_dynamics(cfg, data, torch.Generator())[0]
-            sadp = SADP(cfg, data, dynamics=dyn)
-            try:
-                sadp.initialise()
-                times[key] += [sadp.step()["seconds"] for _ in range(iterations)][1:]  # the first: warm-up
-            finally:
-                sadp.close()
-    out = {k: round(statistics.median(v), 3) for k, v in times.items()}
-    out["iterations_timed"] = {k: len(v) for k, v in times.items()}
+            times[key] += _timed_iterations(SADP(cfg, data, dynamics=dyn), iterations)
+    out = _medians(times)
     out["torch_threads"] = torch.get_num_threads()
     out["ratio_model_based_over_model_free"] = {
         "same_settings": round(out["same_settings/model_based"] / out["same_settings/model_free"], 2),

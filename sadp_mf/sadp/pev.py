@@ -76,7 +76,7 @@ def regress_value_slopes(critic, opt, features, target, batches, starts, slopes,
     """``_regress``'s steps with the action slope's squared error at the episodes' starts beside the values
     (Sobolev training): 1/2 (V - target)^2 on the rows of `batches` + weight / 2 ||dV/du - slope||^2 on the starts
     of the same row of `start_batches`. starts: (x, u, w) of the E starts; slopes (E, m)."""
-    loss = torch.tensor(0.0)
+    value = torch.tensor(0.0)
     x, u, w = starts
     for idx, sidx in zip(batches, start_batches, strict=True):
         value = 0.5 * ((critic.head(features[idx]) - target[idx]) ** 2).mean()  # eq. (45)

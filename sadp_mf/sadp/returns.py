@@ -471,8 +471,6 @@ class MonteCarloReturns:
         target)."""
         c, lam = self.constraint_cfg, self.settings.constraint_lam
         episodes = self.constraints.all() if episodes is None else episodes
-        size = self.pev_cfg.minibatch if c.minibatch is None else c.minibatch
-        slopes = episodes[KEYS.slope] if c.slope_weight else None  # the paired episodes' dJ_c/du_0, (E, m)
         if lam is None:
             roll, target, batches, slopes = self.fit_inputs(steps, episodes)
             mae = fit_constraint_cost(
@@ -480,6 +478,8 @@ class MonteCarloReturns:
                 slope_weight=c.slope_weight,
             )  # fmt: skip
             return mae, float(target.max())
+        size = self.pev_cfg.minibatch if c.minibatch is None else c.minibatch
+        slopes = episodes[KEYS.slope] if c.slope_weight else None  # the paired episodes' dJ_c/du_0, (E, m)
         E, T = episodes[KEYS.u].shape[:2]
         for r in range(rounds):
             roll = bootstrapped_steps(episodes, self.box, net, actor, lam)  # (R2) under the current network
