@@ -91,3 +91,41 @@ def test_the_continuation_at_the_current_policy_is_the_plain_j_c_and_follows_new
     cont.update(torch.tensor([1]), new)
     assert cont.paths.shape == (1, 2, 3, 2) and bool((cont.paths[0, 1] == 7.0).all())
     assert not bool((cont.paths[0, 0] == 7.0).any())
+
+
+def test_the_pims_float32_screen_is_the_learners_c1_pieces_to_within_its_tolerance():
+    # the Monte-Carlo learner after one PI iteration: the screen (float32 copies, the actor's weights taken at each
+    # call) agrees with (C1)'s float64 pieces at u_i and after a move of the actor, far within SCREEN_TOL
+    import numpy as np
+
+    from sadp_mf.config import load_config
+    from sadp_mf.data.collect import collect
+    from sadp_mf.plants.auv import make_plant
+    from sadp_mf.sadp.algorithm import SADP
+    from sadp_mf.sadp.improvement import SCREEN_TOL
+
+    from .conftest import SMOKE
+    from .test_constraint_fit import MC_SETS
+
+    cfg = load_config(SMOKE, [*MC_SETS, "training.constraint_worker=false"])
+    plant = make_plant(cfg)
+    data = collect(plant, cfg.data, np.random.default_rng(0), problem=cfg.problem)
+    sadp = SADP(cfg, data, plant=plant)
+    try:
+        sadp.initialise()
+        sadp.step()
+        cont = sadp.returns.continuation
+        bound, _ = sadp._constraint_bounds()
+        screen = sadp._float32_pieces(cont, bound)
+        index = torch.arange(sadp.cstates.shape[0])
+        for _ in range(2):  # at u_i, then moved
+            with torch.no_grad():
+                exact = cont.safe_cost(sadp.jc_net, sadp.actor, sadp.cstates, sadp._adversaries(sadp.actor), None)
+                fast = screen(sadp.actor, index)
+                assert fast.dtype == torch.float32
+                assert float((fast.double() - (exact - bound)).abs().max()) < SCREEN_TOL / 10
+                for p in sadp.actor.parameters():
+                    p.add_(0.01 * torch.randn(p.shape, generator=torch.Generator().manual_seed(1), dtype=p.dtype))
+    finally:
+        sadp.close()
+        plant.close()

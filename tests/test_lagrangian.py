@@ -200,3 +200,51 @@ def test_max_rise_shortens_a_move_that_lifts_a_state_the_adam_steps_left_out():
         thetas[rise] = float(actor.theta)
     assert 2 * thetas[None] - 1.5 > 0.1  # the piece rose far above its bound
     assert 0.5 < thetas[0.01] and 2 * thetas[0.01] - 1.5 <= 0.01  # shortened to within the rise
+
+
+def test_a_screened_pim_takes_the_same_step_and_differentiates_only_the_live_pieces():
+    # 64 pieces within the PIM's reach, some above their bound, some with a multiplier: with a float32 screen each
+    # Adam step differentiates only those within SCREEN_TOL of a non-zero term, and the PIM ends where the one
+    # that differentiates all of them ends, to rounding
+    import copy
+
+    from sadp_mf.nets import Actor
+
+    torch.manual_seed(3)
+    actor0 = Actor(torch.ones(2), torch.tensor([0.79]), [16], "tanh").double()
+    states = torch.rand(256, 2, dtype=torch.float64) * 2 - 1
+    xk = torch.rand(64, 2, dtype=torch.float64) * 2 - 1
+    with torch.no_grad():
+        u_ref = actor0(xk)[:, 0].clone()
+    offsets = torch.linspace(-0.015, 0.01, 64, dtype=torch.float64)
+    lam0 = torch.zeros(64, dtype=torch.float64)
+    lam0[::8] = 0.2
+    differentiated: list[int] = []
+
+    def objective(a):
+        return -a(states).mean()
+
+    def constraint(a, index):
+        x, u, o = (xk, u_ref, offsets) if index is None else (xk[index], u_ref[index], offsets[index])
+        if torch.is_grad_enabled():
+            differentiated.append(x.shape[0])
+        return a(x)[:, 0] - u + o
+
+    def screen(a, index):
+        return copy.deepcopy(a).float()(xk[index].float())[:, 0] - u_ref[index].float() + offsets[index].float()
+
+    ends = []
+    for scr in (None, screen):
+        actor = copy.deepcopy(actor0)
+        opt = torch.optim.Adam(actor.parameters(), lr=0.02)
+        differentiated.clear()
+        log, new = improve_by_lagrangian(
+            actor, opt, states, objective=objective, constraint=constraint, multipliers=lam0, steps=30,
+            penalty=50.0, proximal=0.1, settings=_settings(1.0), screen=scr,
+        )  # fmt: skip
+        ends.append((torch.nn.utils.parameters_to_vector(actor.parameters()).detach(), new, list(differentiated)))
+    (theta, lam, every), (theta_s, lam_s, live) = ends
+    torch.testing.assert_close(theta_s, theta, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(lam_s, lam, rtol=1e-9, atol=1e-12)
+    assert every == [64] * 30 and len(live) == 30 and 0 < max(live) < 64  # fewer pieces, in every step
+    assert float(lam.sum()) > 0 and 0 < int((lam > 0).sum()) < 64  # live and dead pieces at the end

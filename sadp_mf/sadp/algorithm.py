@@ -14,6 +14,7 @@ the run returns.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import time
@@ -33,6 +34,7 @@ from sadp_mf.problem import make_box, make_utility
 from sadp_mf.sadp.adversary import adversaries
 from sadp_mf.sadp.constraint_fit import ConstraintFit, ConstraintFitWorker
 from sadp_mf.sadp.constraint_set import BoundRule, PoolSpec, admit, bounds, draw_pool, fit_picks, robust
+from sadp_mf.sadp.continuation import Continuation
 from sadp_mf.sadp.improvement import (
     PIMLog,
     TrustRegion,
@@ -513,6 +515,7 @@ class SADP:
                 return continuation.safe_cost(self.jc_net, actor, x, self._adversaries(actor), index) - b
             return self.safe_cost_now(x, actor) - b
 
+        screen = None if continuation is None else self._float32_pieces(continuation, bound)
         if not self.constrained:  # ADHDP: plain gradient descent on the critic, no state constraint
             pim = gradient_step(self.actor, self.actor_opt, objective, cfg.pim.actor_steps)
         elif self.lagrangian:  # one multiplier per constraint state
@@ -521,7 +524,7 @@ class SADP:
                 multipliers=self.multipliers, steps=cfg.pim.actor_steps, penalty=cfg.pim.penalty,
                 proximal=cfg.pim.proximal, settings=self.trust_region, constraint_now=constraint_now,
                 edge_states=cstates, edge_proximal=cfg.pim.edge_proximal, objective_of_actions=of_actions,
-                max_rise=cfg.pim.max_rise,
+                max_rise=cfg.pim.max_rise, screen=screen,
             )  # fmt: skip
         else:
             pim = improve_policy(
@@ -538,6 +541,23 @@ class SADP:
                 "reduce the constraint"
             )
         return pim
+
+    def _float32_pieces(self, continuation: Continuation, bound: torch.Tensor) -> Callable:
+        """(C1)'s pieces J_c'(x_k) - bound_k of ``index`` in float32, without the graph: the PIM's screen of the
+        pieces it differentiates (``improve_by_lagrangian``). A float32 copy of the actor takes the actor's weights
+        at each call; the adversaries, the paths and the slopes are fixed within the PIM."""
+        f32 = torch.float32
+        actor = copy.deepcopy(self.actor).to(f32)
+        advs = adversaries(self.cfg.constraint.adversary, actor, copy.deepcopy(self.disturbance).to(f32),
+                           self.w_bound.to(f32))  # fmt: skip
+        frozen, x, b = continuation.astype(f32), self.cstates.to(f32), bound.to(f32)
+
+        def pieces(live: nn.Module, index: torch.Tensor) -> torch.Tensor:
+            for p, q in zip(actor.parameters(), live.parameters(), strict=True):
+                p.copy_(q)
+            return frozen.safe_cost(self.jc_net, actor, x[index], advs, index) - b[index]
+
+        return pieces
 
     def _bookkeeping(self, i: int, t0: float, ev: Evaluation, pim: PIMLog, v_dist: float) -> dict:
         """Step 7: V_{i+1} on the monitor states (``converged`` tests |V_{i+1} - V_i| < DeltaV_eps), the

@@ -43,6 +43,14 @@ class Continuation:
         """New episodes of the constraint states ``index`` (c,): their successors (S, c, K', n), K' >= K."""
         self.paths[:, index] = paths[:, :, : self.steps]
 
+    def astype(self, dtype: torch.dtype) -> Continuation:
+        """This continuation, frozen as it is, in ``dtype`` (the PIM's float32 screen)."""
+        out = Continuation.__new__(Continuation)
+        out.paths = self.paths.to(dtype)
+        out.u_ref = None if self.u_ref is None else self.u_ref.to(dtype)
+        out.slopes = None if self.slopes is None else self.slopes.to(dtype)
+        return out
+
     @torch.no_grad()
     def freeze(self, net: nn.Module, actor: nn.Module, advs: list[nn.Module]) -> None:
         """u_i and the network's slopes along the paths, for the next PIM."""

@@ -22,6 +22,7 @@ from sadp_mf.sadp.trust_region import conjugate_gradient, line_search, solve_bun
 
 Scalar = Callable[[nn.Module], torch.Tensor]
 Pieces = Callable[[nn.Module, torch.Tensor | None], torch.Tensor]
+SCREEN_TOL = 1e-4  # the screen's allowance for its float32 error in a piece g_k (h units; it measured under 4e-7)
 
 
 @dataclass(frozen=True)
@@ -274,6 +275,7 @@ def improve_by_lagrangian(
     edge_proximal: float = 0.0,
     objective_of_actions: Callable[[torch.Tensor], torch.Tensor] | None = None,
     max_rise: float | None = None,
+    screen: Pieces | None = None,
 ) -> tuple[PIMLog, torch.Tensor]:
     """Problem (47) with one constraint per constraint state, g_k = J_c(x_k) - bound_k <= 0, by its augmented
     Lagrangian (Powell-Hestenes-Rockafellar) with the trust region (27) as the penalty `proximal` * D(u, u_i),
@@ -300,7 +302,12 @@ def improve_by_lagrangian(
             objective_of_actions: the objective as a function of the actions u(states) (N, m), if the caller has
             it: the Adam steps then run the actor on the states once for it and D (the same loss, a third faster);
         max_rise: the move is also shortened until every piece is at most max(0, its value at u_i) + max_rise
-            (None: not checked), so that no state the Adam steps left out, or overshot, rises far above its bound.
+            (None: not checked), so that no state the Adam steps left out, or overshot, rises far above its bound;
+        screen: the pieces of ``constraint`` computed more cheaply, without the graph and to within SCREEN_TOL
+            (in float32); each Adam step then differentiates only the pieces it puts within SCREEN_TOL of a
+            non-zero term, lambda_k + rho g_k > 0 (the others' gradient is zero): the same step to rounding, for
+            pieces that are costly to differentiate (the (C1) successors, sadp/continuation.py). None: every
+            piece of the Adam steps' states is differentiated.
 
     Returns:
         the log (pieces: the states with lambda > 0 after the update), and the updated multipliers (S,).
@@ -329,6 +336,17 @@ def improve_by_lagrangian(
     def merit(actor: nn.Module) -> torch.Tensor:  # the augmented Lagrangian without the proximal term
         return penalised(objective(actor))  # eq. (24)
 
+    def stepped(value: torch.Tensor) -> torch.Tensor:  # penalised's value for an Adam step's gradient
+        if screen is None or not index.numel():
+            return penalised(value)
+        with torch.no_grad():
+            g = screen(actor, index).to(lam.dtype)
+        live = torch.nonzero(lam + penalty * (g + SCREEN_TOL) > 0).squeeze(-1)
+        if not live.numel():
+            return value
+        lam_live = lam[live]  # the live terms; the others are constants (-lambda_k^2 / 2 rho) at this theta
+        return value + ((lam_live + penalty * constraint(actor, index[live])).clamp(min=0.0) ** 2).sum() / (2 * penalty)
+
     merit0 = objective0 + (float(penalty_terms(g0[index])) if index.numel() else 0.0)  # at u_i, from g0
     edge = edge_states[index] if edge_proximal and edge_states is not None and index.numel() else None
     if edge is not None:  # D at the constraint states in the Adam steps: their successors' actions move little
@@ -336,10 +354,10 @@ def improve_by_lagrangian(
             u_edge = actor(edge)
     for _ in range(steps):
         if objective_of_actions is None:
-            loss = merit(actor) + proximal * ((actor(states) - u_old) ** 2).sum(-1).mean()  # eq. (26)'s D as a penalty
+            loss = stepped(objective(actor)) + proximal * ((actor(states) - u_old) ** 2).sum(-1).mean()  # eq. (26)'s D
         else:  # the same loss, the actor run on the states once
             u = actor(states)
-            loss = penalised(objective_of_actions(u) + proximal * ((u - u_old) ** 2).sum(-1).mean())
+            loss = stepped(objective_of_actions(u) + proximal * ((u - u_old) ** 2).sum(-1).mean())
         if edge is not None:
             loss = loss + edge_proximal * ((actor(edge) - u_edge) ** 2).sum(-1).mean()
         grads = torch.autograd.grad(loss, params)  # the actor's only: the critic and the J_c network stay as they are
