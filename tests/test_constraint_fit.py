@@ -1,4 +1,5 @@
-"""The J_c fit in a worker process (training.constraint_worker): the same run bit for bit, failures reported."""
+"""The J_c fit in a worker process (training.constraint_worker): the same run bit for bit (the PIM then on the idle
+worker's threads too), failures reported."""
 
 import numpy as np
 import pytest
@@ -60,10 +61,13 @@ def test_the_worker_gives_the_same_monte_carlo_run_bit_for_bit():
         plant = make_plant(cfg)
         data = collect(plant, cfg.data, np.random.default_rng(0), problem=cfg.problem)
         sadp = SADP(cfg, data, plant=plant)
+        threads, pim = [], sadp._improve_policy
+        sadp._improve_policy = lambda *a, t=threads, f=pim, **k: (t.append(torch.get_num_threads()), f(*a, **k))[1]
         try:
             sadp.initialise()
             sadp.step()
             assert (sadp.worker is not None) == worker
+            assert threads == [2 if worker else 1]  # the PIM on the idle worker's thread too
         finally:
             sadp.close()
             plant.close()

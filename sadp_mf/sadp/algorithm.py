@@ -14,6 +14,7 @@ the run returns.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import math
@@ -462,12 +463,28 @@ class SADP:
         i, t0 = self.iteration + 1, time.perf_counter()
         # steps 2-5: start states, rollouts, the J_c fit (eq. (62)) and PEV (eq. (45)); on the plant or a model
         ev = self._evaluate_on_episodes(i) if self.returns is not None else self._evaluate_by_rollouts(i)
-        bound, constraint_now = self._constraint_bounds()  # eq. (12): each constraint state's bound on J_c
-        pim = self._improve_policy(i, ev.states, bound, constraint_now)  # step 6: u_{i+1}, dual (55), (58)
-        v_dist = update_disturbance(
-            self.disturbance, self.dist_opt, self.critic, self.actor, ev.states, self.cfg.pim.disturbance_steps
-        )  # step 6: w_{i+1}, eq. (61)
-        return self._bookkeeping(i, t0, ev, pim, v_dist)  # step 7
+        with self._worker_cores():  # the J_c worker waits for the next iteration's fit: its cores are free
+            bound, constraint_now = self._constraint_bounds()  # eq. (12): each constraint state's bound on J_c
+            pim = self._improve_policy(i, ev.states, bound, constraint_now)  # step 6: u_{i+1}, dual (55), (58)
+            v_dist = update_disturbance(
+                self.disturbance, self.dist_opt, self.critic, self.actor, ev.states, self.cfg.pim.disturbance_steps
+            )  # step 6: w_{i+1}, eq. (61)
+            return self._bookkeeping(i, t0, ev, pim, v_dist)  # step 7
+
+    @contextlib.contextmanager
+    def _worker_cores(self):
+        """Within the block the learner's torch work also runs on the idle J_c worker's training.threads (none
+        without a worker). The run is the same bit for bit: MKL's products give the same bits on one thread or
+        two (tests/test_constraint_fit.py; the main command's run, docs/design.md)."""
+        if self.worker is None:
+            yield
+            return
+        threads = torch.get_num_threads()
+        torch.set_num_threads(threads + self.cfg.training.threads)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(threads)
 
     def _constraint_bounds(self) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Each constraint state's bound for this PIM (``constraint_set.bounds``: the tolerance, or the ratchet on
