@@ -474,8 +474,8 @@ class SADP:
     @contextlib.contextmanager
     def _worker_cores(self):
         """Within the block the learner's torch work also runs on the idle J_c worker's training.threads (none
-        without a worker). The run is the same bit for bit: MKL's products give the same bits on one thread or
-        two (tests/test_constraint_fit.py; the main command's run, docs/design.md)."""
+        without a worker). The same arithmetic: the smoke runs and the main command's are the same bit for bit
+        (tests/test_constraint_fit.py, docs/design.md); the Monte-Carlo file's larger products round differently."""
         if self.worker is None:
             yield
             return
