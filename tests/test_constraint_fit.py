@@ -57,7 +57,8 @@ def test_the_worker_gives_the_same_monte_carlo_run_bit_for_bit():
 
     runs = {}
     for worker in (False, True):
-        cfg = load_config(SMOKE, [*MC_SETS, f"training.constraint_worker={str(worker).lower()}"])
+        on = str(worker).lower()
+        cfg = load_config(SMOKE, [*MC_SETS, f"training.constraint_worker={on}", f"training.borrow_worker_threads={on}"])
         plant = make_plant(cfg)
         data = collect(plant, cfg.data, np.random.default_rng(0), problem=cfg.problem)
         sadp = SADP(cfg, data, plant=plant)

@@ -473,10 +473,9 @@ class SADP:
 
     @contextlib.contextmanager
     def _worker_cores(self):
-        """Within the block the learner's torch work also runs on the idle J_c worker's training.threads (none
-        without a worker). The same arithmetic: the smoke runs and the main command's are the same bit for bit
-        (tests/test_constraint_fit.py, docs/design.md); the Monte-Carlo file's larger products round differently."""
-        if self.worker is None:
+        """With training.borrow_worker_threads, within the block the learner's torch work also runs on the idle J_c
+        worker's training.threads (none without a worker)."""
+        if self.worker is None or not self.cfg.training.borrow_worker_threads:
             yield
             return
         threads = torch.get_num_threads()
