@@ -37,6 +37,7 @@ from sadp_mf.sadp.constraint_fit import ConstraintFit, ConstraintFitWorker
 from sadp_mf.sadp.constraint_set import BoundRule, PoolSpec, admit, bounds, draw_pool, fit_picks, robust
 from sadp_mf.sadp.continuation import Continuation
 from sadp_mf.sadp.improvement import (
+    Pieces,
     PIMLog,
     TrustRegion,
     gradient_step,
@@ -463,7 +464,7 @@ class SADP:
         i, t0 = self.iteration + 1, time.perf_counter()
         # steps 2-5: start states, rollouts, the J_c fit (eq. (62)) and PEV (eq. (45)); on the plant or a model
         ev = self._evaluate_on_episodes(i) if self.returns is not None else self._evaluate_by_rollouts(i)
-        with self._worker_cores():  # the J_c worker waits for the next iteration's fit: its cores are free
+        with self._worker_cores():  # training.borrow_worker_threads: the worker waits for the next fit
             bound, constraint_now = self._constraint_bounds()  # eq. (12): each constraint state's bound on J_c
             pim = self._improve_policy(i, ev.states, bound, constraint_now)  # step 6: u_{i+1}, dual (55), (58)
             v_dist = update_disturbance(
@@ -531,10 +532,10 @@ class SADP:
                 return continuation.safe_cost(self.jc_net, actor, x, self._adversaries(actor), index) - b
             return self.safe_cost_now(x, actor) - b
 
-        screen = None if continuation is None else self._float32_pieces(continuation, bound)
         if not self.constrained:  # ADHDP: plain gradient descent on the critic, no state constraint
             pim = gradient_step(self.actor, self.actor_opt, objective, cfg.pim.actor_steps)
         elif self.lagrangian:  # one multiplier per constraint state
+            screen = None if continuation is None else self._float32_pieces(continuation, bound)
             pim, self.multipliers = improve_by_lagrangian(
                 self.actor, self.actor_opt, states, objective=objective, constraint=constraint,
                 multipliers=self.multipliers, steps=cfg.pim.actor_steps, penalty=cfg.pim.penalty,
@@ -558,7 +559,7 @@ class SADP:
             )
         return pim
 
-    def _float32_pieces(self, continuation: Continuation, bound: torch.Tensor) -> Callable:
+    def _float32_pieces(self, continuation: Continuation, bound: torch.Tensor) -> Pieces:
         """(C1)'s pieces J_c'(x_k) - bound_k of ``index`` in float32, without the graph: the PIM's screen of the
         pieces it differentiates (``improve_by_lagrangian``). A float32 copy of the actor takes the actor's weights
         at each call; the adversaries, the paths and the slopes are fixed within the PIM."""
