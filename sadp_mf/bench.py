@@ -52,7 +52,8 @@ def run_benchmarks(
     if sets:  # checked before any benchmark runs
         if only not in (None, "pi_iteration", "pi_iteration_mc"):
             raise UserError(f"bench --set: applies to the PI-iteration benchmarks only, not to --only {only}")
-        pi_iteration_configs(PI_ITERATIONS, sets)
+        if only != "pi_iteration_mc":
+            pi_iteration_configs(PI_ITERATIONS, sets)
         if only != "pi_iteration":
             pi_iteration_mc_configs(PI_ITERATIONS, sets)
     parts = {
@@ -216,9 +217,8 @@ def bench_latency(
     }
 
 
-def pi_iteration_configs(iterations: int, sets: list[str] | None = None) -> dict[str, Config]:
-    """The PI-iteration benchmark's cases (see ``bench_pi_iteration``), validated: a bad ``--set`` is a
-    UserError before any benchmark runs."""
+def _check_sets(iterations: int, sets: list[str] | None) -> None:
+    """The PI-iteration benchmarks' own keys are not ``--set``'s (a UserError); at least 2 iterations."""
     if iterations < 2:
         raise ValueError(f"iterations {iterations}: at least 2 (the first is a warm-up, not timed)")
     for key, _ in parse_overrides(sets):
@@ -227,6 +227,12 @@ def pi_iteration_configs(iterations: int, sets: list[str] | None = None) -> dict
                 f"bench --set {'.'.join(key)}: set by the benchmark itself (each case's mode, "
                 f"{iterations} iterations); any other key may be overridden"
             )
+
+
+def pi_iteration_configs(iterations: int, sets: list[str] | None = None) -> dict[str, Config]:
+    """The PI-iteration benchmark's cases (see ``bench_pi_iteration``), validated: a bad ``--set`` is a
+    UserError before any benchmark runs."""
+    _check_sets(iterations, sets)
     root = Path(str(resources.files("sadp_mf.experiments")))  # experiments/ (see pyproject.toml)
     n = [f"training.pi_iterations={iterations}"]
     cases = {
@@ -258,7 +264,7 @@ def _medians(times: dict[str, list[float]]) -> dict:
 
 def pi_iteration_mc_configs(iterations: int, sets: list[str] | None = None) -> dict[str, Config]:
     """The Monte-Carlo PI-iteration benchmark's cases, validated as ``pi_iteration_configs``'."""
-    pi_iteration_configs(iterations, sets)  # the same checks of --set
+    _check_sets(iterations, sets)
     path = Path(str(resources.files("sadp_mf.experiments"))) / "auv_model_free_mc.yaml"
     n = [f"training.pi_iterations={iterations}", *(sets or [])]
     return {

@@ -45,8 +45,7 @@ class Continuation:
 
     def astype(self, dtype: torch.dtype) -> Continuation:
         """This continuation, frozen as it is, in ``dtype`` (the PIM's float32 screen)."""
-        out = Continuation.__new__(Continuation)
-        out.paths = self.paths.to(dtype)
+        out = Continuation(self.paths.to(dtype))
         out.u_ref = None if self.u_ref is None else self.u_ref.to(dtype)
         out.slopes = None if self.slopes is None else self.slopes.to(dtype)
         return out

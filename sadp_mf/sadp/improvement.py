@@ -327,8 +327,8 @@ def improve_by_lagrangian(
     index = torch.nonzero((multipliers > 0) | (g0 > -reach)).squeeze(-1)
     lam = multipliers[index]
 
-    def penalty_terms(g: torch.Tensor) -> torch.Tensor:  # PHR's terms of the pieces g of `index`
-        return ((lam + penalty * g).clamp(min=0.0) ** 2 - lam**2).sum() / (2 * penalty)
+    def penalty_terms(g: torch.Tensor, lam: torch.Tensor = lam) -> torch.Tensor:  # PHR's terms of the pieces g
+        return ((lam + penalty * g).clamp(min=0.0) ** 2 - lam**2).sum() / (2 * penalty)  # (of `index`, or lam's)
 
     def penalised(value: torch.Tensor) -> torch.Tensor:  # value + the PHR terms of the actor's pieces now
         return value + penalty_terms(constraint(actor, index)) if index.numel() else value
@@ -344,8 +344,7 @@ def improve_by_lagrangian(
         live = torch.nonzero(lam + penalty * (g + SCREEN_TOL) > 0).squeeze(-1)
         if not live.numel():
             return value
-        lam_live = lam[live]  # the live terms; the others are constants (-lambda_k^2 / 2 rho) at this theta
-        return value + ((lam_live + penalty * constraint(actor, index[live])).clamp(min=0.0) ** 2).sum() / (2 * penalty)
+        return value + penalty_terms(constraint(actor, index[live]), lam[live])  # the others: constant at this theta
 
     merit0 = objective0 + (float(penalty_terms(g0[index])) if index.numel() else 0.0)  # at u_i, from g0
     edge = edge_states[index] if edge_proximal and edge_states is not None and index.numel() else None
