@@ -11,7 +11,8 @@ training:
                                # (Q x 100 on eq. (67): [4.6, 10.5]); the run measures which states it keeps
   pool_states: omega        # constraint states drawn in Omega: an episode can start there (not mid-way in D_M)
   constraint_worker: true   # the J_c fit in a worker process beside PEV (bit for bit the same run on the second core)
-  borrow_worker_threads: true  # the PIM on the idle worker's core too: 5.0 -> 4.3 s per iteration (seed 0, alone)
+  borrow_worker_threads: true  # the PIM on the idle worker's core too: 5.0 -> 4.3 s per iteration (seed 0, alone);
+                               # two runs at once then oversubscribe the 2 cores
   pi_iterations: 60         # the edge states still gain 1-1.5 points of mean gap per ten iterations at 40: +3.64 /
                             # +3.93 % on seeds 1 / 2 against +4.83 / +4.69 % (seconds: half as many again)
   # constraint_pool stays at the default 4096: each pool state costs 2 x 2 x 25 plant steps under the initial

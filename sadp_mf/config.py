@@ -482,9 +482,10 @@ class TrainingConfig(_Section):
     targets not with returns.constraint_lam; else no effect). Bit for bit the same run: left out of the digest
     (resume or compare with it switched)."""
     borrow_worker_threads: bool = False
-    """With constraint_worker: the learner also runs on the worker's threads from its fit's result to the next fit
-    (the bounds, the PIM, the disturbance, the bookkeeping). Faster only alone on the machine: other runs on the
-    same cores oversubscribe them. Bit for bit at the learned-dynamics file's sizes, not at the Monte-Carlo file's
+    """From the J_c fit's result to the next fit (the bounds, the PIM, the disturbance, the bookkeeping) the learner
+    runs on twice training.threads: the worker's, idle then (or, without the worker, those it would take; so
+    constraint_worker stays bit for bit). Faster only alone on the machine: other runs on the same cores
+    oversubscribe them. Bit for bit at the learned-dynamics file's sizes, not at the Monte-Carlo file's
     (docs/design.md)."""
     min_pi_iterations: Annotated[int, Field(ge=0)] = 5
     """Iterations run before the convergence test may stop the loop."""

@@ -57,8 +57,8 @@ def test_the_worker_gives_the_same_monte_carlo_run_bit_for_bit():
 
     runs = {}
     for worker in (False, True):
-        on = str(worker).lower()
-        cfg = load_config(SMOKE, [*MC_SETS, f"training.constraint_worker={on}", f"training.borrow_worker_threads={on}"])
+        on = str(worker).lower()  # borrow_worker_threads on in both: the same threads with or without the worker
+        cfg = load_config(SMOKE, [*MC_SETS, f"training.constraint_worker={on}", "training.borrow_worker_threads=true"])
         plant = make_plant(cfg)
         data = collect(plant, cfg.data, np.random.default_rng(0), problem=cfg.problem)
         sadp = SADP(cfg, data, plant=plant)
@@ -68,7 +68,7 @@ def test_the_worker_gives_the_same_monte_carlo_run_bit_for_bit():
             sadp.initialise()
             sadp.step()
             assert (sadp.worker is not None) == worker
-            assert threads == [2 if worker else 1]  # the PIM on the idle worker's thread too
+            assert threads == [2]  # the PIM on the idle worker's thread too, or on the one it would take
         finally:
             sadp.close()
             plant.close()

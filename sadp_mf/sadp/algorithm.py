@@ -475,8 +475,8 @@ class SADP:
     @contextlib.contextmanager
     def _worker_cores(self):
         """With training.borrow_worker_threads, within the block the learner's torch work also runs on the idle J_c
-        worker's training.threads (none without a worker)."""
-        if self.worker is None or not self.cfg.training.borrow_worker_threads:
+        worker's training.threads (without a worker, on as many more: the same threads either way)."""
+        if not self.cfg.training.borrow_worker_threads:
             yield
             return
         threads = torch.get_num_threads()
