@@ -11,8 +11,9 @@ training:
                                # (Q x 100 on eq. (67): [4.6, 10.5]); the run measures which states it keeps
   pool_states: omega        # constraint states drawn in Omega: an episode can start there (not mid-way in D_M)
   constraint_worker: true   # the J_c fit in a worker process beside PEV (bit for bit the same run on the second core)
-  borrow_worker_threads: true  # the PIM on the idle worker's core too: 5.0 -> 4.3 s per iteration (seed 0, alone);
-                               # two runs at once then oversubscribe the 2 cores
+  borrow_worker_threads: true  # the PIM and the initialisation on the idle worker's core too: 5.0 -> 4.3 s per
+                               # iteration, 55 -> 45 s of initialisation (seed 0, alone); two runs at once then
+                               # oversubscribe the 2 cores
   pi_iterations: 60         # the edge states still gain 1-1.5 points of mean gap per ten iterations at 40: +3.64 /
                             # +3.93 % on seeds 1 / 2 against +4.83 / +4.69 % (seconds: half as many again)
   # constraint_pool stays at the default 4096: each pool state costs 2 x 2 x 25 plant steps under the initial
@@ -50,5 +51,7 @@ pim:
   proximal: 0.3
   max_rise: 0.01            # no state rises far above its bound in one PIM: (C1) is first-order in the move, and
                             # without it some PIMs ended 0.3-0.6 above a bound (the multipliers then pin the policy)
+  objective_dtype: float32  # the Adam steps' objective and D in float32 (mixed precision): 5.31 -> 4.90 s per
+                            # iteration (seed 0, alone, one sitting)
   max_infeasible: 20        # from the first model-free runs with the trust-region PIM, not re-measured
   cut_rounds: 2             # (the trust-region PIM's; kept so the measured runs reproduce bit for bit)

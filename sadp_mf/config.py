@@ -328,6 +328,9 @@ class PIMConfig(_Section):
     max_rise: Annotated[float, Field(ge=0)] | None = None
     """lagrangian: the move is also shortened until no constraint state's J_c - bound exceeds max(0, its value at
     u_i) + max_rise, by the PIM's own constraint (h units; else u_i is kept). None: no such check."""
+    objective_dtype: Literal["float64", "float32"] = "float64"
+    """lagrangian: precision of the Adam steps' objective and D over the PIM's states (float32: their gradient on
+    float32 copies of the actor and critic, the constraint's pieces, Adam, the merit and the trust region float64)."""
 
     delta: PositiveFloat = 5e-3
     """Trust-region size delta of D(u, u_i) = E||u - u_i||^2 <= delta (rad^2)."""
@@ -482,10 +485,10 @@ class TrainingConfig(_Section):
     targets not with returns.constraint_lam; else no effect). Bit for bit the same run: left out of the digest
     (resume or compare with it switched)."""
     borrow_worker_threads: bool = False
-    """From the J_c fit's result to the next fit (the bounds, the PIM, the disturbance, the bookkeeping) the learner
-    runs on twice training.threads: the worker's, idle then (or, without the worker, those it would take; so
-    constraint_worker stays bit for bit). Faster only alone on the machine: other runs on the same cores
-    oversubscribe them. Bit for bit at the learned-dynamics file's sizes, not at the Monte-Carlo file's
+    """In the initialisation and from the J_c fit's result to the next fit (the bounds, the PIM, the disturbance,
+    the bookkeeping) the learner runs on twice training.threads: the worker's, idle then (or, without the worker,
+    those it would take; so constraint_worker stays bit for bit). Faster only alone on the machine: other runs on
+    the same cores oversubscribe them. Not bit for bit against it off at the Monte-Carlo file's sizes
     (docs/design.md)."""
     min_pi_iterations: Annotated[int, Field(ge=0)] = 5
     """Iterations run before the convergence test may stop the loop."""

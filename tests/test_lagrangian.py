@@ -248,3 +248,47 @@ def test_a_screened_pim_takes_the_same_step_and_differentiates_only_the_live_pie
     torch.testing.assert_close(lam_s, lam, rtol=1e-9, atol=1e-12)
     assert every == [64] * 30 and len(live) == 30 and 0 < max(live) < 64  # fewer pieces, in every step
     assert float(lam.sum()) > 0 and 0 < int((lam > 0).sum()) < 64  # live and dead pieces at the end
+
+
+def test_a_mixed_precision_pim_takes_the_float64_step_to_float32_rounding():
+    # objective32: the objective's and D's gradient on float32 copies, the live pieces' in float64; the PIM ends
+    # where the float64 one ends, to float32's rounding of the gradient (not bit for bit), and with the same
+    # multipliers; a different float32 objective moves it elsewhere (the steps use it)
+    import copy
+
+    from sadp_mf.nets import Actor
+
+    torch.manual_seed(4)
+    actor0 = Actor(torch.ones(2), torch.tensor([0.79]), [16, 16], "tanh").double()
+    states = torch.rand(512, 2, dtype=torch.float64) * 2 - 1
+    xk = torch.rand(32, 2, dtype=torch.float64) * 2 - 1
+    target = 0.3 * torch.sin(3 * states[:, :1])
+    with torch.no_grad():
+        u_ref = actor0(xk)[:, 0].clone()
+    offsets = torch.linspace(-0.01, 0.01, 32, dtype=torch.float64)
+
+    def of_actions(u):
+        return ((u - target.to(u.dtype)) ** 2).mean()
+
+    def constraint(a, index):
+        x, u, o = (xk, u_ref, offsets) if index is None else (xk[index], u_ref[index], offsets[index])
+        return a(x)[:, 0] - u + o
+
+    def pim(objective32):
+        actor = copy.deepcopy(actor0)
+        opt = torch.optim.Adam(actor.parameters(), lr=0.01)
+        log, lam = improve_by_lagrangian(
+            actor, opt, states, objective=lambda a: of_actions(a(states)), constraint=constraint,
+            multipliers=torch.zeros(32, dtype=torch.float64), steps=40, penalty=50.0, proximal=0.1,
+            settings=_settings(1.0), objective_of_actions=of_actions, objective32=objective32,
+        )  # fmt: skip
+        return torch.nn.utils.parameters_to_vector(actor.parameters()).detach(), lam, log
+
+    (theta, lam, log), (theta32, lam32, log32) = pim(None), pim(of_actions)
+    theta0 = torch.nn.utils.parameters_to_vector(actor0.parameters()).detach()
+    move = float((theta - theta0).norm())
+    assert move > 1e-2 and log.accepted and log32.accepted and float(lam.sum()) > 0  # it moved, pieces bind
+    assert 0 < float((theta32 - theta).norm()) < 1e-4 * move  # float32's rounding, no more
+    torch.testing.assert_close(lam32, lam, rtol=1e-3, atol=1e-6)
+    other, _, _ = pim(lambda u: ((u - 0.5 * target.float()) ** 2).mean())
+    assert float((other - theta).norm()) > 1e-2 * move  # a hundred times the rounding allowed above

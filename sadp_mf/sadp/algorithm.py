@@ -183,8 +183,14 @@ class SADP:
         source under the constraint adversaries (``_adversaries``). The PIM keeps J_c <= bound on them in every
         iteration (``constraint_set.bounds``); none is ever dropped.
         """
-        cfg = self.cfg
         self._start_worker()  # it boots while the initial policy is fitted
+        with self._worker_cores():  # training.borrow_worker_threads: the worker is idle until the first fit
+            return self._initial_policy_and_states()
+
+    def _initial_policy_and_states(self) -> dict:
+        """``initialise``'s work: the initial actor, the constraint states, the warm-up J_c fit, the selection's
+        reference. Returns the initialisation's info."""
+        cfg = self.cfg
         K = initial_gain(cfg.training, cfg.problem, self.data, self.box, self.dynamics if self.source.given else None)
         rms = fit_initial_actor(
             self.actor, K, self.inside_states, self.u_bound, cfg.training.initial_fit_steps, self.gen
@@ -536,12 +542,13 @@ class SADP:
             pim = gradient_step(self.actor, self.actor_opt, objective, cfg.pim.actor_steps)
         elif self.lagrangian:  # one multiplier per constraint state
             screen = None if continuation is None else self._float32_pieces(continuation, bound)
+            objective32 = self._float32_objective(states, w_states) if cfg.pim.objective_dtype == "float32" else None
             pim, self.multipliers = improve_by_lagrangian(
                 self.actor, self.actor_opt, states, objective=objective, constraint=constraint,
                 multipliers=self.multipliers, steps=cfg.pim.actor_steps, penalty=cfg.pim.penalty,
                 proximal=cfg.pim.proximal, settings=self.trust_region, constraint_now=constraint_now,
                 edge_states=cstates, edge_proximal=cfg.pim.edge_proximal, objective_of_actions=of_actions,
-                max_rise=cfg.pim.max_rise, screen=screen,
+                max_rise=cfg.pim.max_rise, screen=screen, objective32=objective32,
             )  # fmt: skip
         else:
             pim = improve_policy(
@@ -575,6 +582,13 @@ class SADP:
             return frozen.safe_cost(self.jc_net, actor, x[index], advs, index) - b[index]
 
         return pieces
+
+    def _float32_objective(self, states: torch.Tensor, w_states: torch.Tensor) -> Callable:
+        """E V_i(x, u, w_i(x)) over the PIM's states (N, n) as a function of float32 actions (N, m), on a float32
+        copy of the critic (fixed within the PIM): pim.objective_dtype float32 (``improve_by_lagrangian``)."""
+        f32 = torch.float32
+        critic, x, w = copy.deepcopy(self.critic).to(f32), states.to(f32), w_states.to(f32)
+        return lambda u: critic(x, u, w).mean()  # eq. (24)
 
     def _bookkeeping(self, i: int, t0: float, ev: Evaluation, pim: PIMLog, v_dist: float) -> dict:
         """Step 7: V_{i+1} on the monitor states (``converged`` tests |V_{i+1} - V_i| < DeltaV_eps), the

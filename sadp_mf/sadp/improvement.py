@@ -10,6 +10,7 @@ The objective and the constraint enter as callables of the actor, so that both m
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
@@ -276,6 +277,7 @@ def improve_by_lagrangian(
     objective_of_actions: Callable[[torch.Tensor], torch.Tensor] | None = None,
     max_rise: float | None = None,
     screen: Pieces | None = None,
+    objective32: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> tuple[PIMLog, torch.Tensor]:
     """Problem (47) with one constraint per constraint state, g_k = J_c(x_k) - bound_k <= 0, by its augmented
     Lagrangian (Powell-Hestenes-Rockafellar) with the trust region (27) as the penalty `proximal` * D(u, u_i),
@@ -308,6 +310,10 @@ def improve_by_lagrangian(
             non-zero term, lambda_k + rho g_k > 0 (the others' gradient is zero): the same step to rounding, for
             pieces that are costly to differentiate (the (C1) successors, sadp/continuation.py). None: every
             piece of the Adam steps' states is differentiated.
+        objective32: the objective of actions in float32 (float32 actions (N, m) -> scalar, on float32 copies of the
+            critic and the states): each Adam step then takes the gradient of it and D on a float32 copy of the
+            actor (mixed precision), only the pieces' in the actor's dtype; the multipliers, Adam's update, the
+            merit and the trust region stay in it. None: the whole step in the actor's dtype.
 
     Returns:
         the log (pieces: the states with lambda > 0 after the update), and the updated multipliers (S,).
@@ -351,7 +357,28 @@ def improve_by_lagrangian(
     if edge is not None:  # D at the constraint states in the Adam steps: their successors' actions move little
         with torch.no_grad():
             u_edge = actor(edge)
+    shadow = None
+    if objective32 is not None:  # the objective's and D's gradient on a float32 copy of the actor
+        shadow = copy.deepcopy(actor).to(torch.float32)
+        x32, u_old32 = states.to(torch.float32), u_old.to(torch.float32)
     for _ in range(steps):
+        if shadow is not None:
+            with torch.no_grad():
+                for p, q in zip(shadow.parameters(), params, strict=True):
+                    p.copy_(q)
+            u32 = shadow(x32)
+            loss32 = objective32(u32) + proximal * ((u32 - u_old32) ** 2).sum(-1).mean()  # eq. (24) + (26)'s D
+            rest = stepped(torch.zeros((), dtype=theta0.dtype))  # the live pieces' PHR terms, in float64
+            if edge is not None:
+                rest = rest + edge_proximal * ((actor(edge) - u_edge) ** 2).sum(-1).mean()
+            grads32 = torch.autograd.grad(loss32, list(shadow.parameters()))
+            grads = [g.to(p.dtype) for g, p in zip(grads32, params, strict=True)]
+            if rest.requires_grad:
+                grads = [g + r for g, r in zip(grads, torch.autograd.grad(rest, params), strict=True)]
+            for p, gp in zip(params, grads, strict=True):
+                p.grad = gp
+            opt.step()
+            continue
         if objective_of_actions is None:
             loss = stepped(objective(actor)) + proximal * ((actor(states) - u_old) ** 2).sum(-1).mean()  # eq. (26)'s D
         else:  # the same loss, the actor run on the states once
