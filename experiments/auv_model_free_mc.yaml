@@ -51,7 +51,7 @@ pim:
   proximal: 0.3
   max_rise: 0.01            # no state rises far above its bound in one PIM: (C1) is first-order in the move, and
                             # without it some PIMs ended 0.3-0.6 above a bound (the multipliers then pin the policy)
-  objective_dtype: float32  # the Adam steps' objective and D in float32 (mixed precision): 5.31 -> 4.90 s per
-                            # iteration (seed 0, alone, one sitting)
+  objective_dtype: float32  # the Adam steps' objective and D in float32 (mixed precision): a late PIM 2.5-2.7 ->
+                            # 1.8-2.3 s, about a tenth of an iteration; the gap within the seeds' scatter
   max_infeasible: 20        # from the first model-free runs with the trust-region PIM, not re-measured
   cut_rounds: 2             # (the trust-region PIM's; kept so the measured runs reproduce bit for bit)
