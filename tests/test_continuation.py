@@ -129,3 +129,40 @@ def test_the_pims_float32_screen_is_the_learners_c1_pieces_to_within_its_toleran
     finally:
         sadp.close()
         plant.close()
+
+
+def test_the_pims_float32_objective_is_the_learners_objective_to_float32_rounding():
+    # pim.objective_dtype float32: E V_i(x, u, w_i(x)) on the float32 copy of the critic agrees with the float64
+    # critic's, in value and in its gradient in the actions, to float32's rounding (and is float32)
+    import numpy as np
+
+    from sadp_mf.config import load_config
+    from sadp_mf.data.collect import collect
+    from sadp_mf.plants.auv import make_plant
+    from sadp_mf.sadp.algorithm import SADP
+
+    from .conftest import SMOKE
+    from .test_constraint_fit import MC_SETS
+
+    cfg = load_config(SMOKE, [*MC_SETS, "training.constraint_worker=false", "pim.objective_dtype=float32"])
+    plant = make_plant(cfg)
+    data = collect(plant, cfg.data, np.random.default_rng(0), problem=cfg.problem)
+    sadp = SADP(cfg, data, plant=plant)
+    try:
+        sadp.initialise()
+        sadp.step()  # the PIM with the float32 objective
+        states = sadp.returns.pim_states(cfg.training.batch)
+        with torch.no_grad():
+            w = sadp.disturbance(states)
+        u = sadp.actor(states).detach().requires_grad_(True)
+        exact = sadp.critic(states, u, w).mean()
+        (g,) = torch.autograd.grad(exact, u)
+        u32 = u.detach().float().requires_grad_(True)
+        fast = sadp._float32_objective(states, w)(u32)
+        (g32,) = torch.autograd.grad(fast, u32)
+        assert fast.dtype == torch.float32 and g32.dtype == torch.float32
+        assert abs(float(fast) - float(exact)) < 1e-5 * abs(float(exact))
+        assert float((g32.double() - g).abs().max()) < 1e-5 * float(g.abs().max())
+    finally:
+        sadp.close()
+        plant.close()
