@@ -93,9 +93,11 @@ def test_the_continuation_at_the_current_policy_is_the_plain_j_c_and_follows_new
     assert not bool((cont.paths[0, 0] == 7.0).any())
 
 
-def test_the_pims_float32_screen_is_the_learners_c1_pieces_to_within_its_tolerance():
-    # the Monte-Carlo learner after one PI iteration: the screen (float32 copies, the actor's weights taken at each
-    # call) agrees with (C1)'s float64 pieces at u_i and after a move of the actor, far within SCREEN_TOL
+def test_the_pims_float32_screen_and_objective_are_the_learners_float64_ones_to_rounding():
+    # the Monte-Carlo learner after one PI iteration (its PIM in mixed precision, pim.objective_dtype float32): the
+    # screen (float32 copies, the actor's weights taken at each call) agrees with (C1)'s float64 pieces at u_i and
+    # after a move of the actor, far within SCREEN_TOL; the float32 objective E V_i(x, u, w_i(x)) agrees with the
+    # float64 critic's, in value and in its gradient in the actions, to float32's rounding
     import numpy as np
 
     from sadp_mf.config import load_config
@@ -107,50 +109,13 @@ def test_the_pims_float32_screen_is_the_learners_c1_pieces_to_within_its_toleran
     from .conftest import SMOKE
     from .test_constraint_fit import MC_SETS
 
-    cfg = load_config(SMOKE, [*MC_SETS, "training.constraint_worker=false"])
-    plant = make_plant(cfg)
-    data = collect(plant, cfg.data, np.random.default_rng(0), problem=cfg.problem)
-    sadp = SADP(cfg, data, plant=plant)
-    try:
-        sadp.initialise()
-        sadp.step()
-        cont = sadp.returns.continuation
-        bound, _ = sadp._constraint_bounds()
-        screen = sadp._float32_pieces(cont, bound)
-        index = torch.arange(sadp.cstates.shape[0])
-        for _ in range(2):  # at u_i, then moved
-            with torch.no_grad():
-                exact = cont.safe_cost(sadp.jc_net, sadp.actor, sadp.cstates, sadp._adversaries(sadp.actor), None)
-                fast = screen(sadp.actor, index)
-                assert fast.dtype == torch.float32
-                assert float((fast.double() - (exact - bound)).abs().max()) < SCREEN_TOL / 10
-                for p in sadp.actor.parameters():
-                    p.add_(0.01 * torch.randn(p.shape, generator=torch.Generator().manual_seed(1), dtype=p.dtype))
-    finally:
-        sadp.close()
-        plant.close()
-
-
-def test_the_pims_float32_objective_is_the_learners_objective_to_float32_rounding():
-    # pim.objective_dtype float32: E V_i(x, u, w_i(x)) on the float32 copy of the critic agrees with the float64
-    # critic's, in value and in its gradient in the actions, to float32's rounding (and is float32)
-    import numpy as np
-
-    from sadp_mf.config import load_config
-    from sadp_mf.data.collect import collect
-    from sadp_mf.plants.auv import make_plant
-    from sadp_mf.sadp.algorithm import SADP
-
-    from .conftest import SMOKE
-    from .test_constraint_fit import MC_SETS
-
     cfg = load_config(SMOKE, [*MC_SETS, "training.constraint_worker=false", "pim.objective_dtype=float32"])
     plant = make_plant(cfg)
     data = collect(plant, cfg.data, np.random.default_rng(0), problem=cfg.problem)
     sadp = SADP(cfg, data, plant=plant)
     try:
         sadp.initialise()
-        sadp.step()  # the PIM with the float32 objective
+        sadp.step()
         states = sadp.returns.pim_states(cfg.training.batch)
         with torch.no_grad():
             w = sadp.disturbance(states)
@@ -163,6 +128,19 @@ def test_the_pims_float32_objective_is_the_learners_objective_to_float32_roundin
         assert fast.dtype == torch.float32 and g32.dtype == torch.float32
         assert abs(float(fast) - float(exact)) < 1e-5 * abs(float(exact))
         assert float((g32.double() - g).abs().max()) < 1e-5 * float(g.abs().max())
+
+        cont = sadp.returns.continuation
+        bound, _ = sadp._constraint_bounds()
+        screen = sadp._float32_pieces(cont, bound)
+        index = torch.arange(sadp.cstates.shape[0])
+        for _ in range(2):  # at u_i, then moved
+            with torch.no_grad():
+                exact = cont.safe_cost(sadp.jc_net, sadp.actor, sadp.cstates, sadp._adversaries(sadp.actor), None)
+                fast = screen(sadp.actor, index)
+                assert fast.dtype == torch.float32
+                assert float((fast.double() - (exact - bound)).abs().max()) < SCREEN_TOL / 10
+                for p in sadp.actor.parameters():
+                    p.add_(0.01 * torch.randn(p.shape, generator=torch.Generator().manual_seed(1), dtype=p.dtype))
     finally:
         sadp.close()
         plant.close()
