@@ -362,31 +362,26 @@ def improve_by_lagrangian(
         shadow = copy.deepcopy(actor).to(torch.float32)
         x32, u_old32 = states.to(torch.float32), u_old.to(torch.float32)
     for _ in range(steps):
-        if shadow is not None:
+        grads32 = None
+        if shadow is not None:  # the objective and D on the float32 copy; the live pieces' terms in float64 below
             with torch.no_grad():
                 for p, q in zip(shadow.parameters(), params, strict=True):
                     p.copy_(q)
             u32 = shadow(x32)
             loss32 = objective32(u32) + proximal * ((u32 - u_old32) ** 2).sum(-1).mean()  # eq. (24) + (26)'s D
-            rest = stepped(torch.zeros((), dtype=theta0.dtype))  # the live pieces' PHR terms, in float64
-            if edge is not None:
-                rest = rest + edge_proximal * ((actor(edge) - u_edge) ** 2).sum(-1).mean()
             grads32 = torch.autograd.grad(loss32, list(shadow.parameters()))
-            grads = [g.to(p.dtype) for g, p in zip(grads32, params, strict=True)]
-            if rest.requires_grad:
-                grads = [g + r for g, r in zip(grads, torch.autograd.grad(rest, params), strict=True)]
-            for p, gp in zip(params, grads, strict=True):
-                p.grad = gp
-            opt.step()
-            continue
-        if objective_of_actions is None:
+            loss = stepped(torch.zeros((), dtype=theta0.dtype))
+        elif objective_of_actions is None:
             loss = stepped(objective(actor)) + proximal * ((actor(states) - u_old) ** 2).sum(-1).mean()  # eq. (26)'s D
         else:  # the same loss, the actor run on the states once
             u = actor(states)
             loss = stepped(objective_of_actions(u) + proximal * ((u - u_old) ** 2).sum(-1).mean())
         if edge is not None:
             loss = loss + edge_proximal * ((actor(edge) - u_edge) ** 2).sum(-1).mean()
-        grads = torch.autograd.grad(loss, params)  # the actor's only: the critic and the J_c network stay as they are
+        # the actor's only: the critic and the J_c network stay as they are
+        grads = torch.autograd.grad(loss, params) if loss.requires_grad else [torch.zeros_like(p) for p in params]
+        if grads32 is not None:
+            grads = [g + g32.to(g.dtype) for g, g32 in zip(grads, grads32, strict=True)]
         for p, gp in zip(params, grads, strict=True):
             p.grad = gp
         opt.step()
