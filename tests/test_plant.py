@@ -57,6 +57,23 @@ def test_batched_step_equals_one_by_one(rng):
     np.testing.assert_allclose(batched, single, atol=1e-14)
 
 
+def test_serial_steps_give_the_pooled_steps_bit_for_bit(rng):
+    # the Monte-Carlo-return mode runs its value episodes on one thread beside the J_c worker (plant.serial()),
+    # through the plant's meter; they must be the pooled ones, and the pool must be back after the block
+    from sadp_mf.plants.meter import PlantMeter
+
+    x, u, w = _samples(rng, 64)
+    plant = PlantMeter(make_plant(Config(), threads=2))
+    pooled = plant.transition(x, u, w)
+    with plant.serial():
+        assert plant.plant._serial
+        serial = plant.transition(x, u, w)
+    assert not plant.plant._serial
+    plant.close()
+    np.testing.assert_array_equal(serial, pooled)
+    assert plant.count("rollouts")["transitions"] == 128  # both booked
+
+
 def test_rudder_is_clamped_by_ctrlrange():
     plant = make_plant(Config(), threads=1)
     x = np.zeros((1, 2))

@@ -5,6 +5,7 @@ Physical constants live in ``assets/auv_yaw.xml``; nothing here repeats them. St
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 from importlib import resources
 from pathlib import Path
@@ -107,6 +108,15 @@ class AUVPlant(Plant):
         self._datas = [mujoco.MjData(m) for _ in range(self._threads)]
         self._pool = rollout.Rollout(nthread=self._threads) if self._threads > 1 else None
         self._state = np.zeros((0, self._nstate))
+        self._serial = False
+
+    @contextlib.contextmanager
+    def serial(self):
+        before, self._serial = self._serial, True
+        try:
+            yield
+        finally:
+            self._serial = before
 
     def reset(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64).reshape(-1, 2)
@@ -121,7 +131,7 @@ class AUVPlant(Plant):
         ctrl[:, 0, self._rudder] = np.asarray(u, dtype=np.float64).reshape(B)
         ctrl[:, 0, self._dist] = np.asarray(w, dtype=np.float64).reshape(B)
         ctrl = np.repeat(ctrl, self.substeps, axis=1)  # controls held over the substeps
-        if self._pool is not None and B > 1:
+        if self._pool is not None and B > 1 and not self._serial:
             states, _ = self._pool.rollout(self.model, self._datas, self._state, ctrl)
         else:
             states, _ = rollout.rollout(self.model, self._datas[0], self._state, ctrl)

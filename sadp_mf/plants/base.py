@@ -7,6 +7,7 @@ them one control period. The learner never looks inside; it sees dimensions, bou
 from __future__ import annotations
 
 import abc
+import contextlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -100,6 +101,11 @@ class Plant(abc.ABC):
         """One control period from given states: reset(x) then step(u, w). Returns (B, n)."""
         self.reset(x)
         return self.step(u, w)
+
+    def serial(self) -> contextlib.AbstractContextManager:
+        """Within the block the plant steps on the calling thread only (a plant without threads of its own: no-op),
+        for episodes run while another process has the other cores. The results are the same."""
+        return contextlib.nullcontext()
 
     def h(self, x):
         """Constraint function of the plant's state box; h(x) <= 0 is safe. (..., n) -> (...,)."""

@@ -67,6 +67,9 @@ class PlantMeter(Plant):
         self._book(int(out.shape[0]), time.perf_counter() - t0)
         return out
 
+    def serial(self):
+        return self.plant.serial()
+
     def count(self, phase: str) -> dict[str, float]:
         """{"transitions", "seconds"} booked under ``phase`` (zeros if none)."""
         c = self.counts.get(phase, {"transitions": 0, "seconds": 0.0})

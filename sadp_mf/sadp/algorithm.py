@@ -439,10 +439,10 @@ class SADP:
         """Steps 2-5 of the Monte-Carlo-return mode (sadp/returns.py): new value episodes and constraint episodes on
         the plant into their buffers, the J_c fit and PEV on everything the buffers hold."""
         cfg, mc = self.cfg, self.returns
-        mc.value_episodes(self.actor, self.disturbance, i)  # step 2
+        starts = mc.value_starts(self.actor, self.disturbance)  # step 2's random numbers, first as ever
         jc_mae, jc_max = float("nan"), float("nan")
         fitting = self.jc_fitted and self.cstates.shape[0]
-        if fitting:  # steps 3-4, eqs. (62)-(65), beside PEV with the worker
+        if fitting:  # steps 3-4, eqs. (62)-(65), beside the value episodes and PEV with the worker
             n, share = cfg.returns.constraint_episodes, cfg.constraint.fit_active_share
             pick = fit_picks(self.cstates.shape[0], self.active_margin, n, share, self.gen)
             episodes, _ = mc.constraint_episodes(self.cstates[pick], self.actor, self.disturbance, i, noise=True)
@@ -452,6 +452,9 @@ class SADP:
                 self.worker.submit(self.jc_fit.given_job(*mc.fit_inputs(cfg.constraint.steps)))
             else:
                 jc_mae, jc_max = mc.fit_jc(self.jc_net, self.jc_opt, cfg.constraint.steps, self.actor)
+        beside = fitting and self.worker is not None  # the fit has the other core: the plant on this one only
+        with mc.plant.serial() if beside else contextlib.nullcontext():
+            mc.value_episodes(self.actor, self.disturbance, i, starts)  # step 2
         pev = mc.evaluate(self.critic, self.critic_opt, self.actor, self.disturbance)  # step 5
         self._check("PEV loss", pev.loss, i)
         if fitting:

@@ -343,11 +343,11 @@ class MonteCarloReturns:
         return lo + (hi - lo) * torch.rand((n, lo.numel()), generator=self.gen, dtype=lo.dtype)
 
     @torch.no_grad()
-    def value_episodes(self, actor: nn.Module, disturbance: nn.Module, iteration: int) -> TensorDict:
-        """returns.episodes new value episodes under (u_i, w_i), appended to the buffer; returns them. The first
-        input: half the policy's plus N(0, pev.action_noise) (clipped to the bound) with w_i, half uniform in the
-        input and disturbance bounds."""
-        r, E = self.settings, self.settings.episodes
+    def value_starts(self, actor: nn.Module, disturbance: nn.Module) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The returns.episodes value episodes' starts and first inputs (x0, u0, w0), (E, n), (E, m), (E, k): half
+        the policy's input plus N(0, pev.action_noise) (clipped to the bound) with w_i, half uniform in the input
+        and disturbance bounds. Every random number of ``value_episodes`` is drawn here."""
+        E = self.settings.episodes
         x0 = self.starts(E)
         half = E // 2
         u_pol = actor(x0[:half])
@@ -356,6 +356,16 @@ class MonteCarloReturns:
             [torch.maximum(torch.minimum(u_pol, self.u_bound), -self.u_bound), self._uniform(E - half, self.u_bound)]
         )
         w0 = torch.cat([disturbance(x0[:half]), self._uniform(E - half, self.w_bound)])
+        return x0, u0, w0
+
+    @torch.no_grad()
+    def value_episodes(
+        self, actor: nn.Module, disturbance: nn.Module, iteration: int, starts: tuple[torch.Tensor, ...] | None = None
+    ) -> TensorDict:
+        """returns.episodes new value episodes under (u_i, w_i) from ``starts`` (``value_starts``'; None: drawn
+        now), appended to the buffer; returns them."""
+        r, E = self.settings, self.settings.episodes
+        x0, u0, w0 = self.value_starts(actor, disturbance) if starts is None else starts
         moves = self._moves(u0) if r.value_slope_weight else []
         ep = run_episodes(
             self.plant, x0.repeat(1 + len(moves), 1), torch.cat([u0, *(u0 + d for d in moves)]),
