@@ -65,11 +65,14 @@ def test_the_worker_gives_the_same_monte_carlo_run_bit_for_bit():
         threads, pim, init = [], sadp._improve_policy, sadp._initial_policy_and_states
         sadp._improve_policy = lambda *a, t=threads, f=pim, **k: (t.append(torch.get_num_threads()), f(*a, **k))[1]
         sadp._initial_policy_and_states = lambda t=threads, f=init: (t.append(torch.get_num_threads()), f())[1]
+        serial, plain = [], plant.serial
+        plant.serial = lambda s=serial, f=plain: (s.append(1), f())[1]
         try:
             sadp.initialise()
             assert torch.get_num_threads() == 1  # given back
             sadp.step()
             assert (sadp.worker is not None) == worker
+            assert len(serial) == worker  # the value episodes on one plant thread beside the worker's fit
             assert threads == [2, 2]  # the initialisation and the PIM on the idle worker's thread too, or on the
             # one it would take
         finally:
