@@ -68,6 +68,7 @@ class PlantMeter(Plant):
         return out
 
     def serial(self):
+        """The metered plant's ``serial`` (its steps are booked as any)."""
         return self.plant.serial()
 
     def count(self, phase: str) -> dict[str, float]:
