@@ -10,7 +10,8 @@ training:
                                # one from): round numbers of the order of the LQR gains of the other modes
                                # (Q x 100 on eq. (67): [4.6, 10.5]); the run measures which states it keeps
   pool_states: omega        # constraint states drawn in Omega: an episode can start there (not mid-way in D_M)
-  constraint_worker: true   # the J_c fit in a worker process beside PEV (bit for bit the same run on the second core)
+  constraint_worker: true   # the J_c fit in a worker process beside the value episodes and PEV (bit for bit the same
+                            # run on the second core)
   borrow_worker_threads: true  # the PIM and the initialisation on the idle worker's core too: 5.0 -> 4.3 s per
                                # iteration, 55 -> 45 s of initialisation (seed 0, alone); two runs at once then
                                # oversubscribe the 2 cores

@@ -275,9 +275,10 @@ def pi_iteration_mc_configs(iterations: int, sets: list[str] | None = None) -> d
 
 def bench_pi_iteration_mc(iterations: int = PI_ITERATIONS, repeats: int = 1, sets: list[str] | None = None) -> dict:
     """Median seconds per PI iteration (iterations 2..``iterations``, every repeat) of the Monte-Carlo-return
-    experiment (``auv_model_free_mc.yaml``: its J_c fit in a worker process beside PEV) and of the same with the
-    fit in the learner's process, the plant's episodes included (they are the mode's data). One repeat by
-    default: each case's initialisation runs the constraint pool's 409,600 plant steps and a 3000-step fit."""
+    experiment (``auv_model_free_mc.yaml``: its J_c fit in a worker process beside the value episodes and PEV) and
+    of the same with the fit in the learner's process, the plant's episodes included (they are the mode's data).
+    One repeat by default: each case's initialisation runs the constraint pool's 409,600 plant steps and a
+    3000-step fit."""
     import torch  # torch, MuJoCo and the learner only in this benchmark, as above
 
     from sadp_mf.data.collect import collect

@@ -50,7 +50,8 @@ MC_SETS = ["training.targets=monte_carlo", "training.initial_gain=[[5.0, 10.0]]"
 
 
 def test_the_worker_gives_the_same_monte_carlo_run_bit_for_bit():
-    """The Monte-Carlo-return mode's fit on the plant episodes' targets, in the worker while PEV runs."""
+    """The Monte-Carlo-return mode's fit on the plant episodes' targets, in the worker while the value episodes
+    and PEV run."""
     from sadp_mf.data.collect import collect
     from sadp_mf.plants.auv import make_plant
     from sadp_mf.sadp.algorithm import SADP
