@@ -481,9 +481,9 @@ class TrainingConfig(_Section):
     threads: PositiveInt = 1
     """Torch threads of the learner and of the whole run's torch work; the MuJoCo rollout pool has ``data.threads``."""
     constraint_worker: bool = False
-    """Fit the J_c network in a worker process while PEV runs (with Monte-Carlo targets, while the value episodes and
-    PEV run; model-free, pim.method not gradient; with Monte-Carlo targets not with returns.constraint_lam; else no
-    effect). Bit for bit the same run: left out of the digest (resume or compare with it switched)."""
+    """Fit the J_c network in a worker process while PEV runs, and with Monte-Carlo targets the value episodes too
+    (model-free, pim.method not gradient, not with returns.constraint_lam; else no effect). Bit for bit the same
+    run: left out of the digest (resume or compare with it switched)."""
     borrow_worker_threads: bool = False
     """In the initialisation and from the J_c fit's result to the next fit (the bounds, the PIM, the disturbance,
     the bookkeeping) the learner runs on twice training.threads: the worker's, idle then (or, without the worker,
